@@ -1,0 +1,171 @@
+"""Windows of consecutive frames from a cache, and the DataLoader that feeds them to training.
+
+Workers only slice memory maps and stack uint8: normalisation to float happens on the device
+(model.normalize), which keeps host memory traffic at 1 byte per pixel (a 10x3x256x768 window is 5.9 MB).
+"""
+
+import math
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from .cache import Cache, open_cache
+from .kitti import DataError
+
+
+class WindowDataset(Dataset):
+    """Every `window` consecutive frames starting at every `stride`-th frame of the given sequences.
+
+    Item: dict(frames=uint8 (T, 3, H, W), distance=float32 () metres traveled, sequence=str, start=int).
+    A window that lacks a pose is left out; a sequence without poses (KITTI 11-21) gives every window with
+    distance NaN, for inference. The paper's augmentation flips the whole window horizontally (the same flip for
+    all frames, so the motion stays consistent) with probability flip_prob, decided by (seed, epoch, index)
+    alone: call set_epoch(epoch) before each epoch and a resumed run draws the same flips.
+    """
+
+    def __init__(self, cache, sequences, window=10, stride=1, flip_prob=0.0, seed=0):
+        self.cache = cache if isinstance(cache, Cache) else open_cache(cache)
+        if isinstance(sequences, str):
+            sequences = [sequences]
+        self.sequences = list(sequences)
+        if not self.sequences:
+            raise DataError("WindowDataset: sequences is empty; expected names such as ['00', '02']")
+        missing = [s for s in self.sequences if s not in self.cache.sequences]
+        if missing:
+            raise DataError(f"WindowDataset: sequences {missing} are not in cache {self.cache.path}; "
+                            f"it has {self.cache.sequences}")
+        for name, value, minimum in (("window", window, 2), ("stride", stride, 1)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise DataError(f"WindowDataset: {name} must be an int >= {minimum}, got {value!r}")
+        if not (isinstance(flip_prob, (int, float)) and 0.0 <= flip_prob <= 1.0):
+            raise DataError(f"WindowDataset: flip_prob must be a probability in [0, 1], got {flip_prob!r}")
+        self.window, self.stride, self.flip_prob, self.seed = window, stride, float(flip_prob), int(seed)
+
+        sequence_index, starts, distances = [], [], []
+        for i, sequence in enumerate(self.sequences):
+            num_frames = self.cache.num_frames(sequence)
+            if num_frames < window:
+                raise DataError(f"WindowDataset: sequence {sequence} has {num_frames} frames, fewer than one "
+                                f"window of {window}")
+            start = np.arange(0, num_frames - window + 1, stride)
+            distance = self.cache.distances(sequence, window)
+            if distance is None:
+                distance = np.full(len(start), np.nan)
+            else:
+                distance = distance[start]
+                start, distance = start[np.isfinite(distance)], distance[np.isfinite(distance)]
+            sequence_index.append(np.full(len(start), i))
+            starts.append(start)
+            distances.append(distance)
+        self._sequence_index = np.concatenate(sequence_index)
+        self._starts = np.concatenate(starts)
+        self.distances = np.concatenate(distances)
+        if len(self.distances) == 0:
+            raise DataError(f"WindowDataset: no window of {window} frames with poses in sequences {self.sequences}")
+        # In shared memory so that set_epoch in the main process reaches persistent workers' copies.
+        self._epoch = torch.zeros((), dtype=torch.int64).share_memory_()
+
+    def __len__(self):
+        return len(self._starts)
+
+    def set_epoch(self, epoch):
+        self._epoch.fill_(int(epoch))
+
+    @property
+    def epoch(self):
+        return int(self._epoch)
+
+    def flipped(self, index):
+        """Whether window `index` is flipped this epoch: a pure function of (seed, epoch, index)."""
+        if self.flip_prob == 0.0:
+            return False
+        return bool(np.random.default_rng((self.seed, self.epoch, int(index))).random() < self.flip_prob)
+
+    def __getitem__(self, index):
+        if not 0 <= index < len(self):
+            raise IndexError(f"WindowDataset: index {index} out of range for {len(self)} windows")
+        sequence = self.sequences[self._sequence_index[index]]
+        start = int(self._starts[index])
+        # A view of the memory map: no copy here; the batch collation does the one copy into shared memory.
+        frames = torch.from_numpy(self.cache.frames(sequence)[start:start + self.window])
+        if self.flipped(index):
+            frames = frames.flip(-1)
+        return {"frames": frames, "distance": torch.tensor(self.distances[index], dtype=torch.float32),
+                "sequence": sequence, "start": start}
+
+    def __repr__(self):
+        return (f"WindowDataset({len(self)} windows of {self.window} frames, stride {self.stride}, sequences "
+                f"{self.sequences}, flip_prob {self.flip_prob})")
+
+
+class ContiguousBatchSampler(Sampler):
+    """Batches of consecutive windows (overlapping frames, contiguous reads), in a shuffled order of batches.
+
+    Reading a batch is then one sequential stretch of the cache file, which matters when the cache is larger
+    than the page cache (disk reads); with the cache in RAM random windows are as fast. The windows of a
+    batch are correlated (the same road seconds apart), so prefer random batches for training unless I/O bound.
+    Not for DistributedDataParallel: pass a DistributedSampler to make_loader instead.
+    """
+
+    def __init__(self, num_windows, batch_size, shuffle=True, seed=0, drop_last=False):
+        self.num_windows, self.batch_size, self.shuffle = num_windows, batch_size, shuffle
+        self.seed, self.drop_last, self.epoch = seed, drop_last, 0
+
+    def set_epoch(self, epoch):
+        self.epoch = int(epoch)
+
+    def __len__(self):
+        return self.num_windows // self.batch_size if self.drop_last else math.ceil(self.num_windows / self.batch_size)
+
+    def __iter__(self):
+        order = np.arange(len(self))
+        if self.shuffle:
+            order = np.random.default_rng((self.seed, self.epoch)).permutation(order)
+        for batch in order:
+            yield list(range(batch * self.batch_size, min((batch + 1) * self.batch_size, self.num_windows)))
+
+
+class WindowLoader(DataLoader):
+    """A DataLoader that knows its seed: set_epoch(epoch) makes epoch `epoch` (its order and flips) the same
+    whenever it runs, in a fresh process resuming from a checkpoint too."""
+
+    def set_epoch(self, epoch):
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        for sampler in (self.sampler, self.batch_sampler):
+            if hasattr(sampler, "set_epoch"):
+                sampler.set_epoch(epoch)
+        if self.generator is not None:
+            # The shuffling sampler draws its permutation from this generator.
+            self.generator.manual_seed(int(np.random.SeedSequence((self.seed, int(epoch))).generate_state(1)[0]))
+
+
+def make_loader(dataset, batch_size, shuffle, workers, seed, sampler=None, drop_last=False, contiguous=False,
+                prefetch_factor=2) -> WindowLoader:
+    """DataLoader of window batches: dict(frames=uint8 (B, T, 3, H, W), distance=(B,), sequence=[B], start=(B,)).
+
+    workers > 0: persistent worker processes (no re-fork, no re-mapping of the cache each epoch); pinned host
+    memory where CUDA is available, so .to(device, non_blocking=True) overlaps. sampler: e.g. a
+    DistributedSampler, which then owns shuffling (shuffle is ignored). contiguous: ContiguousBatchSampler.
+    Call loader.set_epoch(epoch) before every epoch.
+    """
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"make_loader: batch_size must be a positive int, got {batch_size!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise ValueError(f"make_loader: workers must be an int >= 0, got {workers!r}")
+    if sampler is not None and contiguous:
+        raise ValueError("make_loader: pass either sampler or contiguous=True, not both")
+    generator = torch.Generator()
+    options = dict(num_workers=workers, pin_memory=torch.cuda.is_available(), persistent_workers=workers > 0,
+                   generator=generator, prefetch_factor=prefetch_factor if workers > 0 else None)
+    if contiguous:
+        options["batch_sampler"] = ContiguousBatchSampler(len(dataset), batch_size, shuffle, seed, drop_last)
+    elif sampler is not None:
+        options.update(sampler=sampler, batch_size=batch_size, drop_last=drop_last)
+    else:
+        options.update(shuffle=shuffle, batch_size=batch_size, drop_last=drop_last)
+    loader = WindowLoader(dataset, **options)
+    loader.seed = int(seed)
+    loader.set_epoch(0)
+    return loader

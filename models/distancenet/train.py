@@ -1,0 +1,538 @@
+"""`distancenet train`: the paper's training recipe with gradient accumulation, DDP, AMP and exact resumption.
+
+Run directory (only rank 0 writes; every file is written to a temporary name and moved into place):
+  run.json     the marker: which run this is and its status; written first, so a directory without it is no run
+  config.json  the resolved training config
+  metrics.csv  one row per epoch (and TensorBoard events under tensorboard/ where tensorboard is importable)
+  last.pt      model, optimizer, scaler, epoch, step, sampler position, RNG states, config, preset
+  best.pt      the weights with the lowest validation RMSE
+
+Exact resumption: the epoch's order of windows comes from DistributedSampler(seed, epoch) and the flips from
+WindowDataset.set_epoch (seed, epoch, window), so both are functions of the epoch alone; a checkpoint records
+how many micro-batches of the epoch were consumed and the RNG states, and a resumed run skips those windows.
+On the CPU with `deterministic` set, the resumed run's final weights equal an uninterrupted run's bit for bit.
+"""
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.utils.data import DistributedSampler, Sampler
+
+from . import distributed
+from .config import validate
+from .evaluate import predict
+from .metrics import distance_metrics
+
+RUN_MARKER = "run.json"
+RUN_FORMAT = 1
+CSV_FIELDS = ("epoch", "step", "train_loss", "val_rmse", "val_acc", "val_acc_dev", "lr", "windows_per_s",
+              "seconds")
+
+
+class TrainingError(RuntimeError):
+    """A problem the user can fix (bad data, a full GPU, a run directory in the way); the CLI prints it plainly."""
+
+
+class InjectedFailure(RuntimeError):
+    """Raised at `fail_at_step` to simulate a crash (tests of resumption)."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Files
+
+def write_atomically(path: Path, data) -> None:
+    """Write text or bytes to a temporary file beside `path` and move it into place, so a crash leaves either the
+    old file or the new one, never half of one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as handle:
+        handle.write(data.encode() if isinstance(data, str) else data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def save_atomically(obj, path: Path) -> None:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    write_atomically(path, buffer.getvalue())
+
+
+def read_run_marker(run_dir: Path):
+    marker = Path(run_dir) / RUN_MARKER
+    if not marker.exists():
+        return None
+    try:
+        return json.loads(marker.read_text())
+    except json.JSONDecodeError as error:
+        raise TrainingError(f"{marker} is damaged ({error}); pass --overwrite to start a new run there") from None
+
+
+def write_run_marker(run_dir: Path, config: dict, status: str, **extra) -> None:
+    marker = {"format": RUN_FORMAT, "train_preset": config.get("train_preset"), "preset": config["preset"],
+              "status": status, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
+    write_atomically(Path(run_dir) / RUN_MARKER, json.dumps(marker, indent=1) + "\n")
+
+
+def prepare_run_dir(run_dir: Path, config: dict, resume: bool, overwrite: bool) -> dict:
+    """Check and claim the run directory; returns the config to train with (the saved one when resuming).
+
+    A directory that holds a run is refused unless resuming it or overwriting it; a non-empty directory that holds
+    no run is always refused (it is not ours to delete).
+    """
+    run_dir = Path(run_dir)
+    marker = read_run_marker(run_dir)
+    if resume:
+        if marker is None:
+            raise TrainingError(f"--resume {run_dir}: no run there (no {RUN_MARKER}); start one without --resume")
+        saved = json.loads((run_dir / "config.json").read_text())
+        validate(saved)
+        return saved
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if marker is None:
+            raise TrainingError(f"run directory {run_dir} is not empty and holds no run ({RUN_MARKER} missing); "
+                                "choose a new or empty directory")
+        if not overwrite:
+            raise TrainingError(f"run directory {run_dir} already holds a run (preset {marker.get('preset')!r}, "
+                                f"status {marker.get('status')!r}); pass --resume to continue it or --overwrite to "
+                                "replace it")
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_run_marker(run_dir, config, "starting")
+    write_atomically(run_dir / "config.json", json.dumps(config, indent=1) + "\n")
+    return config
+
+
+def read_metrics_rows(path: Path, up_to_step: int):
+    """The CSV rows a checkpoint at `up_to_step` knows of: rows logged after it belong to the lost future."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as handle:
+        return [row for row in csv.DictReader(handle) if int(row["step"]) <= up_to_step]
+
+
+def write_metrics_rows(path: Path, rows) -> None:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=CSV_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomically(path, text.getvalue())
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Reproducibility
+
+def seed_everything(seed: int, deterministic: bool) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    if deterministic:
+        torch.use_deterministic_algorithms(True)
+        torch.backends.cudnn.benchmark = False
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+
+
+def rng_state() -> dict:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+class _ListSampler(Sampler):
+    """Yields a fixed list of indices: the rest of an epoch's order after resuming, or one rank's share."""
+
+    def __init__(self, indices):
+        self.indices = list(indices)
+
+    def __iter__(self):
+        return iter(self.indices)
+
+    def __len__(self):
+        return len(self.indices)
+
+
+def _make_loader(dataset, batch_size, sampler, workers, seed):
+    from .data import make_loader
+    return make_loader(dataset, batch_size=batch_size, shuffle=False, workers=workers, seed=seed, sampler=sampler,
+                       drop_last=False)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Micro-batch fitting
+
+def micro_batch_candidates(per_rank_batch: int, start: int = 64):
+    """Divisors of the per-rank batch from `start` down to 1, so that accumulation steps stay integral."""
+    return [m for m in range(min(start, per_rank_batch), 0, -1) if per_rank_batch % m == 0]
+
+
+def fit_micro_batch(try_step, candidates):
+    """The first micro-batch size in `candidates` for which `try_step(size)` does not run out of GPU memory."""
+    tried = []
+    for size in candidates:
+        try:
+            try_step(size)
+            return size
+        except torch.cuda.OutOfMemoryError:
+            tried.append(size)
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()
+    raise TrainingError(f"micro-batch auto: every size tried ({', '.join(map(str, tried))}) ran out of GPU memory; "
+                        "use a smaller model (--set model....) or a GPU with more memory")
+
+
+def _smaller(size: int, per_rank_batch: int) -> int:
+    smaller = [m for m in micro_batch_candidates(per_rank_batch, size - 1)]
+    return smaller[0] if smaller else 1
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Training
+
+def _lstm_parameters(model: nn.Module):
+    return [p for module in model.modules() if isinstance(module, nn.LSTM)
+            for p in module.parameters() if p.requires_grad]
+
+
+def _autocast(device: torch.device, amp: str):
+    if amp == "none":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16)
+
+
+def _log(info, *args):
+    if info.is_main:
+        print(*args, file=sys.stderr, flush=True)
+
+
+def _class_weights(config, train_set):
+    if not config["class_balance"]:
+        return None
+    from .losses import class_balance_weights
+    return class_balance_weights(np.asarray(train_set.distances, dtype=np.float64))
+
+
+def build_datasets(config: dict):
+    """The training and validation WindowDatasets the config names (a cache, a split)."""
+    from . import data
+    if not config.get("data"):
+        raise TrainingError("no data: pass --data CACHE (a cache made by `distancenet prepare` or `distancenet "
+                            "synth`)")
+    try:
+        cache = data.open_cache(config["data"])
+    except (FileNotFoundError, ValueError) as error:
+        raise TrainingError(f"--data {config['data']}: not a usable cache ({error}); make one with `distancenet "
+                            "prepare KITTI_ROOT --out CACHE` or `distancenet synth --out DIR`") from None
+    try:
+        split = data.resolve_split(config["split"], cache.sequences)
+    except (KeyError, ValueError) as error:
+        raise TrainingError(f"--split {config['split']!r}: {error}") from None
+    val_part = config["val_split"] if config["val_split"] in split else "test"
+    # Flips are decided by (seed, epoch, window) in the dataset, so resumed and multi-GPU runs flip alike.
+    train_set = data.WindowDataset(cache, split["train"], window=config["window"], stride=config["stride"],
+                                   flip_prob=float(config["flip_prob"]), seed=config["seed"])
+    val_set = data.WindowDataset(cache, split[val_part], window=config["window"], stride=1)
+    return train_set, val_set
+
+
+def train(config: dict, run_dir, *, resume: bool = False, overwrite: bool = False, model=None, datasets=None,
+          fail_at_step=None) -> dict:
+    """Train per `config` into `run_dir`; returns the final summary. `model` and `datasets` (train, val) replace
+    the ones the config describes (tests); `fail_at_step` raises InjectedFailure after that optimizer step."""
+    run_dir = Path(run_dir)
+    if resume and (run_dir / "config.json").is_file():
+        config = json.loads((run_dir / "config.json").read_text())  # the run's own settings, device included
+    info = distributed.init_from_env(config.get("device", "auto"))
+    # Rank 0 alone claims the directory; the others learn its verdict, so a refusal stops every rank.
+    verdict = None
+    if info.is_main:
+        try:
+            config = prepare_run_dir(run_dir, config, resume, overwrite)
+        except TrainingError as error:
+            verdict = str(error)
+    verdict, config = distributed.broadcast_object((verdict, config), info)
+    if verdict is not None:
+        raise TrainingError(verdict)
+
+    seed_everything(config["seed"], config["deterministic"])
+    if model is None:
+        from . import build_model
+        overrides = dict(config["model"])
+        if config["channels_last"] and info.device.type == "cuda":
+            overrides.setdefault("channels_last", True)  # cuDNN's convolutions are faster in NHWC
+        model = build_model(config["preset"], **overrides)
+        if config.get("flownet_checkpoint"):
+            from . import load_flownet_checkpoint
+            load_flownet_checkpoint(model, config["flownet_checkpoint"])
+    train_set, val_set = datasets if datasets is not None else build_datasets(config)
+    try:
+        summary = _fit(model, train_set, val_set, config, run_dir, info, resume, fail_at_step)
+    except BaseException as error:
+        if info.is_main and (run_dir / RUN_MARKER).exists():
+            write_run_marker(run_dir, config, "interrupted", error=f"{type(error).__name__}: {error}")
+        raise
+    if info.is_main:
+        write_run_marker(run_dir, config, "finished", **{k: summary[k] for k in ("epoch", "step", "best_rmse")})
+    return summary
+
+
+def _load_resume_state(run_dir: Path, config: dict, info):
+    path = run_dir / "last.pt"
+    if not path.exists():  # interrupted before its first checkpoint: start from the beginning
+        return None
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if state.get("preset") != config["preset"]:
+        raise TrainingError(f"{path} was written by preset {state.get('preset')!r}, but this run uses "
+                            f"{config['preset']!r}")
+    if state["world_size"] != info.world_size:
+        raise TrainingError(f"{path} was written by {state['world_size']} processes; resume it with the same number "
+                            f"(got {info.world_size}) so that the windows' order stays the same")
+    return state
+
+
+def _fit(model, train_set, val_set, config, run_dir, info, resume, fail_at_step):
+    device = info.device
+    core = model.to(device)
+    frozen = set(core.frozen_parameter_names()) if hasattr(core, "frozen_parameter_names") else set()
+    for name, parameter in core.named_parameters():
+        if name in frozen:
+            parameter.requires_grad_(False)
+    trainable = [p for p in core.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(trainable, lr=config["lr"], betas=tuple(config["betas"]),
+                                 weight_decay=config["weight_decay"])
+    scaler = torch.amp.GradScaler(device.type, enabled=config["amp"] == "fp16")
+    lstm_parameters = _lstm_parameters(core)
+    class_weights = _class_weights(config, train_set)
+    if class_weights is not None:
+        class_weights = class_weights.to(device)
+
+    per_rank_batch, remainder = divmod(config["effective_batch"], info.world_size)
+    if remainder:
+        raise TrainingError(f"effective_batch {config['effective_batch']} is not divisible by the {info.world_size} "
+                            "processes")
+    state = _load_resume_state(run_dir, config, info) if resume else None
+    micro = state["micro_batch"] if state is not None else config["micro_batch"]
+    if micro != "auto" and per_rank_batch % micro:
+        raise TrainingError(f"micro_batch {micro} does not divide the per-process batch {per_rank_batch} "
+                            f"(effective_batch {config['effective_batch']} / {info.world_size} processes); try one "
+                            f"of {micro_batch_candidates(per_rank_batch)}")
+
+    ddp = core
+    if info.enabled:
+        ddp = nn.parallel.DistributedDataParallel(
+            core, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=config["find_unused_parameters"])
+    sampler = DistributedSampler(train_set, num_replicas=info.world_size, rank=info.rank, shuffle=True,
+                                 seed=config["seed"], drop_last=False)
+
+    def micro_step(frames_uint8, distances, scale, sync):
+        frames = core.normalize(frames_uint8.to(device, non_blocking=True))
+        distances = distances.to(device, non_blocking=True).float()
+        no_sync = ddp.no_sync() if info.enabled and not sync else contextlib.nullcontext()
+        with no_sync:
+            with _autocast(device, config["amp"]):
+                logits = ddp(frames)
+            loss = core.loss(logits.float(), distances, weights=class_weights)
+            scaler.scale(loss * scale).backward()
+        return loss.detach()
+
+    if micro == "auto":
+        micro = _auto_micro_batch(train_set, per_rank_batch, device, micro_step, optimizer, info)
+    accumulation = per_rank_batch // micro
+    group_size = micro * accumulation
+    windows_per_rank = len(sampler)
+    steps_per_epoch = math.ceil(windows_per_rank / group_size)
+
+    epoch, position, step, best_rmse, rows = 0, 0, 0, math.inf, []
+    if state is not None:
+        core.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scaler.load_state_dict(state["scaler"])
+        epoch, position, step, best_rmse = state["epoch"], state["position"], state["step"], state["best_rmse"]
+        set_rng_state(state["rng"][info.rank])
+        rows = read_metrics_rows(run_dir / "metrics.csv", step)
+    elif resume:
+        _log(info, f"{run_dir}: no checkpoint yet, starting the run from the beginning")
+
+    _log(info, f"DistanceNet training: preset {config['preset']!r} (training preset "
+               f"{config.get('train_preset')!r}), data {config.get('data')} split {config['split']!r}: "
+               f"{len(train_set)} training / {len(val_set)} validation windows; device {device}"
+               f"{f' x {info.world_size} processes' if info.enabled else ''}, amp {config['amp']}; micro-batch "
+               f"{micro} x {accumulation} accumulation x {info.world_size} = effective batch "
+               f"{config['effective_batch']}; {config['epochs']} epochs x {steps_per_epoch} steps = "
+               f"{config['epochs'] * steps_per_epoch} optimizer steps"
+               f"{f', resuming at epoch {epoch + 1} step {step}' if state is not None else ''}; run {run_dir}")
+
+    writer = None
+    if info.is_main:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            writer = SummaryWriter(str(run_dir / "tensorboard"), purge_step=step if state is not None else None)
+        except ImportError:
+            writer = None
+    progress = None
+    if info.is_main and config["progress"]:
+        from tqdm import tqdm
+        progress = tqdm(total=config["epochs"] * steps_per_epoch, initial=step, unit="step", dynamic_ncols=True)
+
+    def checkpoint(epoch_done, position_now):
+        states = [rng_state()]
+        if info.enabled:
+            states = [None] * info.world_size
+            torch.distributed.all_gather_object(states, rng_state())
+        if not info.is_main:
+            return
+        save_atomically({
+            "model": core.state_dict(), "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
+            "epoch": epoch_done, "position": position_now, "step": step, "best_rmse": best_rmse,
+            "micro_batch": micro, "world_size": info.world_size, "rng": states, "config": config,
+            "preset": config["preset"], "model_config": getattr(core, "config", {}),
+        }, run_dir / "last.pt")
+        write_run_marker(run_dir, config, "running", epoch=epoch_done, step=step)
+
+    first_step = state is None
+    # One loader for the whole run (its workers persist); each epoch refills the sampler with that epoch's order,
+    # less the micro-batches a resumed checkpoint had already consumed.
+    epoch_indices = _ListSampler([])
+    loader = _make_loader(train_set, micro, epoch_indices, config["workers"], config["seed"])
+    try:
+        while epoch < config["epochs"]:
+            sampler.set_epoch(epoch)
+            if hasattr(train_set, "set_epoch"):
+                train_set.set_epoch(epoch)
+            order = list(sampler)
+            epoch_indices.indices = order[position * micro:]
+            core.train()
+            started, seen, loss_sum, loss_count = time.perf_counter(), 0, 0.0, 0
+            micro_index = position
+            for batch in loader:
+                begin = micro_index * micro
+                group_start = (begin // group_size) * group_size
+                group_end = min(group_start + group_size, windows_per_rank)
+                n = len(batch["distance"])
+                last_in_group = begin + n >= group_end
+                try:
+                    loss = micro_step(batch["frames"], batch["distance"], n / (group_end - group_start),
+                                      sync=last_in_group)
+                except torch.cuda.OutOfMemoryError:
+                    if not first_step:
+                        raise
+                    raise TrainingError(f"micro-batch {micro} ran out of GPU memory on the first step; try "
+                                        f"--micro-batch {_smaller(micro, per_rank_batch)} (or --micro-batch auto)"
+                                        ) from None
+                loss_sum += float(loss) * n
+                loss_count += n
+                seen += n
+                micro_index += 1
+                if not last_in_group:
+                    continue
+                first_step = False
+                scaler.unscale_(optimizer)
+                if config["lstm_clip"] is not None and lstm_parameters:
+                    nn.utils.clip_grad_norm_(lstm_parameters, config["lstm_clip"])
+                scaler.step(optimizer)
+                scaler.update()
+                optimizer.zero_grad(set_to_none=True)
+                step += 1
+                rate = seen * info.world_size / max(time.perf_counter() - started, 1e-9)
+                if writer is not None:
+                    writer.add_scalar("train/loss", float(loss), step)
+                if progress is not None:
+                    progress.update(1)
+                    progress.set_postfix(epoch=epoch + 1, loss=f"{float(loss):.4f}", win_s=f"{rate:.1f}")
+                if config["checkpoint_every"] and step % config["checkpoint_every"] == 0 and group_end < windows_per_rank:
+                    checkpoint(epoch, micro_index)
+                if fail_at_step is not None and step == fail_at_step:
+                    raise InjectedFailure(f"injected failure after optimizer step {step}")
+
+            val = _validate(core, val_set, config, device, info)
+            epoch += 1
+            position = 0
+            if info.is_main:
+                if val["rmse"] < best_rmse:
+                    best_rmse = val["rmse"]
+                    save_atomically({"model": core.state_dict(), "model_config": getattr(core, "config", {}),
+                                     "preset": config["preset"], "config": config, "epoch": epoch, "step": step,
+                                     "val": val}, run_dir / "best.pt")
+                row = {"epoch": epoch, "step": step, "train_loss": loss_sum / max(loss_count, 1),
+                       "val_rmse": val["rmse"], "val_acc": val["acc"], "val_acc_dev": val["acc_dev"],
+                       "lr": optimizer.param_groups[0]["lr"],
+                       "windows_per_s": seen * info.world_size / max(time.perf_counter() - started, 1e-9),
+                       "seconds": time.perf_counter() - started}
+                rows.append(row)
+                write_metrics_rows(run_dir / "metrics.csv", rows)
+                if writer is not None:
+                    for key in ("val_rmse", "val_acc", "val_acc_dev", "windows_per_s"):
+                        writer.add_scalar(key.replace("val_", "val/"), row[key], step)
+                    writer.flush()
+                _log(info, f"epoch {epoch}/{config['epochs']}: train loss {row['train_loss']:.4f}, validation "
+                           f"RMSE {val['rmse']:.3f} m, Acc {val['acc']:.3f}, AccDev {val['acc_dev']:.3f}")
+            checkpoint(epoch, 0)
+    finally:
+        if progress is not None:
+            progress.close()
+        if writer is not None:
+            writer.close()
+    return {"epoch": epoch, "step": step, "best_rmse": best_rmse, "micro_batch": micro,
+            "accumulation": accumulation, "model": core}
+
+
+def _validate(core, val_set, config, device, info) -> dict:
+    """Validation metrics over the whole set: each rank predicts its share, rank 0's metrics use every window."""
+    if len(val_set) == 0:
+        return {"rmse": math.nan, "acc": math.nan, "acc_dev": math.nan, "windows": 0}
+    indices = list(range(info.rank, len(val_set), info.world_size))
+    result = predict(core, val_set, batch_size=config["eval_batch"], device=device, amp=config["amp"],
+                     indices=indices)
+    true, est = result["true"], result["est"]
+    if info.enabled:
+        gathered = [None] * info.world_size
+        torch.distributed.all_gather_object(gathered, (true, est))
+        true = np.concatenate([g[0] for g in gathered])
+        est = np.concatenate([g[1] for g in gathered])
+    return distance_metrics(true, est)
+
+
+def _auto_micro_batch(train_set, per_rank_batch, device, micro_step, optimizer, info):
+    """On CUDA: the largest micro-batch whose forward and backward fit, tried on real windows; elsewhere: 8 or the
+    largest divisor below it (a CPU has no memory wall to find, and small batches keep the cores busy)."""
+    if device.type != "cuda":
+        micro = micro_batch_candidates(per_rank_batch, 8)[0]
+        _log(info, f"micro-batch auto: {micro} (not on a GPU)")
+        return micro
+
+    def try_step(size):
+        batch = [train_set[i] for i in range(min(size, len(train_set)))]
+        frames = torch.stack([item["frames"] for item in batch])
+        distances = torch.stack([torch.as_tensor(item["distance"]) for item in batch])
+        try:
+            # no_sync: a trial must not start a collective that another rank, out of memory, never joins
+            micro_step(frames, distances, 0.0, sync=False)
+            torch.cuda.synchronize(device)
+        finally:
+            optimizer.zero_grad(set_to_none=True)
+
+    micro = fit_micro_batch(try_step, micro_batch_candidates(per_rank_batch))
+    micro = distributed.all_reduce_min(micro, info)  # every rank must accumulate the same number of steps
+    _log(info, f"micro-batch auto: {micro} fits in GPU memory")
+    return micro

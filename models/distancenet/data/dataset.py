@@ -126,6 +126,26 @@ class ContiguousBatchSampler(Sampler):
             yield list(range(batch * self.batch_size, min((batch + 1) * self.batch_size, self.num_windows)))
 
 
+class EpochShuffleSampler(Sampler):
+    """A random order of all windows that is a function of (seed, epoch) alone.
+
+    DataLoader's own shuffling draws from a generator that it also consumes for worker seeds, differently with
+    and without workers; an order that depends on nothing else reproduces across worker counts and restarts.
+    """
+
+    def __init__(self, num_windows, seed=0):
+        self.num_windows, self.seed, self.epoch = num_windows, seed, 0
+
+    def set_epoch(self, epoch):
+        self.epoch = int(epoch)
+
+    def __len__(self):
+        return self.num_windows
+
+    def __iter__(self):
+        return iter(np.random.default_rng((self.seed, self.epoch)).permutation(self.num_windows).tolist())
+
+
 class WindowLoader(DataLoader):
     """A DataLoader that knows its seed: set_epoch(epoch) makes epoch `epoch` (its order and flips) the same
     whenever it runs, in a fresh process resuming from a checkpoint too."""
@@ -137,8 +157,11 @@ class WindowLoader(DataLoader):
             if hasattr(sampler, "set_epoch"):
                 sampler.set_epoch(epoch)
         if self.generator is not None:
-            # The shuffling sampler draws its permutation from this generator.
-            self.generator.manual_seed(int(np.random.SeedSequence((self.seed, int(epoch))).generate_state(1)[0]))
+            # Worker seeds are drawn from it (for any randomness a caller's transform might add).
+            self.generator.manual_seed(self.epoch_seed(epoch))
+
+    def epoch_seed(self, epoch):
+        return int(np.random.SeedSequence((self.seed, int(epoch))).generate_state(1)[0])
 
 
 def make_loader(dataset, batch_size, shuffle, workers, seed, sampler=None, drop_last=False, contiguous=False,
@@ -164,8 +187,10 @@ def make_loader(dataset, batch_size, shuffle, workers, seed, sampler=None, drop_
     elif sampler is not None:
         options.update(sampler=sampler, batch_size=batch_size, drop_last=drop_last)
     else:
-        options.update(shuffle=shuffle, batch_size=batch_size, drop_last=drop_last)
+        sampler = EpochShuffleSampler(len(dataset), seed) if shuffle else None
+        options.update(sampler=sampler, batch_size=batch_size, drop_last=drop_last)
     loader = WindowLoader(dataset, **options)
     loader.seed = int(seed)
-    loader.set_epoch(0)
+    # Epoch 0's seeds, without touching the dataset's epoch (a caller may have set it already).
+    generator.manual_seed(loader.epoch_seed(0))
     return loader

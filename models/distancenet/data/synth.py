@@ -311,7 +311,7 @@ def make_scene(rng: np.random.Generator, trajectory: Trajectory) -> Scene:
         camera_s0=PATH_EXTENSION,
         half_width=half_width, lane_width=lane_width, dash_length=dash_length,
         dash_period=dash_length + rng.uniform(2.0, 10.0), edge_lines=bool(rng.uniform() < 0.6),
-        asphalt=rng.uniform(0.22, 0.45) * tint, asphalt_contrast=rng.uniform(0.12, 0.3),
+        asphalt=rng.uniform(0.22, 0.45) * tint, asphalt_contrast=rng.uniform(0.2, 0.45),
         verge=verge * tint, verge_contrast=rng.uniform(0.15, 0.35), curb=rng.uniform(0.55, 0.8) * tint,
         marking=rng.uniform(0.75, 0.95) * np.array([1.0, 1.0, rng.uniform(0.7, 1.0)]),
         sky_top=rng.uniform([0.25, 0.4, 0.65], [0.5, 0.6, 0.9]), sky_horizon=rng.uniform(0.7, 0.95, 3),
@@ -329,23 +329,46 @@ def camera_intrinsics(size):
 
 
 def _road_coordinates(scene, gx, gz, s_camera):
-    """Arc length along the road and signed offset from its centre (positive right) of ground points, against the
-    road segments from 20 m behind to VIEW_DISTANCE ahead of the camera."""
+    """Arc length along the road and signed offset from its centre (positive right) of ground points.
+
+    Only the road from 20 m behind to VIEW_DISTANCE ahead of the camera is searched (a trajectory may cross
+    itself), coarse to fine: the nearest of every COARSE-th vertex, then the nearest vertex around it, then the
+    projection onto the better of its two segments. This is the renderer's most expensive step."""
+    coarse = 4
     first = max(np.searchsorted(scene.road_s, s_camera - 20.0) - 1, 0)
     last = min(np.searchsorted(scene.road_s, s_camera + VIEW_DISTANCE + 20.0) + 1, len(scene.road_s))
-    path, s = scene.road_path[first:last], scene.road_s[first:last]
-    a, ab = path[:-1], np.diff(path, axis=0)
-    length2 = (ab * ab).sum(-1)
-    px, pz = gx[..., None] - a[:, 0], gz[..., None] - a[:, 1]
-    t = np.clip((px * ab[:, 0] + pz * ab[:, 1]) / length2, 0.0, 1.0)
-    dx, dz = px - t * ab[:, 0], pz - t * ab[:, 1]
-    nearest = np.argmin(dx * dx + dz * dz, axis=-1)[..., None]
-    t_n = np.take_along_axis(t, nearest, -1)[..., 0]
-    dx_n, dz_n = np.take_along_axis(dx, nearest, -1)[..., 0], np.take_along_axis(dz, nearest, -1)[..., 0]
-    seg = ab[nearest[..., 0]]
-    along = s[nearest[..., 0]] + t_n * np.sqrt(length2[nearest[..., 0]])
-    lateral = (dx_n * seg[..., 1] - dz_n * seg[..., 0]) / np.sqrt(length2[nearest[..., 0]])
-    return along, lateral
+    path = scene.road_path[first:last].astype(np.float32)
+    s = scene.road_s[first:last]
+    px, pz = gx.astype(np.float32), gz.astype(np.float32)
+    hub = np.arange(0, len(path), coarse)
+
+    def nearest(candidates):  # candidates: (P, n) vertex indices or (n,) shared by all points
+        dx, dz = px[:, None] - path[candidates, 0], pz[:, None] - path[candidates, 1]
+        return np.argmin(dx * dx + dz * dz, axis=1)
+
+    centre = hub[nearest(hub)]
+    candidates = np.clip(centre[:, None] + np.arange(-coarse, coarse + 1), 0, len(path) - 1)
+    vertex = np.take_along_axis(candidates, nearest(candidates)[:, None], 1)[:, 0]
+    points = np.stack([px, pz], -1)
+    best_along, best_lateral, best_d2 = None, None, None
+    for a_index in (np.maximum(vertex - 1, 0), np.minimum(vertex, len(path) - 2)):
+        a, b = path[a_index], path[a_index + 1]
+        ab = b - a
+        length = np.hypot(ab[:, 0], ab[:, 1])
+        ap = points - a
+        t = np.clip((ap[:, 0] * ab[:, 0] + ap[:, 1] * ab[:, 1]) / length ** 2, 0.0, 1.0)
+        gap_x, gap_z = ap[:, 0] - t * ab[:, 0], ap[:, 1] - t * ab[:, 1]
+        dist2 = gap_x * gap_x + gap_z * gap_z
+        along = s[a_index] + t * length
+        lateral = (ap[:, 0] * ab[:, 1] - ap[:, 1] * ab[:, 0]) / length
+        if best_d2 is None:
+            best_along, best_lateral, best_d2 = along, lateral, dist2
+        else:
+            closer = dist2 < best_d2
+            best_along = np.where(closer, along, best_along)
+            best_lateral = np.where(closer, lateral, best_lateral)
+            best_d2 = np.where(closer, dist2, best_d2)
+    return best_along, best_lateral
 
 
 def _shade_ground(scene, gx, gz, footprint, s_camera):
@@ -501,16 +524,38 @@ def render_sequence(directory: Path, trajectory: Trajectory, scene: Scene, size,
     (directory / "calib.txt").write_text(_calib_text(size))
 
 
+def _render_one(job):
+    """Render sequence `index` (its trajectory and scene from its own seed streams) into staging; returns its name."""
+    staging, index, child, source, frames, size, progress = job
+    motion_seed, look_seed = child.spawn(2)  # motion and look: independent, so appearance cannot predict speed
+    if source is not None:
+        trajectory = trajectory_from_poses(source[:frames] if frames else source)
+    else:
+        trajectory = simulate_trajectory(frames, np.random.default_rng(motion_seed))
+    scene = make_scene(np.random.default_rng(look_seed), trajectory)
+    name = f"{index:02d}"
+    total = len(trajectory.poses)
+
+    def report(i):
+        if progress and ((i + 1) % 100 == 0 or i + 1 == total):
+            print(f"synth: sequence {name} frame {i + 1}/{total}", flush=True)
+
+    render_sequence(staging / "sequences" / name, trajectory, scene, size, report)
+    (staging / "poses" / f"{name}.txt").write_text(_format_poses(trajectory.poses))
+    return name
+
+
 def render_dataset(out_root, sequences: int = 8, frames: int = 400, size=(128, 48), seed: int = 0, poses=None,
-                   progress: bool = True) -> Path:
+                   progress: bool = True, workers: int = None) -> Path:
     """Render the synthetic data set in KITTI odometry layout into out_root (written to a temporary folder beside
     it and renamed into place, so an interrupted run leaves nothing half written; an existing out_root is
     replaced). Returns out_root.
 
     sequences: how many simulated trajectories (ignored when `poses` is given). frames: frames per sequence
     (real trajectories are cut to their first `frames`; 0 keeps them whole). size: (W, H) pixels. seed: the
-    whole data set is a function of it. poses: pose files (KITTI 12-number format) whose trajectories are
-    driven instead of simulated ones, one sequence each."""
+    whole data set is a function of it (not of `workers`). poses: pose files (KITTI 12-number format) whose
+    trajectories are driven instead of simulated ones, one sequence each. workers: processes rendering
+    sequences in parallel (default: min(sequences, CPUs))."""
     width, height = (int(v) for v in size)
     if width < 8 or height < 8:
         raise ValueError(f"synth: size must be (W, H) with both >= 8, got {tuple(size)}")
@@ -519,36 +564,22 @@ def render_dataset(out_root, sequences: int = 8, frames: int = 400, size=(128, 4
     if frames < 0 or (poses is None and frames < 10):
         raise ValueError(f"synth: frames must be >= 10 (a window), got {frames}")
     out_root = Path(out_root)
-    streams = np.random.SeedSequence(seed)
-    if poses is not None:
-        sources = [_read_pose_file(p) for p in poses]
-        count = len(sources)
-    else:
-        count = sequences
-    # Two independent streams per sequence: the motion and the look, so that appearance cannot predict speed.
-    children = streams.spawn(count)
+    sources = [_read_pose_file(p) for p in poses] if poses is not None else [None] * sequences
+    children = np.random.SeedSequence(seed).spawn(len(sources))
     out_root.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out_root.name}.", dir=out_root.parent))
     try:
         (staging / "poses").mkdir()
-        for index, child in enumerate(children):
-            motion_seed, look_seed = child.spawn(2)
-            if poses is not None:
-                source = sources[index][:frames] if frames else sources[index]
-                trajectory = trajectory_from_poses(source)
-            else:
-                trajectory = simulate_trajectory(frames, np.random.default_rng(motion_seed))
-            scene = make_scene(np.random.default_rng(look_seed), trajectory)
-            name = f"{index:02d}"
-            report = None
-            if progress:
-                total = len(trajectory.poses)
-
-                def report(i, name=name, total=total):
-                    if (i + 1) % 100 == 0 or i + 1 == total:
-                        print(f"synth: sequence {name} frame {i + 1}/{total}", flush=True)
-            render_sequence(staging / "sequences" / name, trajectory, scene, (width, height), report)
-            (staging / "poses" / f"{name}.txt").write_text(_format_poses(trajectory.poses))
+        jobs = [(staging, i, child, source, frames, (width, height), progress)
+                for i, (child, source) in enumerate(zip(children, sources))]
+        workers = min(len(jobs), workers or os.cpu_count() or 1)
+        if workers > 1:
+            import multiprocessing
+            with multiprocessing.get_context("fork" if os.name == "posix" else "spawn").Pool(workers) as pool:
+                pool.map(_render_one, jobs, chunksize=1)
+        else:
+            for job in jobs:
+                _render_one(job)
         if out_root.exists():
             retired = Path(tempfile.mkdtemp(prefix=f".{out_root.name}.old.", dir=out_root.parent))
             os.replace(out_root, retired / "data")
@@ -582,13 +613,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="the data set is a function of the seed (default 0)")
     parser.add_argument("--poses", nargs="+", type=Path, default=None,
                         help="KITTI pose files to drive instead of simulated trajectories, one sequence each")
+    parser.add_argument("--workers", type=int, default=None, help="rendering processes (default: CPUs)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     return parser
 
 
 def run(args: argparse.Namespace) -> Path:
     root = render_dataset(args.out, sequences=args.sequences, frames=args.frames, size=args.size, seed=args.seed,
-                          poses=args.poses, progress=not args.quiet)
+                          poses=args.poses, progress=not args.quiet,
+                          workers=args.workers)
     print(f"synth: wrote {root}")
     return root
 

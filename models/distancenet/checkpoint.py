@@ -88,13 +88,14 @@ def load_flownet_checkpoint(model, path, trusted: bool = False) -> dict:
     if model_bn and not has_bn:
         raise ValueError(f"load_flownet_checkpoint: the model has batch norm layers (norm='batch') but {path} has "
                          "none; build the model with norm='none' for this checkpoint")
-    missing = sorted(set(expected) - set(weights))
+    # Batch-norm checkpoints saved before PyTorch 0.4.1 have no step counter; it is unused with a fixed momentum.
+    missing = sorted(key for key in set(expected) - set(weights) if not key.endswith("num_batches_tracked"))
     unexpected = sorted(set(weights) - set(expected))
     if missing or unexpected:
         raise ValueError(f"load_flownet_checkpoint: {path} ({fmt} format) does not match the "
                          f"{encoder.variant} encoder: missing keys {missing}, unexpected keys {unexpected}")
     wrong = [f"{key}: checkpoint {tuple(weights[key].shape)}, model {tuple(expected[key].shape)}"
-             for key in expected if weights[key].shape != expected[key].shape]
+             for key in expected if key in weights and weights[key].shape != expected[key].shape]
     if wrong:
         hint = ""
         if "conv1.0.weight" in weights and weights["conv1.0.weight"].shape[1] != expected["conv1.0.weight"].shape[1]:
@@ -103,8 +104,9 @@ def load_flownet_checkpoint(model, path, trusted: bool = False) -> dict:
                          f"encoder{hint}: " + "; ".join(wrong))
     with torch.no_grad():
         for key, target in expected.items():
-            target.copy_(weights[key])
-    info = {"format": fmt, "path": str(path), "loaded": sorted(expected), "ignored": ignored,
+            if key in weights:
+                target.copy_(weights[key])
+    info = {"format": fmt, "path": str(path), "loaded": sorted(set(expected) & set(weights)), "ignored": ignored,
             "input_normalization": NORMALIZATION.get(fmt, {"description": "unknown: not a recognised format"})}
     for key in ("arch", "epoch", "best_EPE", "div_flow"):
         if key in checkpoint:

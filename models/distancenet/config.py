@@ -15,6 +15,7 @@ from pathlib import Path
 PAPER = {
     "preset": "paper",          # the model preset passed to build_model
     "model": {},                # overrides for build_model
+    "flownet_checkpoint": None,  # pretrained FlowNet weights for the encoder (distancenet.load_flownet_checkpoint)
     "data": None,               # a cache made by `distancenet prepare` / `distancenet synth`
     "split": "paper-a",
     "val_split": "test",        # which part of the split validates (picks best.pt): "val" where the split has one
@@ -82,11 +83,11 @@ def apply_overrides(config: dict, overrides: dict) -> dict:
             config["model"].update(value)
             continue
         target = config
-        for part in [head, *rest[:-1]]:
-            if not isinstance(target[part], dict):
+        for part in [head, *rest][:-1]:
+            if not isinstance(target.get(part), dict):
                 raise ValueError(f"config key {key!r}: {part!r} is not a group of settings")
             target = target[part]
-        target[rest[-1] if rest else head] = value
+        target[([head, *rest])[-1]] = value
     return config
 
 

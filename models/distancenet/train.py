@@ -225,11 +225,14 @@ def _log(info, *args):
         print(*args, file=sys.stderr, flush=True)
 
 
-def _class_weights(config, train_set):
+def _class_balance(config, train_set):
+    """Per-sample class-balance weights for a batch's distances, with class frequencies counted over every
+    training window (paper Sec. 3.3); None when the config turns it off."""
     if not config["class_balance"]:
         return None
     from .losses import class_balance_weights
-    return class_balance_weights(np.asarray(train_set.distances, dtype=np.float64))
+    reference = torch.as_tensor(np.asarray(train_set.distances, dtype=np.float64))
+    return lambda distances: class_balance_weights(distances, reference=reference)
 
 
 def build_datasets(config: dict):
@@ -274,6 +277,8 @@ def train(config: dict, run_dir, *, resume: bool = False, overwrite: bool = Fals
     if verdict is not None:
         raise TrainingError(verdict)
 
+    # Before building anything: a checkpoint of another preset or world size must not be half loaded.
+    state = _load_resume_state(run_dir, config, info) if resume else None
     seed_everything(config["seed"], config["deterministic"])
     if model is None:
         from . import build_model
@@ -286,7 +291,7 @@ def train(config: dict, run_dir, *, resume: bool = False, overwrite: bool = Fals
             load_flownet_checkpoint(model, config["flownet_checkpoint"])
     train_set, val_set = datasets if datasets is not None else build_datasets(config)
     try:
-        summary = _fit(model, train_set, val_set, config, run_dir, info, resume, fail_at_step)
+        summary = _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step)
     except BaseException as error:
         if info.is_main and (run_dir / RUN_MARKER).exists():
             write_run_marker(run_dir, config, "interrupted", error=f"{type(error).__name__}: {error}")
@@ -298,7 +303,8 @@ def train(config: dict, run_dir, *, resume: bool = False, overwrite: bool = Fals
 
 def _load_resume_state(run_dir: Path, config: dict, info):
     path = run_dir / "last.pt"
-    if not path.exists():  # interrupted before its first checkpoint: start from the beginning
+    if not path.exists():
+        _log(info, f"{run_dir}: no checkpoint yet (interrupted before the first), starting the run from the beginning")
         return None
     state = torch.load(path, map_location="cpu", weights_only=False)
     if state.get("preset") != config["preset"]:
@@ -310,7 +316,7 @@ def _load_resume_state(run_dir: Path, config: dict, info):
     return state
 
 
-def _fit(model, train_set, val_set, config, run_dir, info, resume, fail_at_step):
+def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
     device = info.device
     core = model.to(device)
     frozen = set(core.frozen_parameter_names()) if hasattr(core, "frozen_parameter_names") else set()
@@ -322,15 +328,12 @@ def _fit(model, train_set, val_set, config, run_dir, info, resume, fail_at_step)
                                  weight_decay=config["weight_decay"])
     scaler = torch.amp.GradScaler(device.type, enabled=config["amp"] == "fp16")
     lstm_parameters = _lstm_parameters(core)
-    class_weights = _class_weights(config, train_set)
-    if class_weights is not None:
-        class_weights = class_weights.to(device)
+    class_weights = _class_balance(config, train_set)
 
     per_rank_batch, remainder = divmod(config["effective_batch"], info.world_size)
     if remainder:
         raise TrainingError(f"effective_batch {config['effective_batch']} is not divisible by the {info.world_size} "
                             "processes")
-    state = _load_resume_state(run_dir, config, info) if resume else None
     micro = state["micro_batch"] if state is not None else config["micro_batch"]
     if micro != "auto" and per_rank_batch % micro:
         raise TrainingError(f"micro_batch {micro} does not divide the per-process batch {per_rank_batch} "
@@ -347,12 +350,13 @@ def _fit(model, train_set, val_set, config, run_dir, info, resume, fail_at_step)
 
     def micro_step(frames_uint8, distances, scale, sync):
         frames = core.normalize(frames_uint8.to(device, non_blocking=True))
+        weights = class_weights(distances).to(device) if class_weights is not None else None
         distances = distances.to(device, non_blocking=True).float()
         no_sync = ddp.no_sync() if info.enabled and not sync else contextlib.nullcontext()
         with no_sync:
             with _autocast(device, config["amp"]):
                 logits = ddp(frames)
-            loss = core.loss(logits.float(), distances, weights=class_weights)
+            loss = core.loss(logits.float(), distances, weights=weights)
             scaler.scale(loss * scale).backward()
         return loss.detach()
 
@@ -371,8 +375,6 @@ def _fit(model, train_set, val_set, config, run_dir, info, resume, fail_at_step)
         epoch, position, step, best_rmse = state["epoch"], state["position"], state["step"], state["best_rmse"]
         set_rng_state(state["rng"][info.rank])
         rows = read_metrics_rows(run_dir / "metrics.csv", step)
-    elif resume:
-        _log(info, f"{run_dir}: no checkpoint yet, starting the run from the beginning")
 
     _log(info, f"DistanceNet training: preset {config['preset']!r} (training preset "
                f"{config.get('train_preset')!r}), data {config.get('data')} split {config['split']!r}: "

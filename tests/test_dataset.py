@@ -7,6 +7,7 @@ from torch.utils.data.distributed import DistributedSampler
 
 from distancenet.data import (ContiguousBatchSampler, DataError, WindowDataset, make_loader, open_cache,
                               window_distances, write_cache)
+from distancenet.data.dataset import collate_windows
 
 H, W = 8, 24
 
@@ -146,3 +147,19 @@ def test_contiguous_batches(cache):
         make_loader(dataset, 4, True, 0, 0, sampler=DistributedSampler(dataset, 2, 0), contiguous=True)
     with pytest.raises(ValueError, match="batch_size must be a positive int"):
         make_loader(dataset, 0, True, 0, 0)
+
+
+def test_batched_fetch_equals_item_by_item(cache):
+    dataset = WindowDataset(cache, ["00", "05"], flip_prob=0.5, seed=4)
+    dataset.set_epoch(2)
+    indices = [40, 3, 17, 3, 29, 0]
+    assert any(dataset.flipped(i) for i in indices) and not all(dataset.flipped(i) for i in indices)
+    batch = collate_windows(dataset.__getitems__(indices))
+    expected = [dataset[i] for i in indices]
+    torch.testing.assert_close(batch["frames"], torch.stack([item["frames"] for item in expected]), rtol=0, atol=0)
+    torch.testing.assert_close(batch["distance"], torch.stack([item["distance"] for item in expected]))
+    assert batch["sequence"] == [item["sequence"] for item in expected]
+    assert batch["start"].tolist() == [item["start"] for item in expected]
+    # Items that are not views of one buffer are stacked, not misread.
+    stacked = collate_windows(expected)
+    torch.testing.assert_close(stacked["frames"], batch["frames"], rtol=0, atol=0)

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader, Dataset, Sampler, default_collate, get_worker_info
 
 from .cache import Cache, open_cache
 from .kitti import DataError
@@ -94,9 +94,66 @@ class WindowDataset(Dataset):
         return {"frames": frames, "distance": torch.tensor(self.distances[index], dtype=torch.float32),
                 "sequence": sequence, "start": start}
 
+    def __getitems__(self, indices):
+        """A batch's items, as DataLoader fetches them: every window copied once (flipped or not) straight into
+        one batch buffer, in shared memory inside a worker so that it reaches the main process without another
+        copy; the items' frames are views of it and collate_windows passes the buffer on as the batch.
+
+        Per-item fetching would copy flipped windows twice and allocate (page-fault) a temporary for each, which
+        at 5.9 MB a window costs more than the copy itself.
+        """
+        indices = [int(index) for index in indices]
+        for index in indices:
+            if not 0 <= index < len(self):
+                raise IndexError(f"WindowDataset: index {index} out of range for {len(self)} windows")
+        width, height = self.cache.size
+        buffer = _batch_buffer((len(indices), self.window, 3, height, width))
+        items = []
+        for slot, index in enumerate(indices):
+            sequence = self.sequences[self._sequence_index[index]]
+            start = int(self._starts[index])
+            frames = torch.from_numpy(self.cache.frames(sequence)[start:start + self.window])
+            if self.flipped(index):
+                torch.ops.aten.flip.out(frames, [-1], out=buffer[slot])
+            else:
+                buffer[slot].copy_(frames)
+            items.append({"frames": buffer[slot], "distance": torch.tensor(self.distances[index], dtype=torch.float32),
+                          "sequence": sequence, "start": start})
+        return items
+
     def __repr__(self):
         return (f"WindowDataset({len(self)} windows of {self.window} frames, stride {self.stride}, sequences "
                 f"{self.sequences}, flip_prob {self.flip_prob})")
+
+
+def _batch_buffer(shape):
+    """An uninitialised uint8 tensor, allocated in shared memory when called in a DataLoader worker (as
+    default_collate does for its batches), so that sending it to the main process moves only a handle."""
+    if get_worker_info() is None:
+        return torch.empty(shape, dtype=torch.uint8)
+    storage = torch.UntypedStorage._new_shared(math.prod(shape))
+    return torch.empty(0, dtype=torch.uint8).set_(storage).view(shape)
+
+
+def collate_windows(items):
+    """Batch of items: dict(frames (B, T, 3, H, W), distance (B,), sequence [B], start (B,)).
+
+    Items from WindowDataset.__getitems__ are consecutive views of one batch buffer, which becomes the batch
+    as is; any other items (e.g. from __getitem__) are stacked.
+    """
+    frames = [item["frames"] for item in items]
+    first = frames[0]
+    storage = first.untyped_storage()
+    step = first.numel()
+    if (first.storage_offset() == 0 and storage.nbytes() == step * len(frames)
+            and all(f.untyped_storage().data_ptr() == storage.data_ptr() and f.storage_offset() == i * step
+                    and f.is_contiguous() for i, f in enumerate(frames))):
+        batch_frames = torch.empty(0, dtype=first.dtype).set_(storage).view(len(frames), *first.shape)
+    else:
+        # Into shared memory in a worker, as default_collate does: a private batch would be copied to be sent.
+        batch_frames = torch.stack(frames, out=_batch_buffer((len(frames), *first.shape)))
+    rest = default_collate([{key: value for key, value in item.items() if key != "frames"} for item in items])
+    return {"frames": batch_frames, **rest}
 
 
 class ContiguousBatchSampler(Sampler):
@@ -181,7 +238,8 @@ def make_loader(dataset, batch_size, shuffle, workers, seed, sampler=None, drop_
         raise ValueError("make_loader: pass either sampler or contiguous=True, not both")
     generator = torch.Generator()
     options = dict(num_workers=workers, pin_memory=torch.cuda.is_available(), persistent_workers=workers > 0,
-                   generator=generator, prefetch_factor=prefetch_factor if workers > 0 else None)
+                   generator=generator, prefetch_factor=prefetch_factor if workers > 0 else None,
+                   collate_fn=collate_windows)
     if contiguous:
         options["batch_sampler"] = ContiguousBatchSampler(len(dataset), batch_size, shuffle, seed, drop_last)
     elif sampler is not None:

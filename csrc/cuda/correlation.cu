@@ -1,0 +1,604 @@
+// CUDA kernels of distancenet_ops::correlation and ::correlation_backward (schema in csrc/correlation.cpp).
+//
+// Two paths, chosen on the host:
+//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float32 / float16 / bfloat16: shared-memory tiled
+//    band kernels on plain FFMA with float32 accumulation (float32-accurate; no TF32 anywhere).
+//  * everything else (any odd k, any s1, float64): simple gather kernels, one thread per output element.
+// Every gradient element is summed by exactly one thread in a fixed order (gather, no atomics), so the backward
+// is deterministic. All global offsets are int64; blocks walk a grid-stride loop, so no grid-dimension limit.
+//
+// Notation (k = 1, s1 = 1): e = d - P, so output pixel (y, x) correlates f1[y+e, x+e] with f2[y+e+p*s2, x+e+o*s2]
+// in unpadded coordinates (zero outside), and Ho = H - 2e, Wo = W - 2e. Output columns of one residue class
+// x = q (mod s2) only ever meet f2 columns of that class, so tiles group same-class columns ("class units":
+// column x0 + q + s2*u) and no loaded column is wasted when s2 = 2.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <ATen/cuda/CUDAContext.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <climits>
+#include <cstdint>
+#include <tuple>
+#include <type_traits>
+
+namespace distancenet_ops {
+namespace {
+
+constexpr int kMaxThreads = 256;
+constexpr size_t kForwardSmemBytes = 32 * 1024;   // leaves room for several blocks per SM on every arch
+constexpr size_t kBackwardSmemBytes = 40 * 1024;  // under the 48 KiB static limit: no opt-in attribute needed
+constexpr int64_t kMaxParam = 1 << 20;             // keeps the int shape arithmetic in the kernels exact
+
+struct Geometry {
+  int64_t B, C, H, W, Ho, Wo;
+  int k, d, s1, s2, P, R, D;
+};
+
+int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
+
+Geometry check_and_describe(const at::Tensor& input1, const at::Tensor& input2, int64_t kernel_size,
+                            int64_t max_displacement, int64_t stride1, int64_t stride2, int64_t padding) {
+  TORCH_CHECK(input1.defined() && input2.defined(), "correlation: input1 and input2 must be defined tensors");
+  TORCH_CHECK(input1.is_cuda() && input2.is_cuda(), "correlation (cuda): input1 and input2 must be CUDA tensors, got ",
+              input1.device(), " and ", input2.device());
+  TORCH_CHECK(input1.device() == input2.device(), "correlation: input1 and input2 must be on the same device, got ",
+              input1.device(), " and ", input2.device());
+  TORCH_CHECK(input1.dim() == 4, "correlation: input1 must be 4-D (batch, channels, height, width), got ",
+              input1.dim(), "-D with shape ", input1.sizes());
+  TORCH_CHECK(input1.sizes() == input2.sizes(), "correlation: input1 and input2 must have the same shape, got ",
+              input1.sizes(), " and ", input2.sizes());
+  TORCH_CHECK(input1.scalar_type() == input2.scalar_type(), "correlation: input1 and input2 must have the same dtype, got ",
+              input1.scalar_type(), " and ", input2.scalar_type());
+  const auto dtype = input1.scalar_type();
+  TORCH_CHECK(dtype == at::kFloat || dtype == at::kDouble || dtype == at::kHalf || dtype == at::kBFloat16,
+              "correlation: inputs must be float16, bfloat16, float32 or float64, got ", dtype);
+  TORCH_CHECK(kernel_size >= 1 && kernel_size % 2 == 1,
+              "correlation: kernel_size must be a positive odd int (the patch has a centre), got ", kernel_size);
+  TORCH_CHECK(max_displacement >= 0, "correlation: max_displacement must be non-negative, got ", max_displacement);
+  TORCH_CHECK(stride1 >= 1, "correlation: stride1 must be positive, got ", stride1);
+  TORCH_CHECK(stride2 >= 1, "correlation: stride2 must be positive, got ", stride2);
+  TORCH_CHECK(padding >= 0, "correlation: padding must be non-negative, got ", padding);
+  TORCH_CHECK(kernel_size <= kMaxParam && max_displacement <= kMaxParam && stride1 <= kMaxParam &&
+                  stride2 <= kMaxParam && padding <= kMaxParam,
+              "correlation: kernel_size, max_displacement, strides and padding must be at most ", kMaxParam);
+  Geometry g;
+  g.B = input1.size(0);
+  g.C = input1.size(1);
+  g.H = input1.size(2);
+  g.W = input1.size(3);
+  TORCH_CHECK(g.C >= 1, "correlation: inputs must have at least one channel, got shape ", input1.sizes());
+  TORCH_CHECK(g.H <= kMaxParam && g.W <= kMaxParam, "correlation: height and width must be at most ", kMaxParam,
+              ", got ", input1.sizes());
+  g.k = static_cast<int>(kernel_size);
+  g.d = static_cast<int>(max_displacement);
+  g.s1 = static_cast<int>(stride1);
+  g.s2 = static_cast<int>(stride2);
+  g.P = static_cast<int>(padding);
+  g.R = g.d / g.s2;
+  g.D = 2 * g.R + 1;
+  const int64_t border = g.d + (g.k - 1) / 2;
+  const int64_t span_h = g.H + 2 * g.P - 2 * border, span_w = g.W + 2 * g.P - 2 * border;
+  g.Ho = span_h > 0 ? ceil_div(span_h, g.s1) : 0;
+  g.Wo = span_w > 0 ? ceil_div(span_w, g.s1) : 0;
+  TORCH_CHECK(g.Ho > 0 && g.Wo > 0, "correlation: the output would be empty: inputs of ", g.H, "x", g.W,
+              " with padding ", g.P, " must exceed twice max_displacement + kernel_size//2 = ", 2 * border,
+              " in height and width");
+  return g;
+}
+
+template <typename T>
+__device__ __forceinline__ float to_float(T v) { return static_cast<float>(v); }
+
+int grid_for(int64_t blocks) { return static_cast<int>(std::min<int64_t>(blocks, INT_MAX)); }
+
+// ---- generic path: any k, s1, dtype. One thread per output element; bound by latency, kept for correctness. ----
+
+template <typename scalar_t>
+__global__ void correlation_forward_generic(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
+                                            scalar_t* __restrict__ out, Geometry g, int64_t n) {
+  using acc_t = at::opmath_type<scalar_t>;
+  const acc_t scale = acc_t(1) / (acc_t(g.k) * acc_t(g.k) * acc_t(g.C));
+  const int64_t plane = g.H * g.W, DD = int64_t(g.D) * g.D;
+  for (int64_t idx = blockIdx.x * int64_t(blockDim.x) + threadIdx.x; idx < n; idx += int64_t(blockDim.x) * gridDim.x) {
+    const int64_t x = idx % g.Wo;
+    const int64_t y = (idx / g.Wo) % g.Ho;
+    const int64_t ch = (idx / (g.Wo * g.Ho)) % DD;
+    const int64_t b = idx / (g.Wo * g.Ho * DD);
+    const int64_t p = ch / g.D - g.R, o = ch % g.D - g.R;
+    const scalar_t* base1 = f1 + b * g.C * plane;
+    const scalar_t* base2 = f2 + b * g.C * plane;
+    acc_t acc = 0;
+    for (int j = 0; j < g.k; ++j) {
+      const int64_t y1 = y * g.s1 + g.d + j - g.P, y2 = y1 + p * g.s2;  // unpadded rows
+      if (y1 < 0 || y1 >= g.H || y2 < 0 || y2 >= g.H) continue;
+      for (int i = 0; i < g.k; ++i) {
+        const int64_t x1 = x * g.s1 + g.d + i - g.P, x2 = x1 + o * g.s2;
+        if (x1 < 0 || x1 >= g.W || x2 < 0 || x2 >= g.W) continue;
+        const scalar_t* a = base1 + y1 * g.W + x1;
+        const scalar_t* bb = base2 + y2 * g.W + x2;
+        for (int64_t c = 0; c < g.C; ++c) acc += acc_t(a[c * plane]) * acc_t(bb[c * plane]);
+      }
+    }
+    out[idx] = static_cast<scalar_t>(acc * scale);
+  }
+}
+
+// grad1[b,c,h,w] = scale * sum over (p, o, j, i) with h = y*s1 + d + j - P, w = x*s1 + d + i - P for a valid output
+// (y, x) of grad[b, (p,o), y, x] * f2[b, c, h + p*s2, w + o*s2]. kGrad2 computes grad2 instead: for f2's pixel
+// (h, w) the f1 pixel is (h - p*s2, w - o*s2) and (y, x) follows from it.
+template <typename scalar_t, bool kGrad2>
+__global__ void correlation_backward_generic(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
+                                             scalar_t* __restrict__ out, Geometry g, int64_t n) {
+  using acc_t = at::opmath_type<scalar_t>;
+  const acc_t scale = acc_t(1) / (acc_t(g.k) * acc_t(g.k) * acc_t(g.C));
+  const int64_t plane = g.H * g.W, DD = int64_t(g.D) * g.D;
+  for (int64_t idx = blockIdx.x * int64_t(blockDim.x) + threadIdx.x; idx < n; idx += int64_t(blockDim.x) * gridDim.x) {
+    const int64_t w = idx % g.W;
+    const int64_t h = (idx / g.W) % g.H;
+    const int64_t c = (idx / plane) % g.C;
+    const int64_t b = idx / (plane * g.C);
+    const scalar_t* other_bc = other + (b * g.C + c) * plane;
+    const scalar_t* grad_b = grad + b * DD * g.Ho * g.Wo;
+    acc_t acc = 0;
+    for (int64_t p = -g.R; p <= g.R; ++p) {
+      const int64_t h1 = kGrad2 ? h - p * g.s2 : h;     // row in f1
+      const int64_t h_other = kGrad2 ? h1 : h + p * g.s2;  // row of the other factor
+      if (h1 < 0 || h1 >= g.H || h_other < 0 || h_other >= g.H) continue;
+      for (int64_t o = -g.R; o <= g.R; ++o) {
+        const int64_t w1 = kGrad2 ? w - o * g.s2 : w;
+        const int64_t w_other = kGrad2 ? w1 : w + o * g.s2;
+        if (w1 < 0 || w1 >= g.W || w_other < 0 || w_other >= g.W) continue;
+        const acc_t factor = acc_t(other_bc[h_other * g.W + w_other]);
+        const scalar_t* grad_po = grad_b + ((p + g.R) * g.D + (o + g.R)) * g.Ho * g.Wo;
+        acc_t sum = 0;
+        for (int j = 0; j < g.k; ++j) {
+          const int64_t ty = h1 + g.P - g.d - j;  // = y * s1
+          if (ty < 0 || ty % g.s1 != 0 || ty / g.s1 >= g.Ho) continue;
+          for (int i = 0; i < g.k; ++i) {
+            const int64_t tx = w1 + g.P - g.d - i;
+            if (tx < 0 || tx % g.s1 != 0 || tx / g.s1 >= g.Wo) continue;
+            sum += acc_t(grad_po[(ty / g.s1) * g.Wo + tx / g.s1]);
+          }
+        }
+        acc += sum * factor;
+      }
+    }
+    out[idx] = static_cast<scalar_t>(acc * scale);
+  }
+}
+
+// ---- fast forward, k = 1, s1 = 1 --------------------------------------------------------------------------------
+// Block tile: output columns [x0, x0 + s2*txn) (all s2 classes, txn class units each), ny output rows of one row
+// class (y = yb + s2*j) and np vertical displacements p0..p0+np-1, all D horizontal ones. Rows of one class meet
+// f2 rows of that class only, so the block needs ny + np - 1 f2 rows: f1 is read once per p-tile and each f2 row
+// serves up to ny (y, p) pairs. Channels stream through shared memory cc at a time (floats, converted on load).
+// Thread: one (j, p, class q) and a TX x TO register tile of (x, o): per channel it reads TX f1 values and a
+// TX+TO-1 window of f2 (the band slides one class column per o) for TX*TO FFMAs. Bound: FFMA issue and shared
+// loads (~2 FFMA per LDS), then L2 traffic (~19 FMA per loaded float at FlowNetC sizes).
+constexpr int forward_tx(int to) { return to >= 5 ? 4 : 8; }
+
+struct ForwardTiling {
+  int nxs;    // x sub-tiles per class (threads along x)
+  int txn;    // class units per tile = nxs * TX
+  int nob;    // o-blocks of TO
+  int np, ny;
+  int cc;     // channels per shared-memory stage
+  int uw;     // f2 window, class units = txn + nob*TO - 1
+  int f1_pitch, f2_pitch;  // shared row pitches (floats), padded against bank conflicts
+  int threads;
+  int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
+  size_t smem;
+};
+
+template <typename scalar_t, int TO>
+__global__ void __launch_bounds__(kMaxThreads)
+correlation_forward_k1(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2, scalar_t* __restrict__ out,
+                       Geometry g, ForwardTiling t) {
+  constexpr int TX = forward_tx(TO);
+  extern __shared__ float smem[];
+  const int s2 = g.s2, e = g.d - g.P;
+  const int f1_row = s2 * t.txn, f2_row = s2 * t.uw, rows2 = t.ny + t.np - 1;
+  float* f1s = smem;                                // [cc][ny][f1_pitch]: tile columns in global order
+  float* f2s = smem + t.cc * t.ny * t.f1_pitch;     // [cc][rows2][f2_pitch]
+  int rest = threadIdx.x;
+  const int xs = rest % t.nxs; rest /= t.nxs;
+  const int q = rest % s2; rest /= s2;
+  const int ob = rest % t.nob; rest /= t.nob;
+  const int pl = rest % t.np;
+  const int j = rest / t.np;
+  const int64_t plane = g.H * g.W;
+  const float scale = 1.f / float(g.C);
+  const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
+
+  for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
+    int64_t r2 = bid;
+    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
+    const int pt = int(r2 % t.n_ptiles); r2 /= t.n_ptiles;
+    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
+    const int qy = int(r2 % s2);
+    const int64_t b = r2 / s2;
+    const int x0 = xt * s2 * t.txn;
+    const int p0 = -g.R + pt * t.np;
+    const int yb = qy + s2 * yt * t.ny;
+    const scalar_t* f1b = f1 + b * g.C * plane;
+    const scalar_t* f2b = f2 + b * g.C * plane;
+
+    float acc[TX][TO];
+#pragma unroll
+    for (int a = 0; a < TX; ++a)
+#pragma unroll
+      for (int o = 0; o < TO; ++o) acc[a][o] = 0.f;
+
+    for (int c0 = 0; c0 < g.C; c0 += t.cc) {
+      __syncthreads();  // the previous stage is consumed
+      // Stage f1: consecutive threads take consecutive global columns (col = q + s2*u) for coalescing.
+      for (int v = threadIdx.x; v < t.cc * t.ny * f1_row; v += blockDim.x) {
+        const int col = v % f1_row, jj = (v / f1_row) % t.ny, cl = v / (f1_row * t.ny);
+        const int64_t c = c0 + cl, y1 = yb + s2 * jj + e, x1 = x0 + col + e;
+        float val = 0.f;
+        if (c < g.C && y1 >= 0 && y1 < g.H && x1 >= 0 && x1 < g.W) val = to_float(f1b[c * plane + y1 * g.W + x1]);
+        f1s[(cl * t.ny + jj) * t.f1_pitch + col] = val;
+      }
+      // Stage f2: row m holds f2 row yb + e + s2*(p0 + m), class column u holds x0 + q + e + s2*(u - R).
+      for (int v = threadIdx.x; v < t.cc * rows2 * f2_row; v += blockDim.x) {
+        const int col = v % f2_row, m = (v / f2_row) % rows2, cl = v / (f2_row * rows2);
+        const int64_t c = c0 + cl, y2 = yb + e + int64_t(s2) * (p0 + m), x2 = int64_t(x0) + e + col - int64_t(s2) * g.R;
+        float val = 0.f;
+        if (c < g.C && y2 >= 0 && y2 < g.H && x2 >= 0 && x2 < g.W) val = to_float(f2b[c * plane + y2 * g.W + x2]);
+        f2s[(cl * rows2 + m) * t.f2_pitch + col] = val;
+      }
+      __syncthreads();
+      // class column u of class q sits at u*s2 + q
+      const float* a_ptr = f1s + j * t.f1_pitch + xs * TX * s2 + q;
+      const float* b_ptr = f2s + (j + pl) * t.f2_pitch + (xs * TX + ob * TO) * s2 + q;
+      for (int cl = 0; cl < t.cc; ++cl) {
+        float av[TX], bv[TX + TO - 1];
+#pragma unroll
+        for (int a = 0; a < TX; ++a) av[a] = a_ptr[a * s2];
+#pragma unroll
+        for (int w = 0; w < TX + TO - 1; ++w) bv[w] = b_ptr[w * s2];
+#pragma unroll
+        for (int a = 0; a < TX; ++a)
+#pragma unroll
+          for (int o = 0; o < TO; ++o) acc[a][o] = fmaf(av[a], bv[a + o], acc[a][o]);
+        a_ptr += t.ny * t.f1_pitch;
+        b_ptr += rows2 * t.f2_pitch;
+      }
+    }
+
+    const int p = p0 + pl;
+    const int64_t yo = yb + int64_t(s2) * j;
+    if (p <= g.R && yo < g.Ho) {
+#pragma unroll
+      for (int o = 0; o < TO; ++o) {
+        const int oi = ob * TO + o;  // o + R
+        if (oi >= g.D) continue;
+        scalar_t* out_row = out + ((b * g.D * g.D + int64_t(p + g.R) * g.D + oi) * g.Ho + yo) * g.Wo;
+#pragma unroll
+        for (int a = 0; a < TX; ++a) {
+          const int64_t x = x0 + q + int64_t(s2) * (xs * TX + a);
+          if (x < g.Wo) out_row[x] = static_cast<scalar_t>(acc[a][o] * scale);
+        }
+      }
+    }
+  }
+}
+
+// With s2 = 2 and TX = 4 the threads of one warp read bank sets {0,1,8,9,16,17,24,25} + (offset of their row or
+// o-block); a pitch of 2 (mod 8) puts neighbouring rows / channels on the free banks.
+int pad_pitch(int n) { return n + ((10 - n % 8) % 8); }
+
+int pick_to(int D) {
+  if (D == 1) return 1;
+  if (D % 7 == 0) return 7;
+  if (D % 5 == 0) return 5;
+  if (D % 3 == 0) return 3;
+  return 7;  // D prime > 7: the last o-block is partly masked
+}
+
+// Returns false when no tile fits (huge s2 or D); the caller then uses the generic kernel.
+bool plan_forward(const Geometry& g, int TO, ForwardTiling& t) {
+  const int TX = forward_tx(TO);
+  const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
+  t.nxs = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, TX), 1, 4));
+  t.txn = t.nxs * TX;
+  t.nob = static_cast<int>(ceil_div(g.D, TO));
+  t.uw = t.txn + t.nob * TO - 1;
+  const int64_t base = int64_t(t.nxs) * g.s2 * t.nob;
+  if (base > kMaxThreads) return false;
+  double best = 0;
+  bool found = false;
+  for (int np = 1; np <= g.D; ++np) {
+    for (int ny = 1; ny <= 8 && ny <= class_h; ++ny) {
+      const int64_t threads = base * np * ny;
+      if (threads > kMaxThreads) break;
+      const int64_t per_channel = int64_t(ny) * pad_pitch(g.s2 * t.txn) + int64_t(ny + np - 1) * pad_pitch(g.s2 * t.uw);
+      const size_t one = size_t(per_channel) * sizeof(float);
+      if (one > kForwardSmemBytes) continue;
+      // waste of masked p rows and y rows, plus the L2 loads per FMA of one stage, plus a penalty for small blocks
+      const double waste = double(ceil_div(g.D, np) * np) / g.D * double(ceil_div(class_h, ny) * ny) / class_h;
+      const double fmas = double(ny) * np * g.s2 * t.txn * t.nob * TO;
+      const double cost = waste * (1.0 + 8.0 * per_channel / fmas) * (threads < 128 ? 1.25 : 1.0);
+      if (!found || cost < best) {
+        found = true;
+        best = cost;
+        t.np = np;
+        t.ny = ny;
+      }
+    }
+  }
+  if (!found) return false;
+  t.f1_pitch = pad_pitch(g.s2 * t.txn);
+  t.f2_pitch = pad_pitch(g.s2 * t.uw);
+  const int64_t per_channel = int64_t(t.ny) * t.f1_pitch + int64_t(t.ny + t.np - 1) * t.f2_pitch;
+  t.cc = static_cast<int>(std::clamp<int64_t>(kForwardSmemBytes / (per_channel * sizeof(float)), 1, 32));
+  t.cc = static_cast<int>(std::min<int64_t>(t.cc, g.C));
+  t.smem = size_t(t.cc) * per_channel * sizeof(float);
+  t.threads = static_cast<int>(base * t.np * t.ny);
+  t.n_xtiles = ceil_div(g.Wo, int64_t(g.s2) * t.txn);
+  t.n_ptiles = ceil_div(g.D, t.np);
+  t.n_ytiles = ceil_div(class_h, t.ny);
+  t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
+  return true;
+}
+
+// ---- fast backward, k = 1, s1 = 1 -------------------------------------------------------------------------------
+// Both gradients are band gathers over the D*D displacements (each element summed by one thread):
+//   grad1[c, y, x] = sum_{p,o} g[(p,o), y-e, x-e]               * f2[c, y+p*s2, x+o*s2]
+//   grad2[c, y, x] = sum_{p,o} g[(p,o), y-e-p*s2, x-e-o*s2]     * f1[c, y-p*s2, x-o*s2]
+// Block: one input row y, input columns [x0, x0 + s2*txn), ct channels. For each p it stages the other input's row
+// (ct channels x a class window of txn + nob*TO - 1) and the D x (s2*txn) slice of g that meets it. Thread: one
+// class q, TX columns x TC channels; per o-block it keeps TO x TX g values in registers and, per channel, a
+// TX+TO-1 window of the other input. Bound: shared loads (~2 FFMA per LDS) and L2 reads of the other input's row,
+// which is re-read for every (y, p) pair (no reuse across rows yet).
+constexpr int kBwdTX = 4;
+constexpr int kBwdTC = 8;
+
+struct BackwardTiling {
+  int nxs, txn, nob, uw, ncg, ct, threads;
+  int f_pitch, g_pitch;  // shared row pitches (floats)
+  int64_t n_xtiles, n_ctiles, blocks;
+  size_t smem;
+};
+
+template <typename scalar_t, int TO, bool kGrad2>
+__global__ void __launch_bounds__(kMaxThreads)
+correlation_backward_k1(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
+                        scalar_t* __restrict__ out, Geometry g, BackwardTiling t) {
+  constexpr int TX = kBwdTX, TC = kBwdTC;
+  extern __shared__ float smem[];
+  const int s2 = g.s2, e = g.d - g.P;
+  const int f_row = s2 * t.uw, g_row = s2 * t.txn, n_oi = t.nob * TO;
+  float* fs = smem;                      // [ct][f_pitch]: columns in global order
+  float* gs = smem + t.ct * t.f_pitch;   // [nob*TO][g_pitch]
+  const int xs = threadIdx.x % t.nxs;
+  const int q = (threadIdx.x / t.nxs) % s2;
+  const int cg = threadIdx.x / (t.nxs * s2);
+  // class column u of the staged row is input column x0 + q + s2*(u - u0)
+  const int u0 = kGrad2 ? n_oi - 1 - g.R : g.R;
+  const int64_t plane = g.H * g.W, DD = int64_t(g.D) * g.D;
+  const float scale = 1.f / float(g.C);
+  const int64_t total = g.B * g.H * t.n_ctiles * t.n_xtiles;
+
+  for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
+    int64_t r2 = bid;
+    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
+    const int ctile = int(r2 % t.n_ctiles); r2 /= t.n_ctiles;
+    const int y = int(r2 % g.H);
+    const int64_t b = r2 / g.H;
+    const int x0 = xt * s2 * t.txn;
+    const int c0 = ctile * t.ct;
+    const scalar_t* other_b = other + b * g.C * plane;
+    const scalar_t* grad_b = grad + b * DD * g.Ho * g.Wo;
+
+    float acc[TC][TX];
+#pragma unroll
+    for (int i = 0; i < TC; ++i)
+#pragma unroll
+      for (int a = 0; a < TX; ++a) acc[i][a] = 0.f;
+
+    for (int p = -g.R; p <= g.R; ++p) {
+      const int64_t y_other = kGrad2 ? int64_t(y) - int64_t(p) * s2 : int64_t(y) + int64_t(p) * s2;
+      const int64_t y_grad = (kGrad2 ? y_other : int64_t(y)) - e;
+      // block-uniform: every thread skips together, so the barriers below stay matched
+      if (y_other < 0 || y_other >= g.H || y_grad < 0 || y_grad >= g.Ho) continue;
+      __syncthreads();  // the previous p's stage is consumed
+      for (int v = threadIdx.x; v < t.ct * f_row; v += blockDim.x) {
+        const int col = v % f_row, cl = v / f_row;
+        const int64_t c = c0 + cl, xf = int64_t(x0) + col - int64_t(s2) * u0;
+        float val = 0.f;
+        if (c < g.C && xf >= 0 && xf < g.W) val = to_float(other_b[c * plane + y_other * g.W + xf]);
+        fs[cl * t.f_pitch + col] = val;
+      }
+      const scalar_t* grad_p = grad_b + int64_t(p + g.R) * g.D * g.Ho * g.Wo + y_grad * g.Wo;
+      for (int v = threadIdx.x; v < n_oi * g_row; v += blockDim.x) {
+        const int col = v % g_row, oi = v / g_row;
+        const int64_t x = int64_t(x0) + col;
+        const int64_t xg = (kGrad2 ? x - int64_t(oi - g.R) * s2 : x) - e;
+        float val = 0.f;
+        if (oi < g.D && x < g.W && xg >= 0 && xg < g.Wo) val = to_float(grad_p[int64_t(oi) * g.Ho * g.Wo + xg]);
+        gs[oi * t.g_pitch + col] = val;
+      }
+      __syncthreads();
+      for (int ob = 0; ob < t.nob; ++ob) {
+        float gv[TO][TX];
+        // class column u of class q sits at u*s2 + q
+        const float* g_ptr = gs + (ob * TO) * t.g_pitch + xs * TX * s2 + q;
+#pragma unroll
+        for (int o = 0; o < TO; ++o)
+#pragma unroll
+          for (int a = 0; a < TX; ++a) gv[o][a] = g_ptr[o * t.g_pitch + a * s2];
+        // grad1: window w = a + o (f2 column x + o*s2); grad2: w = a + TO-1 - o (f1 column x - o*s2).
+        // Channel i of this thread is cg + ncg*i, so the channel groups of a warp fall on different banks.
+        const float* f_ptr = fs + cg * t.f_pitch + (xs * TX + (kGrad2 ? (t.nob - 1 - ob) : ob) * TO) * s2 + q;
+#pragma unroll
+        for (int i = 0; i < TC; ++i) {
+          float wv[TX + TO - 1];
+#pragma unroll
+          for (int w = 0; w < TX + TO - 1; ++w) wv[w] = f_ptr[i * t.ncg * t.f_pitch + w * s2];
+#pragma unroll
+          for (int o = 0; o < TO; ++o)
+#pragma unroll
+            for (int a = 0; a < TX; ++a)
+              acc[i][a] = fmaf(gv[o][a], wv[kGrad2 ? a + TO - 1 - o : a + o], acc[i][a]);
+        }
+      }
+    }
+
+#pragma unroll
+    for (int i = 0; i < TC; ++i) {
+      const int64_t c = c0 + cg + int64_t(t.ncg) * i;
+      if (c >= g.C) continue;
+      scalar_t* out_row = out + (b * g.C + c) * plane + int64_t(y) * g.W;
+#pragma unroll
+      for (int a = 0; a < TX; ++a) {
+        const int64_t x = x0 + q + int64_t(s2) * (xs * TX + a);
+        if (x < g.W) out_row[x] = static_cast<scalar_t>(acc[i][a] * scale);
+      }
+    }
+  }
+}
+
+bool plan_backward(const Geometry& g, int TO, BackwardTiling& t) {
+  const int64_t class_w = ceil_div(g.W, g.s2);
+  t.nxs = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, kBwdTX), 1, 4));
+  t.txn = t.nxs * kBwdTX;
+  t.nob = static_cast<int>(ceil_div(g.D, TO));
+  t.uw = t.txn + t.nob * TO - 1;
+  const int64_t base = int64_t(t.nxs) * g.s2;
+  if (base > kMaxThreads) return false;
+  t.f_pitch = pad_pitch(g.s2 * t.uw);
+  t.g_pitch = pad_pitch(g.s2 * t.txn);
+  const size_t g_bytes = size_t(t.nob) * TO * t.g_pitch * sizeof(float);
+  const size_t f_bytes_per_channel = size_t(t.f_pitch) * sizeof(float);
+  int64_t ncg = std::min<int64_t>(ceil_div(g.C, kBwdTC), kMaxThreads / base);
+  while (ncg > 0 && g_bytes + size_t(ncg) * kBwdTC * f_bytes_per_channel > kBackwardSmemBytes) --ncg;
+  if (ncg == 0) return false;
+  t.ncg = static_cast<int>(ncg);
+  t.ct = t.ncg * kBwdTC;
+  t.threads = static_cast<int>(base * ncg);
+  t.smem = g_bytes + size_t(t.ct) * f_bytes_per_channel;
+  t.n_xtiles = ceil_div(g.W, int64_t(g.s2) * t.txn);
+  t.n_ctiles = ceil_div(g.C, t.ct);
+  t.blocks = g.B * g.H * t.n_ctiles * t.n_xtiles;
+  return true;
+}
+
+// ---- host ----------------------------------------------------------------------------------------------------
+
+template <int TO, typename scalar_t>
+void launch_forward_k1(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
+                       const ForwardTiling& t, cudaStream_t stream) {
+  correlation_forward_k1<scalar_t, TO><<<grid_for(t.blocks), t.threads, t.smem, stream>>>(
+      f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <int TO, typename scalar_t>
+void launch_backward_k1(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2, at::Tensor& grad1,
+                        at::Tensor& grad2, const Geometry& g, const BackwardTiling& t, cudaStream_t stream) {
+  correlation_backward_k1<scalar_t, TO, false><<<grid_for(t.blocks), t.threads, t.smem, stream>>>(
+      grad.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(), grad1.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  correlation_backward_k1<scalar_t, TO, true><<<grid_for(t.blocks), t.threads, t.smem, stream>>>(
+      grad.const_data_ptr<scalar_t>(), f1.const_data_ptr<scalar_t>(), grad2.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+constexpr int kGenericThreads = 256;
+
+int64_t generic_blocks(int64_t n) { return std::min<int64_t>(ceil_div(n, kGenericThreads), int64_t(1) << 20); }
+
+at::Tensor correlation_cuda(const at::Tensor& input1, const at::Tensor& input2, int64_t kernel_size,
+                            int64_t max_displacement, int64_t stride1, int64_t stride2, int64_t padding) {
+  const Geometry g = check_and_describe(input1, input2, kernel_size, max_displacement, stride1, stride2, padding);
+  const c10::cuda::CUDAGuard guard(input1.device());
+  auto out = at::empty({g.B, int64_t(g.D) * g.D, g.Ho, g.Wo}, input1.options().memory_format(at::MemoryFormat::Contiguous));
+  if (out.numel() == 0) return out;
+  // The kernels read NCHW; channels_last or sliced inputs get one contiguous copy (a no-op when already so).
+  const auto f1 = input1.contiguous();
+  const auto f2 = input2.contiguous();
+  const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda", [&] {
+    if constexpr (!std::is_same_v<scalar_t, double>) {
+      if (g.k == 1 && g.s1 == 1) {
+        const int TO = pick_to(g.D);
+        ForwardTiling t;
+        if (plan_forward(g, TO, t)) {
+          switch (TO) {
+            case 1: launch_forward_k1<1, scalar_t>(f1, f2, out, g, t, stream); return;
+            case 3: launch_forward_k1<3, scalar_t>(f1, f2, out, g, t, stream); return;
+            case 5: launch_forward_k1<5, scalar_t>(f1, f2, out, g, t, stream); return;
+            default: launch_forward_k1<7, scalar_t>(f1, f2, out, g, t, stream); return;
+          }
+        }
+      }
+    }
+    const int64_t n = out.numel();
+    correlation_forward_generic<scalar_t><<<grid_for(generic_blocks(n)), kGenericThreads, 0, stream>>>(
+        f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), g, n);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> correlation_backward_cuda(const at::Tensor& grad_output, const at::Tensor& input1,
+                                                             const at::Tensor& input2, int64_t kernel_size,
+                                                             int64_t max_displacement, int64_t stride1,
+                                                             int64_t stride2, int64_t padding) {
+  const Geometry g = check_and_describe(input1, input2, kernel_size, max_displacement, stride1, stride2, padding);
+  TORCH_CHECK(grad_output.defined() && grad_output.device() == input1.device(),
+              "correlation_backward: grad_output must be on the inputs' device ", input1.device());
+  TORCH_CHECK(grad_output.scalar_type() == input1.scalar_type(),
+              "correlation_backward: grad_output must have the inputs' dtype ", input1.scalar_type(), ", got ",
+              grad_output.scalar_type());
+  const std::vector<int64_t> expected{g.B, int64_t(g.D) * g.D, g.Ho, g.Wo};
+  TORCH_CHECK(grad_output.sizes() == at::IntArrayRef(expected), "correlation_backward: grad_output must have shape ",
+              at::IntArrayRef(expected), " (the output's), got ", grad_output.sizes());
+  const c10::cuda::CUDAGuard guard(input1.device());
+  const auto opts = input1.options().memory_format(at::MemoryFormat::Contiguous);
+  auto grad1 = at::empty(input1.sizes(), opts);
+  auto grad2 = at::empty(input2.sizes(), opts);
+  if (grad1.numel() == 0) return {grad1, grad2};
+  const auto grad = grad_output.contiguous();
+  const auto f1 = input1.contiguous();
+  const auto f2 = input2.contiguous();
+  const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda", [&] {
+    if constexpr (!std::is_same_v<scalar_t, double>) {
+      if (g.k == 1 && g.s1 == 1) {
+        const int TO = pick_to(g.D);
+        BackwardTiling t;
+        if (plan_backward(g, TO, t)) {
+          switch (TO) {
+            case 1: launch_backward_k1<1, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream); return;
+            case 3: launch_backward_k1<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream); return;
+            case 5: launch_backward_k1<5, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream); return;
+            default: launch_backward_k1<7, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream); return;
+          }
+        }
+      }
+    }
+    const int64_t n = grad1.numel();
+    const int blocks = grid_for(generic_blocks(n));
+    correlation_backward_generic<scalar_t, false><<<blocks, kGenericThreads, 0, stream>>>(
+        grad.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(), grad1.mutable_data_ptr<scalar_t>(), g, n);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    correlation_backward_generic<scalar_t, true><<<blocks, kGenericThreads, 0, stream>>>(
+        grad.const_data_ptr<scalar_t>(), f1.const_data_ptr<scalar_t>(), grad2.mutable_data_ptr<scalar_t>(), g, n);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return {grad1, grad2};
+}
+
+}  // namespace
+}  // namespace distancenet_ops
+
+TORCH_LIBRARY_IMPL(distancenet_ops, CUDA, m) {
+  m.impl("correlation", &distancenet_ops::correlation_cuda);
+  m.impl("correlation_backward", &distancenet_ops::correlation_backward_cuda);
+}

@@ -208,12 +208,14 @@ def run_demo(out, config_path=DEMO_CONFIG, device="auto") -> dict:
         synth.render_dataset(root, sequences=settings["sequences"], frames=settings["frames"],
                              size=tuple(settings["size"]), seed=settings["seed"], progress=False)
         write_atomically(stamp, json.dumps(settings))
-    prepare_cache(root, cache_dir, size=tuple(settings["size"]), progress=False, rebuild=True)
-
     train_keys = dict(demo["train"])
     preset = train_keys.pop("train_preset", "tiny")
     train_keys.update(data=str(cache_dir), split=demo["split"], device=device)
     config = resolve_config(preset, overrides=train_keys)
+    # The cache holds frames at the model's input size, whatever size they were rendered at.
+    from .presets import resolve_config as resolve_model_config
+    height, width = resolve_model_config(config["preset"], **config["model"])["input_size"]
+    prepare_cache(root, cache_dir, size=(width, height), progress=False, rebuild=True)
     summary = train(config, out / "run", overwrite=True)
 
     report = evaluate(out / "run" / "best.pt", cache_dir, split=demo["split"], part=demo["part"], out=out / "eval",

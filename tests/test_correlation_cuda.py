@@ -1,0 +1,188 @@
+"""CUDA-only behaviour of the `cuda` backend (csrc/cuda/correlation.cu) that the generic suite does not reach:
+index arithmetic past 2**31 elements, batches of many thousand blocks, the tiled k=1/s1=1 path at DistanceNet's
+feature size against the generic float64 path, 16-bit range and tolerance, strided grad_output, determinism and
+CUDA-graph capture of the backward. Everything here is skipped without a GPU.
+"""
+
+import pytest
+import torch
+
+import distancenet_ops
+from distancenet_ops import _backends
+
+from test_correlation import CONFIGS, loop_reference, make_inputs, tolerance_bound
+
+pytestmark = [
+    pytest.mark.gpu,
+    pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU"),
+    pytest.mark.skipif(not _backends.get("cuda").available, reason="the cuda backend is not available"),
+]
+
+FLOWNETC = CONFIGS["flownetc"]
+
+
+def corr(input1, input2, config, backend="cuda"):
+    k, d, s1, s2, pad = config
+    return distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
+                                       padding=pad, backend=backend)
+
+
+def grads(input1, input2, config, grad, backend="cuda"):
+    a = input1.detach().requires_grad_(True)
+    b = input2.detach().requires_grad_(True)
+    return torch.autograd.grad(corr(a, b, config, backend), (a, b), grad)
+
+
+def max_error(got, want):
+    return (got.double() - want.double()).abs().max().item()
+
+
+@pytest.mark.parametrize("config", [FLOWNETC, (1, 4, 1, 1, 4), (1, 6, 1, 3, 2), (1, 3, 1, 1, 5)],
+                         ids=["flownetc", "pwc_d4", "s2_3_pad2", "pad_gt_d"])
+def test_tiled_path_matches_float64_at_feature_size(config):
+    """float32 runs the tiled FFMA kernels, float64 the generic ones: both must agree at C=256, 32x96."""
+    input1, input2 = make_inputs((2, 256, 32, 96), torch.float32, "cuda")
+    out = corr(input1, input2, config)
+    ref = corr(input1.double(), input2.double(), config)
+    # float32-accurate: a sum of 256 products, no TF32 anywhere
+    assert max_error(out, ref) <= 1e-5 * ref.abs().max().item()
+    grad = torch.randn_like(out)
+    for got, want in zip(grads(input1, input2, config, grad), grads(input1.double(), input2.double(), config,
+                                                                    grad.double())):
+        assert max_error(got, want) <= 1e-5 * want.abs().max().item()
+
+
+def test_float32_is_not_tf32_even_when_allowed_elsewhere():
+    """The FFMA path keeps float32 accuracy whatever the matmul precision says (TF32 would be ~1e-3)."""
+    previous = torch.get_float32_matmul_precision()
+    try:
+        torch.set_float32_matmul_precision("highest")
+        input1, input2 = make_inputs((1, 256, 16, 48), torch.float32, "cuda")
+        ref = corr(input1.double(), input2.double(), FLOWNETC)
+        assert max_error(corr(input1, input2, FLOWNETC), ref) <= 1e-5 * ref.abs().max().item()
+    finally:
+        torch.set_float32_matmul_precision(previous)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
+def test_16bit_layouts_within_twice_torchs_own_error(dtype, layout):
+    input1, input2 = make_inputs((2, 32, 12, 20), dtype, "cuda", layout)
+    ref = loop_reference(input1, input2, *FLOWNETC)
+    out = corr(input1, input2, FLOWNETC)
+    assert out.dtype == dtype and out.is_contiguous()
+    assert max_error(out, ref) <= tolerance_bound(dtype, input1, input2, FLOWNETC, ref)
+
+
+def test_float16_accumulates_in_float32():
+    """C=256 products of ~60*60 would overflow a float16 sum (65504); the kernels sum in float32, scale by 1/C."""
+    input1, input2 = (60 * t for t in make_inputs((1, 256, 8, 24), torch.float32, "cuda"))
+    input1 = input1.abs().half()
+    input2 = input2.abs().half()
+    out = corr(input1, input2, (1, 4, 1, 1, 4))
+    ref = corr(input1.double(), input2.double(), (1, 4, 1, 1, 4))
+    assert torch.isfinite(out).all()
+    assert max_error(out, ref) <= 4 * torch.finfo(torch.float16).eps * ref.abs().max().item()
+
+
+def test_many_blocks_large_batch():
+    """Far more blocks than one grid launch covers in y/z: the kernels loop over blocks along x."""
+    input1, input2 = make_inputs((8192, 3, 6, 7), torch.float32, "cuda")
+    config = (1, 2, 1, 1, 2)
+    out = corr(input1, input2, config)
+    ref = corr(input1.double(), input2.double(), config)
+    assert max_error(out, ref) <= 1e-5 * ref.abs().max().item()
+    grad = torch.randn_like(out)
+    for got, want in zip(grads(input1, input2, config, grad), grads(input1.double(), input2.double(), config,
+                                                                    grad.double())):
+        assert max_error(got, want) <= 1e-5 * want.abs().max().item()
+
+
+@pytest.mark.slow
+def test_offsets_beyond_int32():
+    """Inputs of more than 2**31 elements (bf16, ~4.3 GB each): the last rows of the last image must be right."""
+    free, _ = torch.cuda.mem_get_info()
+    if free < 40 * 2**30:
+        pytest.skip("needs about 40 GiB of free GPU memory")
+    b, c, h, w = 2, 4, 16384, 16400  # 2.15e9 elements per input
+    assert b * c * h * w > 2**31
+    config = (1, 1, 1, 1, 1)
+    input1 = torch.randn(b, c, h, w, device="cuda", dtype=torch.bfloat16)
+    input2 = torch.randn(b, c, h, w, device="cuda", dtype=torch.bfloat16)
+    input1.requires_grad_(True)
+    input2.requires_grad_(True)
+    out = corr(input1, input2, config)
+    grad = torch.randn(out.shape, device="cuda", dtype=torch.bfloat16)
+    g1, g2 = torch.autograd.grad(out, (input1, input2), grad)
+    # The bottom 6 rows of image 1 as a crop: its rows 1.. see the same neighbourhood as in the full image.
+    crop1 = input1.detach()[1:, :, h - 6:].float()
+    crop2 = input2.detach()[1:, :, h - 6:].float()
+    ref = corr(crop1, crop2, config, backend="torch")
+    assert max_error(out[1:, :, h - 5:], ref[:, :, 1:]) <= 1e-2 * ref.abs().max().item()
+    # Gradients at the crop's rows 2..: every output touching them lies inside the crop.
+    crop_grad = grad[1:, :, h - 6:].float()
+    r1, r2 = grads(crop1, crop2, config, crop_grad, backend="torch")
+    assert max_error(g1[1:, :, h - 4:], r1[:, :, 2:]) <= 1e-2 * r1.abs().max().item()
+    assert max_error(g2[1:, :, h - 4:], r2[:, :, 2:]) <= 1e-2 * r2.abs().max().item()
+
+
+def test_backward_accepts_expanded_and_strided_grad_output():
+    input1, input2 = make_inputs((2, 8, 10, 14), torch.float32, "cuda")
+    out = corr(input1, input2, FLOWNETC)
+    expanded = torch.ones(1, 1, 1, 1, device="cuda").expand_as(out)  # what out.sum().backward() sends
+    strided = torch.randn(out.shape[0], out.shape[1], out.shape[2], 2 * out.shape[3], device="cuda")[..., ::2]
+    for grad in (expanded, strided):
+        got = grads(input1, input2, FLOWNETC, grad)
+        want = grads(input1.double(), input2.double(), FLOWNETC, grad.double())
+        for g, r in zip(got, want):
+            assert g.is_contiguous() and g.dtype == torch.float32
+            assert max_error(g, r) <= 1e-5 * r.abs().max().item()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
+def test_backward_bitwise_deterministic_at_feature_size(dtype):
+    input1, input2 = make_inputs((4, 256, 32, 96), dtype, "cuda")
+    grad = torch.randn(4, 441, 32, 96, device="cuda").to(dtype)
+    first = grads(input1, input2, FLOWNETC, grad)
+    second = grads(input1, input2, FLOWNETC, grad)
+    for a, b in zip(first, second):
+        assert torch.equal(a, b)
+
+
+def test_generic_path_k3_s2_matches_loop():
+    """k > 1 and stride1 > 1 take the generic kernels, in every dtype."""
+    config = (3, 4, 2, 2, 4)
+    for dtype in (torch.float32, torch.float64):
+        input1, input2 = make_inputs((2, 5, 13, 17), dtype, "cuda")
+        ref = loop_reference(input1, input2, *config)
+        assert max_error(corr(input1, input2, config), ref) <= 2e-6 * ref.abs().max().item()
+
+
+def test_backward_graph_capture():
+    input1, input2 = make_inputs((2, 16, 16, 24), torch.float32, "cuda")
+    grad = torch.randn(2, 441, 16, 24, device="cuda")
+    op = torch.ops.distancenet_ops.correlation_backward
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):
+        op(grad, input1, input2, *FLOWNETC)
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        captured = op(grad, input1, input2, *FLOWNETC)
+    grad.copy_(torch.randn_like(grad))
+    graph.replay()
+    torch.cuda.synchronize()
+    for got, want in zip(captured, op(grad, input1, input2, *FLOWNETC)):
+        assert torch.equal(got, want)
+
+
+def test_compiled_op_checks_its_own_inputs_on_cuda():
+    a = torch.randn(1, 3, 8, 8, device="cuda")
+    with pytest.raises(RuntimeError, match="same shape"):
+        torch.ops.distancenet_ops.correlation(a, a[:, :, :7], 1, 2, 1, 1, 2)
+    with pytest.raises(RuntimeError, match="kernel_size"):
+        torch.ops.distancenet_ops.correlation(a, a, 2, 2, 1, 1, 2)
+    out = torch.ops.distancenet_ops.correlation(a, a, 1, 2, 1, 1, 2)
+    with pytest.raises(RuntimeError, match="grad_output must have shape"):
+        torch.ops.distancenet_ops.correlation_backward(out[:, :, :5], a, a, 1, 2, 1, 1, 2)

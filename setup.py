@@ -64,7 +64,10 @@ def _extension_modules():
 
     sources = ["csrc/correlation.cpp", "csrc/cpu/correlation.cpp"]
     define_macros = []
-    cxx_flags = ["-O3", "-fopenmp", "-std=c++17"]
+    # torch's headers need C++20 from 2.14 on; older ones build as C++17 (what older nvcc versions support).
+    torch_major_minor = tuple(int(part) for part in torch.__version__.split(".")[:2])
+    std = "-std=c++20" if torch_major_minor >= (2, 14) else "-std=c++17"
+    cxx_flags = ["-O3", "-fopenmp", std]
     extra_link = ["-fopenmp"]
     archs = ""
     if with_cuda:
@@ -80,7 +83,7 @@ def _extension_modules():
     extension_class = CUDAExtension if with_cuda else CppExtension
     extra_compile_args = {"cxx": cxx_flags}
     if with_cuda:
-        extra_compile_args["nvcc"] = ["-O3", "--use_fast_math", "-std=c++17", "-lineinfo",
+        extra_compile_args["nvcc"] = ["-O3", "--use_fast_math", std, "-lineinfo",
                                       "--expt-relaxed-constexpr"]
     ext = extension_class("distancenet_ops._C", sources, define_macros=define_macros,
                           extra_compile_args=extra_compile_args, extra_link_args=extra_link)

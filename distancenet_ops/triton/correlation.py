@@ -1,0 +1,394 @@
+"""The `triton` backend of the correlation op: band-GEMM kernels for the forward and both gradients, registered as
+`torch.ops.distancenet_ops.correlation_triton` and `correlation_triton_backward` (torch.library.triton_op, so that
+torch.compile sees and keeps the kernels) with autograd.
+
+The tiling (all three kernels). For one output row y and one vertical displacement p the correlation is a band of
+a row GEMM: S = A^T B with A = f1[b, :, row, columns of the tile] (C x BLOCK_X) and B = f2[b, :, row + p*s2,
+window] (C x BLOCK_N), of which only the band out[x_i, o] = S[i, h*i + o + R] is kept. A tile takes output columns
+of one residue class x_i = x0 + g*i (g = s2/gcd(s1, s2), h = s1/gcd(s1, s2); FlowNetC: every other column, g = 2,
+h = 1) so that the f2 columns of the whole band are consecutive multiples of s2: the window is the h*(BLOCK_X-1) + D
+columns f2col(m) = f1col(0) + s2*(m - R), m = 0.., covered by chunks of BLOCK_N (FlowNetC, BLOCK_X = 32: 52 of one
+64-wide chunk, so a third of the tensor-core work lands in the band). The GEMM is written transposed (window x tile)
+so that the M side of tl.dot is BLOCK_N >= 64, which Hopper's warp-group MMA wants.
+  forward:   program = (residue class and tile of x, b*Ho + y); it loops over p (all D), the k*k patch offsets and
+             C in BLOCK_K chunks, and stores the band of its accumulator with a masked store into D channels.
+  grad1:     program = (class and tile of input1 columns, b*H + row, C block); dot(f2 window [BLOCK_C x BLOCK_N],
+             band of grad_out gathered as a dense [BLOCK_N x BLOCK_X] tile with zeros off the band), summed over p
+             and the patch offsets that reach this row and column.
+  grad2:     the same with the roles swapped: a tile of input2 columns gathers, over every p, the outputs that
+             touched it (the f1 window of each and the band of grad_out read backwards in o).
+Each output element and each gradient element is written by exactly one program (no atomics: deterministic), and
+every element is written (no zero-fill). What bounds the speed: the tensor-core work, D/BLOCK_N of it useful, and
+the L2 traffic of re-reading each input row for every p (the f1 tile D times, the f2 window once per output row it
+meets); the bytes of the output itself are the floor for 16-bit inputs.
+
+Precision: float32 inputs use tl.dot(input_precision="tf32x3") by default: three TF32 products per multiply-add
+(hi*hi + hi*lo + lo*hi), which keeps float32-level error (~1e-6 relative, what the tests and the `cuda` backend
+give) while still running on tensor cores; plain "tf32" (10-bit mantissa, ~1e-3 relative error, about 3x faster)
+is used only when the caller opted into it with torch.set_float32_matmul_precision("high" or "medium"), the same
+switch that lets torch.matmul use TF32. 16-bit inputs use native bf16/fp16 dots with float32 accumulation; every
+output and gradient is rounded once to the input dtype. float64 is not supported (Triton's dots stop at float32):
+it raises and names the `cuda` and `torch` backends.
+
+Sizes (B, H, W and strides) are runtime arguments excluded from specialisation and from the autotune key, so a new
+image size neither recompiles nor re-tunes; the key is (C, D, h, the patch size and the dtypes).
+"""
+
+import math
+import os
+
+import torch
+import triton
+import triton.language as tl
+from torch.library import triton_op, wrap_triton
+
+from .. import _backends
+from .._params import CorrelationParams, check_params
+
+INTERPRETED = os.environ.get("TRITON_INTERPRET") == "1"
+_SUPPORTED_DTYPES = (torch.float16, torch.bfloat16, torch.float32)
+_FORWARD_OP = "distancenet_ops::correlation_triton"
+_BACKWARD_OP = "distancenet_ops::correlation_triton_backward"
+
+# Block shapes: BLOCK_X tile columns, BLOCK_N window columns per chunk, BLOCK_P vertical displacements per GEMM
+# (stacked along its M side in the forward, its K side in the backward: the f1 tile, or the gradient's output
+# columns, are shared by all of them), BLOCK_K / BLOCK_C channels. The interpreter runs one config (tuning would run
+# every one on the CPU): BLOCK_P = 32 covers every p of the tests in one GEMM, which the interpreter, paying per
+# operation rather than per element, needs to finish in minutes; BLOCK_N = 32 is less than FlowNetC's band of 36
+# window columns, so the tests there go through the window chunking too.
+if INTERPRETED:
+    _FORWARD_CONFIGS = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
+    _BACKWARD_CONFIGS = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
+else:
+    _FORWARD_CONFIGS = [
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+        triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    ]
+    _BACKWARD_CONFIGS = [
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 128}, num_warps=8, num_stages=2),
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 128}, num_warps=4, num_stages=3),
+    ]
+# What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
+_TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2"]
+_SIZE_ARGS = ["C", "H", "W", "Ho", "Wo"]
+
+
+@triton.autotune(configs=_FORWARD_CONFIGS, key=_TUNE_KEY)
+@triton.jit(do_not_specialize=_SIZE_ARGS)
+def _correlation_forward_kernel(
+        f1_ptr, f2_ptr, out_ptr, scale,
+        C, H, W, Ho, Wo,
+        s1b, s1c, s1h, s1w, s2b, s2c, s2h, s2w,
+        KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
+        R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
+        BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
+    # program (class + G * tile, b * Ho + y): output columns x_i = class + G * (tile * BLOCK_X + i). Its GEMM is
+    # (BLOCK_P * BLOCK_N) x BLOCK_X: row r is displacement p_idx = p0 + r // BLOCK_N and window column m.
+    pid_x = tl.program_id(0)
+    pid_row = tl.program_id(1)
+    b = pid_row // Ho
+    y = pid_row % Ho
+    first_x = pid_x % G + G * ((pid_x // G) * BLOCK_X)
+    i = tl.arange(0, BLOCK_X)
+    x = first_x + G * i
+    x_ok = x < Wo
+    r = tl.arange(0, BLOCK_P * BLOCK_N)
+    kk = tl.arange(0, BLOCK_K).to(tl.int64)
+    SPAN = HSTEP * (BLOCK_X - 1) + D  # window columns the band of the tile touches
+    f1_base = f1_ptr + b.to(tl.int64) * s1b
+    f2_base = f2_ptr + b.to(tl.int64) * s2b
+    out_base = out_ptr + b.to(tl.int64) * (D * D) * Ho * Wo + y * Wo
+    for p0 in range(0, D, BLOCK_P):
+        p_idx = p0 + r // BLOCK_N  # vertical displacement p = p_idx - R
+        p_ok = p_idx < D
+        for n0 in range(0, SPAN, BLOCK_N):
+            m = n0 + r % BLOCK_N
+            acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_X), dtype=tl.float32)
+            for j in range(KSIZE):
+                row1 = y * S1 + DISP + j - PAD
+                row1_ok = (row1 >= 0) & (row1 < H)
+                row2 = row1 + (p_idx - R) * S2
+                row2_ok = p_ok & (row2 >= 0) & (row2 < H)
+                for ii in range(KSIZE):
+                    col1 = S1 * first_x + DISP + ii - PAD  # f1 column of i = 0
+                    cols1 = col1 + S1 * G * i
+                    cols2 = col1 + S2 * (m - R)
+                    # scalar & vector conditions are combined with tl.where: Triton's interpreter widens a
+                    # broadcast scalar boolean to int32, which its masked loads reject
+                    ok1 = tl.where(row1_ok, x_ok & (cols1 >= 0) & (cols1 < W), False)
+                    ok2 = row2_ok & (cols2 >= 0) & (cols2 < W)
+                    a_ptrs = f1_base + row1.to(tl.int64) * s1h + kk[:, None] * s1c + cols1[None, :] * s1w
+                    b_ptrs = f2_base + (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None] + kk[None, :] * s2c
+                    for c0 in range(0, C, BLOCK_K):
+                        c_ok = (c0 + kk) < C
+                        a = tl.load(a_ptrs, mask=c_ok[:, None] & ok1[None, :], other=0.0)
+                        bt = tl.load(b_ptrs, mask=c_ok[None, :] & ok2[:, None], other=0.0)
+                        if PRECISION == "native":
+                            acc = tl.dot(bt, a, acc)
+                        else:
+                            acc = tl.dot(bt, a, acc, input_precision=PRECISION)
+                        a_ptrs += BLOCK_K * s1c
+                        b_ptrs += BLOCK_K * s2c
+            # keep the band: o + R = m - h*i in [0, D), channel p_idx * D + (m - h*i)
+            band = m[:, None] - HSTEP * i[None, :]
+            keep = (band >= 0) & (band < D) & x_ok[None, :] & p_ok[:, None]
+            channel = (p_idx[:, None] * D + band).to(tl.int64)
+            tl.store(out_base + channel * Ho * Wo + x[None, :], (acc * scale).to(out_ptr.dtype.element_ty),
+                     mask=keep)
+
+
+@triton.autotune(configs=_BACKWARD_CONFIGS, key=_TUNE_KEY)
+@triton.jit(do_not_specialize=_SIZE_ARGS)
+def _correlation_grad1_kernel(
+        go_ptr, f2_ptr, g1_ptr, scale,
+        C, H, W, Ho, Wo,
+        sgb, sgc, sgh, sgw, s2b, s2c, s2h, s2w,
+        KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
+        R: tl.constexpr, D: tl.constexpr, PRECISION: tl.constexpr,
+        BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr):
+    # program (class + S2 * tile, b * H + row, C block): grad1[b, c, row, X_i], X_i = class + S2*(tile*BLOCK_X + i).
+    # GEMM: f2 [BLOCK_C x (BLOCK_P * BLOCK_N)] times the grad_out band [(BLOCK_P * BLOCK_N) x BLOCK_X], K index r
+    # = (p_idx - p0) * BLOCK_N + (m - n0); the p loop is innermost so that the pipeliner overlaps its loads.
+    pid_x = tl.program_id(0)
+    pid_row = tl.program_id(1)
+    pid_c = tl.program_id(2)
+    b = pid_row // H
+    row = pid_row % H
+    first_col = pid_x % S2 + S2 * ((pid_x // S2) * BLOCK_X)
+    i = tl.arange(0, BLOCK_X)
+    cols = first_col + S2 * i
+    cc = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
+    c_ok = cc < C
+    r = tl.arange(0, BLOCK_P * BLOCK_N)
+    SPAN = BLOCK_X - 1 + D
+    f2_base = f2_ptr + b.to(tl.int64) * s2b + cc.to(tl.int64)[:, None] * s2c
+    go_base = go_ptr + b.to(tl.int64) * sgb
+    acc = tl.zeros((BLOCK_C, BLOCK_X), dtype=tl.float32)
+    for j in range(KSIZE):
+        # the output row y whose patch row j is this row, if any
+        y_num = row + PAD - DISP - j
+        y = tl.maximum(y_num, 0) // S1
+        y_ok = (y_num >= 0) & (y_num % S1 == 0) & (y < Ho)
+        for ii in range(KSIZE):
+            x_num = cols + PAD - DISP - ii
+            x = tl.maximum(x_num, 0) // S1
+            x_ok = tl.where(y_ok, (x_num >= 0) & (x_num % S1 == 0) & (x < Wo), False)
+            for n0 in range(0, SPAN, BLOCK_N):
+                m = n0 + r % BLOCK_N
+                cols2 = first_col + S2 * (m - R)
+                cols2_ok = (cols2 >= 0) & (cols2 < W)
+                band = m[:, None] - i[None, :]  # o + R
+                in_band = (band >= 0) & (band < D) & x_ok[None, :]
+                for p0 in range(0, D, BLOCK_P):
+                    p_idx = p0 + r // BLOCK_N
+                    row2 = row + (p_idx - R) * S2
+                    ok2 = (p_idx < D) & (row2 >= 0) & (row2 < H) & cols2_ok
+                    f2 = tl.load(f2_base + (row2.to(tl.int64) * s2h + cols2 * s2w)[None, :],
+                                 mask=c_ok[:, None] & ok2[None, :], other=0.0)
+                    channel = (p_idx[:, None] * D + band).to(tl.int64)
+                    g = tl.load(go_base + channel * sgc + y.to(tl.int64) * sgh + x[None, :] * sgw,
+                                mask=in_band & (p_idx < D)[:, None], other=0.0)
+                    if PRECISION == "native":
+                        acc = tl.dot(f2, g.to(f2.dtype), acc)
+                    else:
+                        acc = tl.dot(f2, g.to(f2.dtype), acc, input_precision=PRECISION)
+    out_ptrs = g1_ptr + ((b.to(tl.int64) * C + cc.to(tl.int64)[:, None]) * H + row) * W + cols[None, :]
+    tl.store(out_ptrs, (acc * scale).to(g1_ptr.dtype.element_ty), mask=c_ok[:, None] & (cols < W)[None, :])
+
+
+@triton.autotune(configs=_BACKWARD_CONFIGS, key=_TUNE_KEY)
+@triton.jit(do_not_specialize=_SIZE_ARGS)
+def _correlation_grad2_kernel(
+        go_ptr, f1_ptr, g2_ptr, scale,
+        C, H, W, Ho, Wo,
+        sgb, sgc, sgh, sgw, s1b, s1c, s1h, s1w,
+        KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
+        R: tl.constexpr, D: tl.constexpr, PRECISION: tl.constexpr,
+        BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr):
+    # program (class + S2 * tile, b * H + row, C block): grad2[b, c, row, X_i]. It gathers, over every p, the
+    # outputs whose f2 sample is this pixel: f1 row = row - p*s2, f1 column = X_i - o*s2 = first_col + s2*(m - R),
+    # so that o + R = R - (m - i): the grad1 GEMM with f1 for f2 and the band read backwards in o.
+    pid_x = tl.program_id(0)
+    pid_row = tl.program_id(1)
+    pid_c = tl.program_id(2)
+    b = pid_row // H
+    row = pid_row % H
+    first_col = pid_x % S2 + S2 * ((pid_x // S2) * BLOCK_X)
+    i = tl.arange(0, BLOCK_X)
+    cols = first_col + S2 * i
+    cc = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
+    c_ok = cc < C
+    r = tl.arange(0, BLOCK_P * BLOCK_N)
+    SPAN = BLOCK_X - 1 + D
+    f1_base = f1_ptr + b.to(tl.int64) * s1b + cc.to(tl.int64)[:, None] * s1c
+    go_base = go_ptr + b.to(tl.int64) * sgb
+    acc = tl.zeros((BLOCK_C, BLOCK_X), dtype=tl.float32)
+    for j in range(KSIZE):
+        for ii in range(KSIZE):
+            for n0 in range(0, SPAN, BLOCK_N):
+                m = n0 + r % BLOCK_N
+                cols1 = first_col + S2 * (m - R)
+                x_num = cols1 + PAD - DISP - ii
+                x = tl.maximum(x_num, 0) // S1
+                cols1_ok = (cols1 >= 0) & (cols1 < W)
+                x_ok = cols1_ok & (x_num >= 0) & (x_num % S1 == 0) & (x < Wo)
+                band = m[:, None] - i[None, :]  # R - o
+                in_band = (band >= 0) & (band < D)
+                for p0 in range(0, D, BLOCK_P):
+                    p_idx = p0 + r // BLOCK_N
+                    row1 = row - (p_idx - R) * S2
+                    row1_ok = (p_idx < D) & (row1 >= 0) & (row1 < H)
+                    y_num = row1 + PAD - DISP - j  # the output row whose patch row j is row1, if any
+                    y = tl.maximum(y_num, 0) // S1
+                    y_ok = row1_ok & (y_num >= 0) & (y_num % S1 == 0) & (y < Ho)
+                    f1 = tl.load(f1_base + (row1.to(tl.int64) * s1h + cols1 * s1w)[None, :],
+                                 mask=c_ok[:, None] & (row1_ok & cols1_ok)[None, :], other=0.0)
+                    channel = (p_idx[:, None] * D + (2 * R - band)).to(tl.int64)
+                    g = tl.load(go_base + channel * sgc + (y.to(tl.int64) * sgh + x * sgw)[:, None],
+                                mask=in_band & (y_ok & x_ok)[:, None], other=0.0)
+                    if PRECISION == "native":
+                        acc = tl.dot(f1, g.to(f1.dtype), acc)
+                    else:
+                        acc = tl.dot(f1, g.to(f1.dtype), acc, input_precision=PRECISION)
+    out_ptrs = g2_ptr + ((b.to(tl.int64) * C + cc.to(tl.int64)[:, None]) * H + row) * W + cols[None, :]
+    tl.store(out_ptrs, (acc * scale).to(g2_ptr.dtype.element_ty), mask=c_ok[:, None] & (cols < W)[None, :])
+
+
+def dot_precision(dtype: torch.dtype) -> str:
+    """The tl.dot input_precision for inputs of `dtype` (see the module docstring)."""
+    if dtype != torch.float32:
+        return "native"
+    return "tf32x3" if torch.get_float32_matmul_precision() == "highest" else "tf32"
+
+
+def _check_supported(input1: torch.Tensor, input2: torch.Tensor) -> None:
+    for name, tensor in (("input1", input1), ("input2", input2)):
+        if tensor.dtype == torch.float64:
+            raise TypeError(f"correlation: the triton backend has no float64 kernels (Triton's dots stop at "
+                            f"float32); use backend='cuda' or backend='torch' for float64 {name}")
+        if tensor.dtype not in _SUPPORTED_DTYPES:
+            raise TypeError(f"correlation: the triton backend takes float16, bfloat16 or float32 {name}, "
+                            f"got {tensor.dtype}")
+        if tensor.device.type != "cuda" and not (INTERPRETED and tensor.device.type == "cpu"):
+            raise ValueError(f"correlation: the triton backend runs on CUDA tensors (CPU ones only with "
+                             f"TRITON_INTERPRET=1), got {name} on {tensor.device}")
+    if input1.shape != input2.shape or input1.dtype != input2.dtype or input1.device != input2.device:
+        raise ValueError(f"correlation: input1 and input2 must have the same shape, dtype and device, got "
+                         f"{tuple(input1.shape)} {input1.dtype} {input1.device} and "
+                         f"{tuple(input2.shape)} {input2.dtype} {input2.device}")
+
+
+def _device_guard(tensor: torch.Tensor):
+    # Triton launches on the current device's current stream: make the tensors' device the current one.
+    return torch.cuda.device(tensor.device) if tensor.device.type == "cuda" else _NullContext()
+
+
+class _NullContext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _geometry(params: CorrelationParams):
+    k, d, s1, s2, pad = params.as_args()
+    gcd = math.gcd(s1, s2)
+    return dict(KSIZE=k, DISP=d, S1=s1, S2=s2, PAD=pad, R=params.radius, D=params.side), s2 // gcd, s1 // gcd
+
+
+@triton_op(_FORWARD_OP, mutates_args=())
+def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: int, max_displacement: int,
+                       stride1: int, stride2: int, padding: int) -> torch.Tensor:
+    params = check_params(kernel_size, max_displacement, stride1, stride2, padding)
+    _check_supported(input1, input2)
+    batch, channels, height, width = input1.shape
+    out_h, out_w = params.output_size(height, width)
+    if out_h <= 0 or out_w <= 0:
+        raise ValueError(f"correlation: the output would be empty ({out_h}x{out_w}) for inputs of "
+                         f"{height}x{width} and {params}")
+    out = input1.new_empty((batch, params.side ** 2, out_h, out_w))
+    if out.numel() == 0:
+        return out  # no launch with an empty grid
+    geometry, step, h_step = _geometry(params)
+
+    def grid(meta):
+        return (step * triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"]), batch * out_h)
+
+    with _device_guard(input1):
+        wrap_triton(_correlation_forward_kernel)[grid](
+            input1, input2, out, 1.0 / (kernel_size ** 2 * channels),
+            channels, height, width, out_h, out_w, *input1.stride(), *input2.stride(),
+            G=step, HSTEP=h_step, PRECISION=dot_precision(input1.dtype), **geometry)
+    return out
+
+
+@triton_op(_BACKWARD_OP, mutates_args=())
+def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor, input2: torch.Tensor,
+                                kernel_size: int, max_displacement: int, stride1: int, stride2: int,
+                                padding: int) -> tuple[torch.Tensor, torch.Tensor]:
+    params = check_params(kernel_size, max_displacement, stride1, stride2, padding)
+    _check_supported(input1, input2)
+    batch, channels, height, width = input1.shape
+    out_h, out_w = params.output_size(height, width)
+    expected = (batch, params.side ** 2, out_h, out_w)
+    if tuple(grad_output.shape) != expected:
+        raise ValueError(f"correlation: grad_output must have shape {expected}, got {tuple(grad_output.shape)}")
+    grad1 = torch.empty(input1.shape, dtype=input1.dtype, device=input1.device)
+    grad2 = torch.empty(input2.shape, dtype=input2.dtype, device=input2.device)
+    if grad1.numel() == 0:
+        return grad1, grad2
+    geometry, _, _ = _geometry(params)
+    scale = 1.0 / (kernel_size ** 2 * channels)
+    precision = dot_precision(input1.dtype)
+
+    def grid(meta):
+        return (stride2 * triton.cdiv(triton.cdiv(width, stride2), meta["BLOCK_X"]), batch * height,
+                triton.cdiv(channels, meta["BLOCK_C"]))
+
+    with _device_guard(input1):
+        wrap_triton(_correlation_grad1_kernel)[grid](
+            grad_output, input2, grad1, scale, channels, height, width, out_h, out_w,
+            *grad_output.stride(), *input2.stride(), PRECISION=precision, **geometry)
+        wrap_triton(_correlation_grad2_kernel)[grid](
+            grad_output, input1, grad2, scale, channels, height, width, out_h, out_w,
+            *grad_output.stride(), *input1.stride(), PRECISION=precision, **geometry)
+    return grad1, grad2
+
+
+def _setup_context(ctx, inputs, output):
+    input1, input2, *args = inputs
+    ctx.save_for_backward(input1, input2)
+    ctx.args = args
+
+
+def _backward(ctx, grad_output):
+    input1, input2 = ctx.saved_tensors
+    grad1, grad2 = torch.ops.distancenet_ops.correlation_triton_backward(grad_output, input1, input2, *ctx.args)
+    return grad1, grad2, None, None, None, None, None
+
+
+correlation_triton.register_autograd(_backward, setup_context=_setup_context)
+
+
+def _forward(input1: torch.Tensor, input2: torch.Tensor, params: CorrelationParams) -> torch.Tensor:
+    _check_supported(input1, input2)  # before dispatch, so float64 gets the TypeError naming the other backends
+    return torch.ops.distancenet_ops.correlation_triton(input1, input2, *params.as_args())
+
+
+def _unavailable_reason():
+    if INTERPRETED:
+        return None
+    if not torch.cuda.is_available():
+        return "no CUDA device is visible (TRITON_INTERPRET=1 runs it on the CPU through Triton's interpreter)"
+    return None
+
+
+_backends.register(_backends.Backend(
+    "triton", ("cuda",), _forward, _unavailable_reason(),
+    extra_device_types=("cpu",) if INTERPRETED else (),
+    op=torch.ops.distancenet_ops.correlation_triton.default))

@@ -64,6 +64,20 @@ def test_demo_config_overrides_defaults(tmp_path):
     path = tmp_path / "demo.json"
     path.write_text(json.dumps({"synth": {"frames": 50}, "train": {"epochs": 3}}))
     config = load_demo_config(path)
-    assert config["synth"]["frames"] == 50 and config["synth"]["sequences"] == 8
-    assert config["train"] == {"train_preset": "tiny", "epochs": 3}
+    from distancenet.cli import DEMO_DEFAULTS
+    assert config["synth"] == {**DEMO_DEFAULTS["synth"], "frames": 50}
+    assert config["train"] == {**DEMO_DEFAULTS["train"], "epochs": 3}
     assert load_demo_config(tmp_path / "absent.json")["split"] == "synth"
+
+
+def test_demo_end_to_end_on_a_small_config(tmp_path):
+    from distancenet.cli import run_demo
+    config = tmp_path / "demo.json"
+    config.write_text(json.dumps({"synth": {"sequences": 4, "frames": 25, "size": [64, 64]},
+                                  "train": {"epochs": 1, "workers": 0, "model": TINY_MODEL}}))
+    result = run_demo(tmp_path / "demo", config, device="cpu")
+    saved = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert {"rmse", "acc", "acc_dev", "baseline_rmse"} <= saved.keys()
+    assert saved["rmse"] == pytest.approx(result["rmse"]) and saved["windows"] == 32
+    assert saved["baseline_rmse"] > 0
+    assert (tmp_path / "demo" / "error_over_time.png").read_bytes()[:4] == b"\x89PNG"

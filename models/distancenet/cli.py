@@ -14,12 +14,13 @@ from pathlib import Path
 
 DEMO_CONFIG = Path(__file__).resolve().parent / "configs" / "demo.json"
 
-# Used where configs/demo.json is absent or leaves a key out. The synth teammate tunes the real values there:
-# "synth" holds render_dataset's arguments, "train" any training-config keys (see distancenet.config), "split" and
-# "part" what the demo evaluates on.
+# Used where configs/demo.json is absent or leaves a key out; the tuned values live there. "synth" holds
+# render_dataset's arguments, "train" any training-config keys (distancenet.config; "train_preset" picks the
+# preset, "model" overrides build_model), "split" and "part" what the demo evaluates on. These defaults are sized
+# for a 2-core CPU (about 400 training windows per epoch at ~2-3 windows/s), not tuned for accuracy.
 DEMO_DEFAULTS = {
-    "synth": {"sequences": 8, "frames": 400, "size": [128, 48], "seed": 0},
-    "train": {"train_preset": "tiny"},
+    "synth": {"sequences": 6, "frames": 150, "size": [192, 64], "seed": 0},
+    "train": {"train_preset": "tiny", "epochs": 3},
     "split": "synth",
     "part": "test",
 }
@@ -134,6 +135,12 @@ def cmd_train(args):
     if args.resume is not None:
         if args.overwrite:
             raise ValueError("--resume and --overwrite contradict each other: pick one")
+        ignored = [f"--{key.replace('_', '-')}" for key, value in vars(args).items()
+                   if key not in ("command", "resume", "preset") and value not in (None, False, [])]
+        if ignored:
+            # Exact resumption needs the run's own settings; changing them midway would be a different run.
+            print(f"distancenet train: --resume uses the run's saved config.json; ignoring {' '.join(ignored)}",
+                  file=sys.stderr)
         run_dir, config = args.resume, {}
     else:
         config = _train_config(args)

@@ -239,18 +239,20 @@ def build_datasets(config: dict):
     """The training and validation WindowDatasets the config names (a cache, a split)."""
     from . import data
     if not config.get("data"):
-        raise TrainingError("no data: pass --data CACHE (a cache made by `distancenet prepare` or `distancenet "
-                            "synth`)")
+        raise TrainingError("no data: pass --data CACHE (made by `distancenet prepare ROOT --out CACHE` from KITTI "
+                            "or from `distancenet synth --out ROOT`)")
     try:
         cache = data.open_cache(config["data"])
     except (FileNotFoundError, ValueError) as error:
         raise TrainingError(f"--data {config['data']}: not a usable cache ({error}); make one with `distancenet "
-                            "prepare KITTI_ROOT --out CACHE` or `distancenet synth --out DIR`") from None
+                            "prepare ROOT --out CACHE` (ROOT: KITTI odometry, or `distancenet synth --out ROOT`)"
+                            ) from None
     try:
         split = data.resolve_split(config["split"], cache.sequences)
     except (KeyError, ValueError) as error:
         raise TrainingError(f"--split {config['split']!r}: {error}") from None
-    val_part = config["val_split"] if config["val_split"] in split else "test"
+    # The paper's splits have no validation sequences (empty "val"): best.pt is then chosen on the test part.
+    val_part = config["val_split"] if split.get(config["val_split"]) else "test"
     # Flips are decided by (seed, epoch, window) in the dataset, so resumed and multi-GPU runs flip alike.
     train_set = data.WindowDataset(cache, split["train"], window=config["window"], stride=config["stride"],
                                    flip_prob=float(config["flip_prob"]), seed=config["seed"])
@@ -462,7 +464,8 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
                 if progress is not None:
                     progress.update(1)
                     progress.set_postfix(epoch=epoch + 1, loss=f"{float(loss):.4f}", win_s=f"{rate:.1f}")
-                if config["checkpoint_every"] and step % config["checkpoint_every"] == 0 and group_end < windows_per_rank:
+                mid_epoch = group_end < windows_per_rank  # the epoch's last step is checkpointed after validation
+                if config["checkpoint_every"] and step % config["checkpoint_every"] == 0 and mid_epoch:
                     checkpoint(epoch, micro_index)
                 if fail_at_step is not None and step == fail_at_step:
                     raise InjectedFailure(f"injected failure after optimizer step {step}")

@@ -1,0 +1,400 @@
+"""Benchmark the correlation op: every available backend, forward / forward+backward (/ backward alone on a GPU).
+
+    python benchmarks/bench_correlation.py                      # CPU: FlowNetC at C=256, 32x96, batches 1 and 9
+    python benchmarks/bench_correlation.py --device cuda        # GPU: batches 9, 36 and FlowNet's 8 x 256 x 48x64
+    python benchmarks/bench_correlation.py --quick --backends cpu,torch
+
+Prints a table and appends one CSV row per measurement to benchmarks/results/correlation.csv (--csv PATH).
+Every backend is first checked against the `torch` backend on the benchmark's own inputs; a mismatch aborts.
+
+FLOPs: 2*B*C*D*D*Ho*Wo for the forward, twice that for the backward. The floor is what the device measured in the
+same run allows: on a GPU max(minimum bytes / copy bandwidth, FLOPs / matmul rate of the unit the backend uses),
+the minimum bytes being the inputs read once and the outputs written once; on the CPU FLOPs / float32 GEMM rate.
+spatial-correlation-sampler (the peer) is timed as users call it: unnormalised, (B, 21, 21, H, W), no padding.
+"""
+
+import argparse
+import csv
+import datetime
+import math
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+import distancenet_ops
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CSV = ROOT / "benchmarks" / "results" / "correlation.csv"
+COLUMNS = ["op", "backend", "pass", "shape", "dtype", "median_ms", "gflops_achieved", "floor_ms",
+           "fraction_of_floor", "speedup_vs_torch", "device", "torch", "cuda", "git_sha", "date"]
+FLOWNETC = dict(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
+PEER = "spatial_correlation_sampler"
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "float64": torch.float64}
+# Which GPU unit each backend's inner product runs on, to pick the matmul rate of its floor. The CUDA kernel and
+# the peer are FMA (CUDA-core) kernels; the Triton kernel uses tl.dot (TF32 for float32, tensor cores for 16-bit);
+# the torch backend is cuBLAS bmm, TF32 only if the user enabled it.
+GPU_UNIT = {"cuda": "ffma", PEER: "ffma", "triton": "tensor", "torch": "cublas"}
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--batches", default=None,
+                        help="comma-separated batch sizes (default: cpu 1,9; cuda 9,36 and FlowNet's 8x256x48x64)")
+    parser.add_argument("--dtypes", default=None,
+                        help="comma-separated, of " + ", ".join(DTYPES) + " (default: cpu float32; cuda float32,"
+                        "bfloat16,float16)")
+    parser.add_argument("--backends", default=None,
+                        help=f"comma-separated (default: every available one, and {PEER} if importable)")
+    parser.add_argument("--repeats", type=int, default=None, help="timed repetitions (default: cpu 15, cuda 100)")
+    parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
+    parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
+    args = parser.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: no CUDA device is visible")
+    if args.repeats is not None and args.repeats < 1:
+        parser.error(f"--repeats must be positive, got {args.repeats}")
+    return args
+
+
+# ---- what to run ----------------------------------------------------------------------------------------------
+
+def shapes_for(args):
+    """(B, C, H, W) list."""
+    if args.batches:
+        try:
+            batches = [int(b) for b in args.batches.split(",")]
+        except ValueError:
+            sys.exit(f"--batches must be comma-separated ints, got {args.batches!r}")
+        shapes = [(b, 256, 32, 96) for b in batches]
+    elif args.device == "cpu":
+        shapes = [(1, 256, 32, 96), (9, 256, 32, 96)]
+    else:
+        shapes = [(9, 256, 32, 96), (36, 256, 32, 96), (8, 256, 48, 64)]
+    return shapes[:1] if args.quick else shapes
+
+
+def dtypes_for(args):
+    names = args.dtypes.split(",") if args.dtypes else (["float32"] if args.device == "cpu"
+                                                         else ["float32", "bfloat16", "float16"])
+    unknown = [n for n in names if n not in DTYPES]
+    if unknown:
+        sys.exit(f"--dtypes: unknown {unknown}; choose from {list(DTYPES)}")
+    return [DTYPES[n] for n in names]
+
+
+def peer_module():
+    try:
+        import spatial_correlation_sampler
+        return spatial_correlation_sampler
+    except ImportError:
+        return None
+
+
+def backends_for(args):
+    status = distancenet_ops.available_backends()
+    runnable = [name for name, s in status.items()
+                if s["available"] and (args.device in s["devices"] or "any" in s["devices"])]
+    # On the CPU the Triton backend only exists through its (very slow) interpreter: leave it out unless asked.
+    if args.device == "cpu":
+        runnable = [name for name in runnable if name != "triton"]
+    if peer_module() is not None:
+        runnable.append(PEER)
+    if not args.backends:
+        return runnable
+    wanted = args.backends.split(",")
+    for name in wanted:
+        if name not in runnable:
+            reason = status.get(name, {}).get("reason") or ("not importable" if name == PEER else "unknown backend")
+            sys.exit(f"--backends: {name!r} cannot run on {args.device}: {reason}")
+    return wanted
+
+
+def make_forward(backend, shape):
+    """f(input1, input2) -> the cost volume as that backend computes it."""
+    if backend != PEER:
+        return lambda a, b: distancenet_ops.correlation(a, b, **FLOWNETC, backend=backend)
+    side = 2 * (FLOWNETC["max_displacement"] // FLOWNETC["stride2"]) + 1
+    sampler = peer_module().SpatialCorrelationSampler(kernel_size=1, patch_size=side, stride=1, padding=0,
+                                                      dilation_patch=FLOWNETC["stride2"])
+    return lambda a, b: sampler(a, b)
+
+
+def as_ours(backend, out, shape):
+    """The peer's (B, D, D, H, W) unnormalised volume in our (B, D*D, H, W) / C convention."""
+    if backend != PEER:
+        return out
+    return out.reshape(shape[0], -1, *out.shape[-2:]) / shape[1]
+
+
+# ---- measured ceilings ----------------------------------------------------------------------------------------
+
+def gemm_rate(device, dtype, allow_tf32=False, n=4096):
+    """Measured FLOP/s of a square matmul."""
+    if device == "cpu":
+        n = 2048
+    a, b = (torch.randn(n, n, device=device).to(dtype) for _ in range(2))
+    previous = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = allow_tf32
+    try:
+        seconds = median_time(lambda: a @ b, device, repeats=10, warmup=3)
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = previous
+    return 2 * n ** 3 / seconds
+
+
+def copy_bandwidth(device):
+    """Measured bytes/s of a large device-to-device copy (bytes read + written)."""
+    n = 256 * 2 ** 20  # 1 GiB of float32, far beyond L2
+    src = torch.empty(n, device=device)
+    dst = torch.empty_like(src)
+    seconds = median_time(lambda: dst.copy_(src), device, repeats=10, warmup=3)
+    return 2 * n * 4 / seconds
+
+
+def ceilings(device):
+    if device == "cpu":
+        return {"gemm_float32": gemm_rate("cpu", torch.float32)}
+    return {
+        "bandwidth": copy_bandwidth(device),
+        "ffma": gemm_rate(device, torch.float32, allow_tf32=False),
+        "tf32": gemm_rate(device, torch.float32, allow_tf32=True),
+        "bfloat16": gemm_rate(device, torch.bfloat16),
+        "float16": gemm_rate(device, torch.float16),
+    }
+
+
+def matmul_rate(backend, dtype, ceiling):
+    if "gemm_float32" in ceiling:
+        return ceiling["gemm_float32"]  # the CPU kernels compute in float32 whatever the input dtype
+    if dtype == torch.float64:
+        return ceiling["ffma"] / 2  # no float64 matmul measured; FP64 FMA units are at most this fast
+    unit = GPU_UNIT.get(backend, "ffma")
+    if dtype in (torch.bfloat16, torch.float16) and unit in ("tensor", "cublas"):
+        return ceiling["bfloat16" if dtype == torch.bfloat16 else "float16"]
+    if unit == "tensor" or (unit == "cublas" and torch.backends.cuda.matmul.allow_tf32):
+        return ceiling["tf32"]
+    return ceiling["ffma"]
+
+
+def work(shape, dtype, pass_name):
+    """(FLOPs, minimum bytes) of one pass."""
+    b, c, h, w = shape
+    side = 2 * (FLOWNETC["max_displacement"] // FLOWNETC["stride2"]) + 1
+    out_h, out_w = distancenet_ops.CorrelationParams(**FLOWNETC).output_size(h, w)
+    forward_flops = 2 * b * c * side * side * out_h * out_w
+    size = torch.finfo(dtype).bits // 8
+    inputs, volume = 2 * b * c * h * w, b * side * side * out_h * out_w
+    forward = (forward_flops, (inputs + volume) * size)
+    backward = (2 * forward_flops, (volume + 2 * inputs) * size)  # grad_out and both inputs read, both grads written
+    if pass_name == "forward":
+        return forward
+    if pass_name == "backward":
+        return backward
+    return forward[0] + backward[0], forward[1] + backward[1]
+
+
+# ---- timing ---------------------------------------------------------------------------------------------------
+
+def median_time(fn, device, repeats, warmup):
+    """Median seconds of fn() over `repeats` calls after `warmup` calls."""
+    for _ in range(warmup):
+        fn()
+    if device == "cpu":
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+        return statistics.median(times)
+    torch.cuda.synchronize()
+    pairs = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(repeats)]
+    for start, end in pairs:
+        start.record()
+        fn()
+        end.record()
+    torch.cuda.synchronize()
+    return statistics.median(start.elapsed_time(end) for start, end in pairs) / 1e3
+
+
+def rotating_inputs(shape, dtype, device, requires_grad):
+    """Enough independent input pairs that cycling through them always misses the GPU's L2."""
+    b, c, h, w = shape
+    sets = 1
+    if device != "cpu":
+        l2 = getattr(torch.cuda.get_device_properties(device), "L2_cache_size", 50 * 2 ** 20)
+        per_set = 2 * b * c * h * w * (torch.finfo(dtype).bits // 8)
+        sets = max(2, math.ceil(2 * l2 / per_set))
+    generator = torch.Generator(device="cpu").manual_seed(0)
+    pairs = []
+    for _ in range(sets):
+        a, b2 = (torch.randn(shape, generator=generator).to(device=device, dtype=dtype).requires_grad_(requires_grad)
+                 for _ in range(2))
+        pairs.append((a, b2))
+    return pairs
+
+
+def time_pass(forward, pass_name, pairs, device, repeats, warmup):
+    state = {"i": 0}
+
+    def next_pair():
+        state["i"] = (state["i"] + 1) % len(pairs)
+        return pairs[state["i"]]
+
+    if pass_name == "forward":
+        def fn():
+            with torch.no_grad():
+                forward(*next_pair())
+    elif pass_name == "forward+backward":
+        grads = {}
+
+        def fn():
+            a, b = next_pair()
+            out = forward(a, b)
+            grad = grads.setdefault(out.shape, torch.ones_like(out))
+            torch.autograd.grad(out, (a, b), grad)
+    else:  # backward alone: outputs built once per input pair, outside the timed region
+        outs = [forward(a, b) for a, b in pairs]
+        grads = [torch.ones_like(o) for o in outs]
+
+        def fn():
+            i = state["i"] = (state["i"] + 1) % len(pairs)
+            torch.autograd.grad(outs[i], pairs[i], grads[i], retain_graph=True)
+    if device == "cpu" or pass_name != "forward":
+        return median_time(fn, device, repeats, warmup)
+    try:
+        from triton.testing import do_bench
+    except ImportError:
+        return median_time(fn, device, repeats, warmup)
+    return do_bench(fn, warmup=25, rep=max(100, repeats), return_mode="median") / 1e3
+
+
+# ---- verification ---------------------------------------------------------------------------------------------
+
+def verify(backend, forward, pairs, dtype, passes, shape):
+    """Abort unless the backend's output (and gradients, when timed) match the torch backend's on these inputs."""
+    a, b = (t.detach().clone().requires_grad_(True) for t in pairs[0])
+    ra, rb = (t.detach().clone().requires_grad_(True) for t in pairs[0])
+    out = as_ours(backend, forward(a, b), shape)
+    ref = distancenet_ops.correlation(ra, rb, **FLOWNETC, backend="torch")
+    checks = [("output", out, ref)]
+    if any(p != "forward" for p in passes):
+        grad = torch.randn(ref.shape, generator=torch.Generator(device="cpu").manual_seed(1)).to(ref)
+        checks += zip(("grad input1", "grad input2"), torch.autograd.grad(out, (a, b), grad),
+                      torch.autograd.grad(ref, (ra, rb), grad))
+    relative = {torch.float64: 1e-10, torch.float32: 1e-4}.get(dtype, 3e-2)
+    for what, got, want in checks:
+        error = (got.double() - want.double()).abs().max().item()
+        bound = relative * want.double().abs().max().item() + 1e-30
+        if not error <= bound:  # also catches NaN
+            sys.exit(f"bench_correlation: backend {backend!r} does not match the torch backend ({what}, shape "
+                     f"{shape}, {dtype}): max abs error {error:.3g} > {bound:.3g}; not timing a wrong kernel")
+
+
+# ---- report ---------------------------------------------------------------------------------------------------
+
+def device_name(device):
+    if device != "cpu":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip() + f" ({os.cpu_count()} cores, {torch.get_num_threads()} threads)"
+    except OSError:
+        pass
+    import platform
+    return platform.processor() or platform.machine()
+
+
+def git_sha():
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def append_csv(path, rows):
+    """Append rows to the CSV, atomically (the old content plus the new rows replace the file in one step)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    old = path.read_text() if path.exists() else ""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(old)
+            writer = csv.DictWriter(f, fieldnames=COLUMNS)
+            if not old:
+                writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def print_table(rows):
+    header = ["backend", "pass", "shape", "dtype", "median_ms", "gflops_achieved", "floor_ms", "fraction_of_floor",
+              "speedup_vs_torch"]
+    widths = [max(len(h), *(len(str(r[h])) for r in rows)) for h in header]
+    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+    for r in rows:
+        print("  ".join(str(r[h]).ljust(w) for h, w in zip(header, widths)))
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    device = args.device
+    repeats = args.repeats or (3 if args.quick else 15 if device == "cpu" else 100)
+    warmup = 1 if args.quick else 3
+    passes = ["forward", "forward+backward"] + (["backward"] if device != "cpu" else [])
+    backends = backends_for(args)
+    if "torch" in backends:  # first, so that every other row can carry its speedup over it
+        backends = ["torch"] + [b for b in backends if b != "torch"]
+    ceiling = ceilings(device)
+    print(f"device: {device_name(device)}; torch {torch.__version__}; measured: "
+          + ", ".join(f"{k} {v / 1e9:.0f} {'GB/s' if k == 'bandwidth' else 'GFLOP/s'}" for k, v in ceiling.items()))
+
+    rows, torch_ms = [], {}
+    date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    common = dict(op="correlation", device=device_name(device), torch=torch.__version__,
+                  cuda=torch.version.cuda or "", git_sha=git_sha(), date=date)
+    for shape in shapes_for(args):
+        for dtype in dtypes_for(args):
+            pairs = rotating_inputs(shape, dtype, device, requires_grad=True)
+            for backend in backends:
+                if backend == PEER and dtype not in (torch.float32, torch.float64):
+                    continue  # the peer has no 16-bit kernels
+                forward = make_forward(backend, shape)
+                verify(backend, forward, pairs, dtype, passes, shape)
+                for pass_name in passes:
+                    seconds = time_pass(forward, pass_name, pairs, device, repeats, warmup)
+                    flops, nbytes = work(shape, dtype, pass_name)
+                    floor = flops / matmul_rate(backend, dtype, ceiling)
+                    if "bandwidth" in ceiling:
+                        floor = max(floor, nbytes / ceiling["bandwidth"])
+                    key = (pass_name, shape, dtype)
+                    if backend == "torch":
+                        torch_ms[key] = seconds
+                    rows.append(dict(common, backend=backend, **{"pass": pass_name},
+                                     shape="x".join(map(str, shape)), dtype=str(dtype).replace("torch.", ""),
+                                     median_ms=f"{seconds * 1e3:.3f}", gflops_achieved=f"{flops / seconds / 1e9:.1f}",
+                                     floor_ms=f"{floor * 1e3:.3f}", fraction_of_floor=f"{floor / seconds:.3f}",
+                                     speedup_vs_torch=f"{torch_ms[key] / seconds:.2f}" if key in torch_ms else ""))
+                    print(f"  {backend:>28} {pass_name:<17} {rows[-1]['shape']:<14} {rows[-1]['dtype']:<9}"
+                          f" {rows[-1]['median_ms']:>9} ms", flush=True)
+    print()
+    print_table(rows)
+    if args.csv:
+        append_csv(args.csv, rows)
+        print(f"\nappended {len(rows)} rows to {args.csv}")
+
+
+if __name__ == "__main__":
+    main()

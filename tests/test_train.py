@@ -210,3 +210,16 @@ def test_config_resolution(tmp_path):
         resolve_config("paper", overrides={"amp": "fp8"})
     with pytest.raises(ValueError, match="--set expects key=value"):
         parse_set_arguments(["epochs"])
+
+
+def test_time_limit_stops_after_a_step_and_resumes_exactly(tiny_cache, uninterrupted, tmp_path):
+    run_dir = tmp_path / "run"
+    summary = train(tiny_config(tiny_cache, time_limit_s=1e-9), run_dir)  # out of time after the first step
+    assert summary["stopped_by_time_limit"] and summary["step"] == 1
+    marker = json.loads((run_dir / "run.json").read_text())
+    assert marker["status"] == "stopped by time_limit_s" and (run_dir / "best.pt").exists()
+    config = json.loads((run_dir / "config.json").read_text())
+    config["time_limit_s"] = None  # the saved config is what --resume uses
+    (run_dir / "config.json").write_text(json.dumps(config))
+    assert train({}, run_dir, resume=True)["step"] == 4
+    assert_same_weights(final_weights(run_dir), final_weights(uninterrupted))

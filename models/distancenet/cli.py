@@ -20,7 +20,9 @@ DEMO_CONFIG = Path(__file__).resolve().parent / "configs" / "demo.json"
 # for a 2-core CPU (about 400 training windows per epoch at ~2-3 windows/s), not tuned for accuracy.
 DEMO_DEFAULTS = {
     "synth": {"sequences": 6, "frames": 150, "size": [192, 64], "seed": 0},
-    "train": {"train_preset": "tiny", "epochs": 3},
+    # time_limit_s keeps the demo within its 10 minutes on a slow machine: training stops (validated,
+    # checkpointed) after the step that passes it, leaving time to evaluate.
+    "train": {"train_preset": "tiny", "epochs": 3, "time_limit_s": 360},
     "split": "synth",
     "part": "test",
 }
@@ -245,7 +247,8 @@ def run_demo(out, config_path=DEMO_CONFIG, device="auto") -> dict:
               "baseline_acc_dev": baseline["acc_dev"], "windows": model_metrics["windows"],
               "mean_training_distance": mean_distance, "non_monotone": report["non_monotone"],
               "target_met": bool(model_metrics["rmse"] <= 0.5 * baseline["rmse"]),
-              "epochs": summary["epoch"], "seconds": time.perf_counter() - began}
+              "epochs": summary["epoch"], "steps": summary["step"],
+              "stopped_by_time_limit": summary["stopped_by_time_limit"], "seconds": time.perf_counter() - began}
     write_atomically(out / "metrics.json", json.dumps(result, indent=1) + "\n")
     print(format_report(report))
     print(f"\n{'':>24} {'RMSE [m]':>9} {'Acc':>7} {'AccDev':>7}")

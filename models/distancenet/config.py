@@ -38,6 +38,7 @@ PAPER = {
     "seed": 0,
     "deterministic": False,
     "checkpoint_every": 0,      # also checkpoint every N optimizer steps (0: only at the end of each epoch)
+    "time_limit_s": None,       # stop (validated and checkpointed, resumable) after the step that passes this
     "eval_batch": 32,
     "find_unused_parameters": False,
     "progress": True,

@@ -29,7 +29,9 @@ def predict(model, dataset, batch_size=32, device=None, amp="none", indices=None
     subset = Subset(dataset, list(indices)) if indices is not None else dataset
     sequences, starts, true, est = [], [], [], []
     non_monotone_sum, ordinal = 0.0, None
-    for batch in DataLoader(subset, batch_size=batch_size, shuffle=False):
+    # Its own generator: a DataLoader otherwise draws its workers' seed from the global RNG, and a validation
+    # pass would change the dropout masks of the training steps after it (and break exact resumption).
+    for batch in DataLoader(subset, batch_size=batch_size, shuffle=False, generator=torch.Generator()):
         frames = model.normalize(batch["frames"].to(device))
         with torch.autocast(device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16,
                             enabled=amp != "none"):

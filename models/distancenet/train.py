@@ -299,7 +299,8 @@ def train(config: dict, run_dir, *, resume: bool = False, overwrite: bool = Fals
             write_run_marker(run_dir, config, "interrupted", error=f"{type(error).__name__}: {error}")
         raise
     if info.is_main:
-        write_run_marker(run_dir, config, "finished", **{k: summary[k] for k in ("epoch", "step", "best_rmse")})
+        status = "stopped by time_limit_s" if summary["stopped_by_time_limit"] else "finished"
+        write_run_marker(run_dir, config, status, **{k: summary[k] for k in ("epoch", "step", "best_rmse")})
     return summary
 
 
@@ -415,6 +416,8 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
         write_run_marker(run_dir, config, "running", epoch=epoch_done, step=step)
 
     first_step = state is None
+    deadline = time.monotonic() + config["time_limit_s"] if config["time_limit_s"] else None
+    out_of_time = False
     # One loader for the whole run (its workers persist); each epoch refills the sampler with that epoch's order,
     # less the micro-batches a resumed checkpoint had already consumed.
     epoch_indices = _ListSampler([])
@@ -429,6 +432,7 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
             core.train()
             started, seen, loss_sum, loss_count = time.perf_counter(), 0, 0.0, 0
             micro_index = position
+            out_of_time = False
             for batch in loader:
                 begin = micro_index * micro
                 group_start = (begin // group_size) * group_size
@@ -469,10 +473,17 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
                     checkpoint(epoch, micro_index)
                 if fail_at_step is not None and step == fail_at_step:
                     raise InjectedFailure(f"injected failure after optimizer step {step}")
+                if deadline is not None:
+                    # Every rank must stop after the same step, so rank 0's clock decides.
+                    out_of_time = distributed.broadcast_object(time.monotonic() > deadline, info)
+                    if out_of_time:
+                        break
 
             val = _validate(core, val_set, config, device, info)
-            epoch += 1
-            position = 0
+            if micro_index * micro >= windows_per_rank:
+                epoch, position = epoch + 1, 0
+            else:  # stopped by the time limit mid-epoch: --resume continues from here
+                position = micro_index
             if info.is_main:
                 if val["rmse"] < best_rmse:
                     best_rmse = val["rmse"]
@@ -490,16 +501,19 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
                     for key in ("val_rmse", "val_acc", "val_acc_dev", "windows_per_s"):
                         writer.add_scalar(key.replace("val_", "val/"), row[key], step)
                     writer.flush()
-                _log(info, f"epoch {epoch}/{config['epochs']}: train loss {row['train_loss']:.4f}, validation "
+                where = f"time_limit_s reached in epoch {epoch + 1}" if position else f"epoch {epoch}"
+                _log(info, f"{where}/{config['epochs']} (step {step}): train loss {row['train_loss']:.4f}, validation "
                            f"RMSE {val['rmse']:.3f} m, Acc {val['acc']:.3f}, AccDev {val['acc_dev']:.3f}")
-            checkpoint(epoch, 0)
+            checkpoint(epoch, position)
+            if out_of_time:
+                break
     finally:
         if progress is not None:
             progress.close()
         if writer is not None:
             writer.close()
     return {"epoch": epoch, "step": step, "best_rmse": best_rmse, "micro_batch": micro,
-            "accumulation": accumulation, "model": core}
+            "accumulation": accumulation, "stopped_by_time_limit": out_of_time, "model": core}
 
 
 def _validate(core, val_set, config, device, info) -> dict:

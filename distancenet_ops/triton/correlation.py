@@ -10,17 +10,20 @@ h = 1) so that the f2 columns of the whole band are consecutive multiples of s2:
 columns f2col(m) = f1col(0) + s2*(m - R), m = 0.., covered by chunks of BLOCK_N (FlowNetC, BLOCK_X = 32: 52 of one
 64-wide chunk, so a third of the tensor-core work lands in the band). The GEMM is written transposed (window x tile)
 so that the M side of tl.dot is BLOCK_N >= 64, which Hopper's warp-group MMA wants.
-  forward:   program = (residue class and tile of x, b*Ho + y); it loops over p (all D), the k*k patch offsets and
-             C in BLOCK_K chunks, and stores the band of its accumulator with a masked store into D channels.
-  grad1:     program = (class and tile of input1 columns, b*H + row, C block); dot(f2 window [BLOCK_C x BLOCK_N],
-             band of grad_out gathered as a dense [BLOCK_N x BLOCK_X] tile with zeros off the band), summed over p
-             and the patch offsets that reach this row and column.
+  forward:   program = (b*Ho + y, residue class and tile of x). BLOCK_P displacements p are stacked along M (one
+             GEMM of (BLOCK_P*BLOCK_N) x BLOCK_X, so each f1 chunk loaded serves BLOCK_P windows); it loops over
+             the groups of p, the window chunks, the k*k patch offsets and C in BLOCK_K chunks (the pipelined
+             loop), and stores the band of its accumulator with a masked store into BLOCK_P*D channels.
+  grad1:     program = (b*H + row, class and tile of input1 columns, C block): dot(f2 windows [BLOCK_C x
+             (BLOCK_P*BLOCK_N)], the band of grad_out gathered as a dense [(BLOCK_P*BLOCK_N) x BLOCK_X] tile with
+             zeros off the band), summed over the groups of p (innermost, pipelined) and the patch offsets that
+             reach this row and column.
   grad2:     the same with the roles swapped: a tile of input2 columns gathers, over every p, the outputs that
              touched it (the f1 window of each and the band of grad_out read backwards in o).
 Each output element and each gradient element is written by exactly one program (no atomics: deterministic), and
-every element is written (no zero-fill). What bounds the speed: the tensor-core work, D/BLOCK_N of it useful, and
-the L2 traffic of re-reading each input row for every p (the f1 tile D times, the f2 window once per output row it
-meets); the bytes of the output itself are the floor for 16-bit inputs.
+every element is written (no zero-fill). What bounds the speed: the tensor-core work, of which D/BLOCK_N is in the
+band, and the L2 traffic of re-reading the inputs (each f2 row serves D output rows, the f1 tile D/BLOCK_P times);
+the output's own bytes are the floor for 16-bit inputs (~0.05 ms for FlowNetC at batch 36 on an H100).
 
 Precision: float32 inputs use tl.dot(input_precision="tf32x3") by default: three TF32 products per multiply-add
 (hi*hi + hi*lo + lo*hi), which keeps float32-level error (~1e-6 relative, what the tests and the `cuda` backend
@@ -86,10 +89,10 @@ def _correlation_forward_kernel(
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
         BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
-    # program (class + G * tile, b * Ho + y): output columns x_i = class + G * (tile * BLOCK_X + i). Its GEMM is
+    # program (b * Ho + y, class + G * tile): output columns x_i = class + G * (tile * BLOCK_X + i). Its GEMM is
     # (BLOCK_P * BLOCK_N) x BLOCK_X: row r is displacement p_idx = p0 + r // BLOCK_N and window column m.
-    pid_x = tl.program_id(0)
-    pid_row = tl.program_id(1)
+    pid_row = tl.program_id(0)  # rows first: axis 0 has no 65535 limit, and neighbouring rows share f2 rows in L2
+    pid_x = tl.program_id(1)
     b = pid_row // Ho
     y = pid_row % Ho
     first_x = pid_x % G + G * ((pid_x // G) * BLOCK_X)
@@ -129,6 +132,8 @@ def _correlation_forward_kernel(
                         bt = tl.load(b_ptrs, mask=c_ok[None, :] & ok2[:, None], other=0.0)
                         if PRECISION == "native":
                             acc = tl.dot(bt, a, acc)
+                        elif PRECISION == "upcast":
+                            acc = tl.dot(bt.to(tl.float32), a.to(tl.float32), acc, input_precision="ieee")
                         else:
                             acc = tl.dot(bt, a, acc, input_precision=PRECISION)
                         a_ptrs += BLOCK_K * s1c
@@ -150,11 +155,11 @@ def _correlation_grad1_kernel(
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, PRECISION: tl.constexpr,
         BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr):
-    # program (class + S2 * tile, b * H + row, C block): grad1[b, c, row, X_i], X_i = class + S2*(tile*BLOCK_X + i).
+    # program (b * H + row, class + S2 * tile, C block): grad1[b, c, row, X_i], X_i = class + S2*(tile*BLOCK_X + i).
     # GEMM: f2 [BLOCK_C x (BLOCK_P * BLOCK_N)] times the grad_out band [(BLOCK_P * BLOCK_N) x BLOCK_X], K index r
     # = (p_idx - p0) * BLOCK_N + (m - n0); the p loop is innermost so that the pipeliner overlaps its loads.
-    pid_x = tl.program_id(0)
-    pid_row = tl.program_id(1)
+    pid_row = tl.program_id(0)  # rows first: axis 0 has no 65535 limit, and neighbouring rows share f2 rows in L2
+    pid_x = tl.program_id(1)
     pid_c = tl.program_id(2)
     b = pid_row // H
     row = pid_row % H
@@ -194,6 +199,8 @@ def _correlation_grad1_kernel(
                                 mask=in_band & (p_idx < D)[:, None], other=0.0)
                     if PRECISION == "native":
                         acc = tl.dot(f2, g.to(f2.dtype), acc)
+                    elif PRECISION == "upcast":
+                        acc = tl.dot(f2.to(tl.float32), g.to(tl.float32), acc, input_precision="ieee")
                     else:
                         acc = tl.dot(f2, g.to(f2.dtype), acc, input_precision=PRECISION)
     out_ptrs = g1_ptr + ((b.to(tl.int64) * C + cc.to(tl.int64)[:, None]) * H + row) * W + cols[None, :]
@@ -209,11 +216,11 @@ def _correlation_grad2_kernel(
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, PRECISION: tl.constexpr,
         BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr):
-    # program (class + S2 * tile, b * H + row, C block): grad2[b, c, row, X_i]. It gathers, over every p, the
+    # program (b * H + row, class + S2 * tile, C block): grad2[b, c, row, X_i]. It gathers, over every p, the
     # outputs whose f2 sample is this pixel: f1 row = row - p*s2, f1 column = X_i - o*s2 = first_col + s2*(m - R),
     # so that o + R = R - (m - i): the grad1 GEMM with f1 for f2 and the band read backwards in o.
-    pid_x = tl.program_id(0)
-    pid_row = tl.program_id(1)
+    pid_row = tl.program_id(0)  # rows first: axis 0 has no 65535 limit, and neighbouring rows share f2 rows in L2
+    pid_x = tl.program_id(1)
     pid_c = tl.program_id(2)
     b = pid_row // H
     row = pid_row % H
@@ -252,6 +259,8 @@ def _correlation_grad2_kernel(
                                 mask=in_band & (y_ok & x_ok)[:, None], other=0.0)
                     if PRECISION == "native":
                         acc = tl.dot(f1, g.to(f1.dtype), acc)
+                    elif PRECISION == "upcast":
+                        acc = tl.dot(f1.to(tl.float32), g.to(tl.float32), acc, input_precision="ieee")
                     else:
                         acc = tl.dot(f1, g.to(f1.dtype), acc, input_precision=PRECISION)
     out_ptrs = g2_ptr + ((b.to(tl.int64) * C + cc.to(tl.int64)[:, None]) * H + row) * W + cols[None, :]
@@ -260,6 +269,8 @@ def _correlation_grad2_kernel(
 
 def dot_precision(dtype: torch.dtype) -> str:
     """The tl.dot input_precision for inputs of `dtype` (see the module docstring)."""
+    if dtype == torch.bfloat16 and INTERPRETED:
+        return "upcast"  # Triton's interpreter (3.9) computes bf16 dots wrongly; exact float32 products instead
     if dtype != torch.float32:
         return "native"
     return "tf32x3" if torch.get_float32_matmul_precision() == "highest" else "tf32"
@@ -295,6 +306,13 @@ class _NullContext:
         return False
 
 
+def _launches(tensor: torch.Tensor) -> bool:
+    """False only for the interpreter on fake tensors (shape propagation, e.g. opcheck): wrap_triton hands an
+    interpreted kernel through unwrapped, and it would read the fake tensors' memory. On a GPU wrap_triton records
+    the launch for fake tensors instead, so there it always launches."""
+    return not (INTERPRETED and torch._subclasses.fake_tensor.is_fake(tensor))
+
+
 def _geometry(params: CorrelationParams):
     k, d, s1, s2, pad = params.as_args()
     gcd = math.gcd(s1, s2)
@@ -317,8 +335,10 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     geometry, step, h_step = _geometry(params)
 
     def grid(meta):
-        return (step * triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"]), batch * out_h)
+        return (batch * out_h, step * triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"]))
 
+    if not _launches(input1):
+        return out
     with _device_guard(input1):
         wrap_triton(_correlation_forward_kernel)[grid](
             input1, input2, out, 1.0 / (kernel_size ** 2 * channels),
@@ -347,9 +367,11 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
     precision = dot_precision(input1.dtype)
 
     def grid(meta):
-        return (stride2 * triton.cdiv(triton.cdiv(width, stride2), meta["BLOCK_X"]), batch * height,
+        return (batch * height, stride2 * triton.cdiv(triton.cdiv(width, stride2), meta["BLOCK_X"]),
                 triton.cdiv(channels, meta["BLOCK_C"]))
 
+    if not _launches(input1):
+        return grad1, grad2
     with _device_guard(input1):
         wrap_triton(_correlation_grad1_kernel)[grid](
             grad_output, input2, grad1, scale, channels, height, width, out_h, out_w,
@@ -373,6 +395,18 @@ def _backward(ctx, grad_output):
 
 
 correlation_triton.register_autograd(_backward, setup_context=_setup_context)
+
+
+def _keep_opaque(mode, op, types, args, kwargs):
+    return mode.__torch_dispatch__(op, types, args, kwargs)
+
+
+if INTERPRETED:
+    # triton_op decomposes the op into its kernel launches when AOTDispatcher traces it, but an interpreted kernel
+    # cannot be recorded in a graph (wrap_triton passes it through); keep the op itself in the graph instead.
+    from torch._subclasses.functional_tensor import FunctionalTensorMode
+    for _op in (correlation_triton, correlation_triton_backward):
+        _op.register_torch_dispatch(FunctionalTensorMode, _keep_opaque)
 
 
 def _forward(input1: torch.Tensor, input2: torch.Tensor, params: CorrelationParams) -> torch.Tensor:

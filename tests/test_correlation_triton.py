@@ -1,0 +1,125 @@
+"""Behaviour of the `triton` backend that the generic suite (tests/test_correlation.py) does not cover: float64
+refused with a pointer to the other backends, the dot precision choice, float32 gradients against the float64
+formula (gradcheck needs float64, which this backend has not), and the autotune key staying free of image sizes.
+
+Runs on a GPU, or on the CPU with TRITON_INTERPRET=1; the structural tests only need triton installed.
+"""
+
+import os
+
+import pytest
+import torch
+
+import distancenet_ops
+from distancenet_ops import _backends
+from test_correlation import loop_reference, make_inputs
+
+triton_correlation = pytest.importorskip("distancenet_ops.triton.correlation")
+
+INTERPRETED = os.environ.get("TRITON_INTERPRET") == "1"
+DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
+RUNS_HERE = _backends.get("triton").available and _backends.get("triton").runs_on(DEVICE)
+needs_triton_here = pytest.mark.skipif(not RUNS_HERE, reason="the triton backend cannot run here (no GPU and "
+                                                             "TRITON_INTERPRET is not 1)")
+KERNELS = [triton_correlation._correlation_forward_kernel, triton_correlation._correlation_grad1_kernel,
+           triton_correlation._correlation_grad2_kernel]
+
+
+@pytest.fixture
+def matmul_precision():
+    previous = torch.get_float32_matmul_precision()
+    yield torch.set_float32_matmul_precision
+    torch.set_float32_matmul_precision(previous)
+
+
+def test_float64_raises_naming_the_other_backends():
+    a = torch.randn(1, 2, 6, 6, dtype=torch.float64, device=DEVICE)
+    with pytest.raises(TypeError, match=r"float64.*backend='cuda' or backend='torch'"):
+        torch.ops.distancenet_ops.correlation_triton(a, a, 1, 1, 1, 1, 1)
+    if RUNS_HERE:
+        with pytest.raises(TypeError, match="backend='cuda' or backend='torch'"):
+            distancenet_ops.correlation(a, a, max_displacement=1, backend="triton")
+
+
+def test_dot_precision_follows_float32_matmul_precision(matmul_precision):
+    matmul_precision("highest")
+    assert triton_correlation.dot_precision(torch.float32) == "tf32x3"
+    matmul_precision("high")
+    assert triton_correlation.dot_precision(torch.float32) == "tf32"
+    matmul_precision("medium")
+    assert triton_correlation.dot_precision(torch.float32) == "tf32"
+    assert triton_correlation.dot_precision(torch.float16) == "native"
+    assert triton_correlation.dot_precision(torch.bfloat16) == ("upcast" if INTERPRETED else "native")
+
+
+@needs_triton_here
+@pytest.mark.parametrize("precision", ["highest", "high"])
+def test_kernels_accept_each_precision(matmul_precision, precision):
+    matmul_precision(precision)
+    config = (1, 4, 1, 2, 4)
+    input1, input2 = make_inputs((1, 6, 6, 9), torch.float32, DEVICE, requires_grad=True)
+    out = distancenet_ops.correlation(input1, input2, kernel_size=1, max_displacement=4, stride2=2,
+                                      backend="triton")
+    ref = loop_reference(input1.detach(), input2.detach(), *config)
+    # TF32 keeps 10 mantissa bits; 3xTF32 (and the interpreter, which computes exactly) float32-level error
+    bound = (1e-2 if precision == "high" and not INTERPRETED else 2e-6) * ref.abs().max().item()
+    assert (out.double() - ref).abs().max().item() <= bound
+    out.sum().backward()
+    assert input1.grad is not None and input2.grad is not None
+
+
+# (kernel_size, max_displacement, stride1, stride2, padding): FlowNetC's shape of layer, one with more
+# displacements than one GEMM covers (D = 41 > BLOCK_P and the band wider than BLOCK_N), strides that make the
+# gradients skip pixels, and a patch with no padding.
+GRAD_CONFIGS = {
+    "flownetc": (1, 20, 1, 2, 20),
+    "d40": (1, 40, 1, 2, 40),
+    "k1s2s3": (1, 3, 2, 3, 3),
+    "k3d2s2s1pad0": (3, 2, 2, 1, 0),
+}
+
+
+@needs_triton_here
+@pytest.mark.parametrize("config_name", list(GRAD_CONFIGS))
+def test_float32_gradients_match_float64_formula(config_name):
+    """The role of gradcheck for a backend without float64: both gradients against autograd of the formula."""
+    config = GRAD_CONFIGS[config_name]
+    k, d, s1, s2, pad = config
+    grow = 2 * max(0, d + (k - 1) // 2 - pad)
+    input1, input2 = make_inputs((2, 3, 5 + grow, 9 + grow), torch.float32, DEVICE, "sliced", requires_grad=True)
+    out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
+                                      padding=pad, backend="triton")
+    grad = torch.randn_like(out)
+    got = torch.autograd.grad(out, (input1, input2), grad)
+    a = input1.detach().double().requires_grad_(True)
+    b = input2.detach().double().requires_grad_(True)
+    want = torch.autograd.grad(loop_reference(a, b, *config), (a, b), grad.double())
+    for g, w in zip(got, want):
+        assert g.dtype == torch.float32 and g.shape == w.shape
+        assert (g.double() - w).abs().max().item() <= 2e-6 * w.abs().max().item()
+
+
+@needs_triton_here
+def test_backward_takes_a_broadcast_grad_output():
+    """sum().backward() hands the op an expanded (stride 0) grad_output; the kernels read it through its strides."""
+    input1, input2 = make_inputs((1, 4, 6, 7), torch.float32, DEVICE, requires_grad=True)
+    distancenet_ops.correlation(input1, input2, max_displacement=2, stride2=1, backend="triton").sum().backward()
+    a = input1.detach().double().requires_grad_(True)
+    b = input2.detach().double().requires_grad_(True)
+    loop_reference(a, b, 1, 2, 1, 1, 2).sum().backward()
+    assert torch.allclose(input1.grad.double(), a.grad, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(input2.grad.double(), b.grad, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("kernel", KERNELS, ids=lambda k: k.fn.__name__ if hasattr(k, "fn") else str(k))
+def test_autotune_key_and_specialisation_exclude_image_size(kernel):
+    """A new batch or image size must neither re-tune nor recompile: B, H, W, Ho, Wo stay out of the key, and the
+    JIT does not specialise on them (only the strides keep Triton's divisibility specialisation)."""
+    assert set(kernel.keys) == {"C", "D", "KSIZE", "S1", "S2"}
+    jit_fn = kernel.fn
+    names = set(getattr(jit_fn, "do_not_specialize", ()) or ())
+    if names and not all(isinstance(n, str) for n in names):  # triton stores indices once it resolved them
+        names = {jit_fn.arg_names[n] for n in names}
+    if not names:
+        pytest.skip("this triton version does not expose do_not_specialize")
+    assert {"H", "W", "Ho", "Wo"} <= names

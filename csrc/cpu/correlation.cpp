@@ -32,6 +32,7 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -298,34 +299,37 @@ DNO_INLINE void forward_row(const ForwardArgs<T>& args, const Tap<T>* taps, int 
   }
 }
 
-// Tasks [begin, end) of B*Ho*D, task = (b*Ho + y)*D + (p + R).
+// Tasks of B*Ho*D, task = (b*Ho + y)*D + (p + R), taken in batches from `next` (see parallel_tasks).
 template <class T, class Isa>
-DNO_INLINE void forward_range(const ForwardArgs<T>& args, index_t begin, index_t end) {
+DNO_INLINE void forward_range(const ForwardArgs<T>& args, std::atomic<index_t>& next, index_t tasks,
+                              index_t batch) {
   using V = typename VecOf<T, Isa::bytes>::type;
   const Problem& pb = args.pb;
   const index_t side = pb.side, plane = pb.out_h * pb.out_w;
   std::vector<Tap<T>> taps(pb.k * pb.k);
-  for (index_t task = begin; task < end; ++task) {
-    const index_t pi = task % side, y = (task / side) % pb.out_h, b = task / (side * pb.out_h);
-    const index_t p = pi - pb.radius;
-    int n_taps = 0;
-    for (index_t j = 0; j < pb.k; ++j) {
-      const index_t y1 = y * pb.s1 + pb.d + j - pb.pad, y2 = y1 + p * pb.s2;
-      if (y1 < 0 || y1 >= pb.height || y2 < 0 || y2 >= pb.height) continue;
-      for (index_t i = 0; i < pb.k; ++i) {
-        const index_t x1 = pb.d + i - pb.pad;
-        taps[n_taps++] = Tap<T>{args.f1.at(b, y1, x1), args.f2.at(b, y2, x1)};
+  for (index_t begin; (begin = next.fetch_add(batch)) < tasks;) {
+    for (index_t task = begin; task < std::min(begin + batch, tasks); ++task) {
+      const index_t pi = task % side, y = (task / side) % pb.out_h, b = task / (side * pb.out_h);
+      const index_t p = pi - pb.radius;
+      int n_taps = 0;
+      for (index_t j = 0; j < pb.k; ++j) {
+        const index_t y1 = y * pb.s1 + pb.d + j - pb.pad, y2 = y1 + p * pb.s2;
+        if (y1 < 0 || y1 >= pb.height || y2 < 0 || y2 >= pb.height) continue;
+        for (index_t i = 0; i < pb.k; ++i) {
+          const index_t x1 = pb.d + i - pb.pad;
+          taps[n_taps++] = Tap<T>{args.f1.at(b, y1, x1), args.f2.at(b, y2, x1)};
+        }
       }
-    }
-    T* out_rows = args.out + (b * side * side + pi * side) * plane + y * pb.out_w;  // + o*plane + x
-    if (n_taps == 0) {  // both rows of every tap lie in the zero padding
-      for (index_t o = 0; o < side; ++o) std::fill(out_rows + o * plane, out_rows + o * plane + pb.out_w, T(0));
-      continue;
-    }
-    if (args.shared_tile) {
-      forward_row<V, T, Isa::forward_xb>(args, taps.data(), n_taps, out_rows, pb.s2 / pb.s1);
-    } else {
-      forward_row<V, T, 1>(args, taps.data(), n_taps, out_rows, 1);
+      T* out_rows = args.out + (b * side * side + pi * side) * plane + y * pb.out_w;  // + o*plane + x
+      if (n_taps == 0) {  // both rows of every tap lie in the zero padding
+        for (index_t o = 0; o < side; ++o) std::fill(out_rows + o * plane, out_rows + o * plane + pb.out_w, T(0));
+        continue;
+      }
+      if (args.shared_tile) {
+        forward_row<V, T, Isa::forward_xb>(args, taps.data(), n_taps, out_rows, pb.s2 / pb.s1);
+      } else {
+        forward_row<V, T, 1>(args, taps.data(), n_taps, out_rows, 1);
+      }
     }
   }
 }
@@ -443,43 +447,46 @@ DNO_INLINE void gather_channels(const BackwardArgs<T>& args, const T* const* row
   }
 }
 
-// Tasks [begin, end) of 2*B*H: task = (gradient*B + b)*H + Y.
+// Tasks of 2*B*H, task = (gradient*B + b)*H + Y, taken in batches from `next` (see parallel_tasks).
 template <class T, class Isa>
-DNO_INLINE void backward_range(const BackwardArgs<T>& args, index_t begin, index_t end) {
+DNO_INLINE void backward_range(const BackwardArgs<T>& args, std::atomic<index_t>& next, index_t tasks,
+                               index_t batch) {
   using V = typename VecOf<T, Isa::bytes>::type;
   constexpr int L = Isa::bytes / sizeof(T), XB = Isa::backward_xb, CB = Isa::backward_cb;
   const Problem& pb = args.pb;
   const index_t side = pb.side, cp = args.f1.cp;
   std::vector<T> table_store(side * args.table_rows * side);
   std::vector<const T*> rows(side), tables(side);
-  for (index_t task = begin; task < end; ++task) {
-    const bool second = task >= pb.batch * pb.height;
-    const index_t b = (task / pb.height) % pb.batch, y_grad = task % pb.height;
-    const PackedRows<T>& other = second ? args.f1 : args.f2;
-    T* grad_row = (second ? args.grad2 : args.grad1) + b * pb.channels * pb.height * pb.width + y_grad * pb.width;
-    int n_rows = 0;
-    for (index_t pi = 0; pi < side; ++pi) {
-      const index_t shift = (pi - pb.radius) * pb.s2;
-      const index_t y_other = second ? y_grad - shift : y_grad + shift;
-      if (y_other < 0 || y_other >= pb.height) continue;
-      T* table = table_store.data() + n_rows * args.table_rows * side;
-      if (!gather_weights(args, second, b, second ? y_other : y_grad, pi, table)) continue;
-      rows[n_rows] = other.at(b, y_other, -pb.radius * pb.s2);
-      tables[n_rows] = table;
-      ++n_rows;
-    }
-    if (n_rows == 0) {
-      for (index_t c = 0; c < pb.channels; ++c) {
-        std::fill(grad_row + c * pb.height * pb.width, grad_row + c * pb.height * pb.width + pb.width, T(0));
+  for (index_t begin; (begin = next.fetch_add(batch)) < tasks;) {
+    for (index_t task = begin; task < std::min(begin + batch, tasks); ++task) {
+      const bool second = task >= pb.batch * pb.height;
+      const index_t b = (task / pb.height) % pb.batch, y_grad = task % pb.height;
+      const PackedRows<T>& other = second ? args.f1 : args.f2;
+      T* grad_row = (second ? args.grad2 : args.grad1) + b * pb.channels * pb.height * pb.width + y_grad * pb.width;
+      int n_rows = 0;
+      for (index_t pi = 0; pi < side; ++pi) {
+        const index_t shift = (pi - pb.radius) * pb.s2;
+        const index_t y_other = second ? y_grad - shift : y_grad + shift;
+        if (y_other < 0 || y_other >= pb.height) continue;
+        T* table = table_store.data() + n_rows * args.table_rows * side;
+        if (!gather_weights(args, second, b, second ? y_other : y_grad, pi, table)) continue;
+        rows[n_rows] = other.at(b, y_other, -pb.radius * pb.s2);
+        tables[n_rows] = table;
+        ++n_rows;
       }
-      continue;
-    }
-    for (index_t c0 = 0; c0 < cp; c0 += CB * L) {
-      switch (std::min<index_t>(CB, (cp - c0) / L)) {
-        case 1: gather_channels<V, T, XB, 1>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
-        case 2: gather_channels<V, T, XB, 2>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
-        case 3: gather_channels<V, T, XB, 3>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
-        default: gather_channels<V, T, XB, CB>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
+      if (n_rows == 0) {
+        for (index_t c = 0; c < pb.channels; ++c) {
+          std::fill(grad_row + c * pb.height * pb.width, grad_row + c * pb.height * pb.width + pb.width, T(0));
+        }
+        continue;
+      }
+      for (index_t c0 = 0; c0 < cp; c0 += CB * L) {
+        switch (std::min<index_t>(CB, (cp - c0) / L)) {
+          case 1: gather_channels<V, T, XB, 1>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
+          case 2: gather_channels<V, T, XB, 2>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
+          case 3: gather_channels<V, T, XB, 3>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
+          default: gather_channels<V, T, XB, CB>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
+        }
       }
     }
   }
@@ -492,11 +499,13 @@ DNO_INLINE void backward_range(const BackwardArgs<T>& args, index_t begin, index
 #define DNO_TARGET_BASELINE
 
 #define DNO_DEFINE_ENTRY(isa, type)                                                                          \
-  DNO_TARGET_##isa void forward_##isa##_##type(const ForwardArgs<type>& a, index_t begin, index_t end) {     \
-    forward_range<type, isa##_t>(a, begin, end);                                                              \
+  DNO_TARGET_##isa void forward_##isa##_##type(const ForwardArgs<type>& a, std::atomic<index_t>& next,       \
+                                                index_t tasks, index_t batch) {                              \
+    forward_range<type, isa##_t>(a, next, tasks, batch);                                                     \
   }                                                                                                          \
-  DNO_TARGET_##isa void backward_##isa##_##type(const BackwardArgs<type>& a, index_t begin, index_t end) {   \
-    backward_range<type, isa##_t>(a, begin, end);                                                             \
+  DNO_TARGET_##isa void backward_##isa##_##type(const BackwardArgs<type>& a, std::atomic<index_t>& next,     \
+                                                 index_t tasks, index_t batch) {                             \
+    backward_range<type, isa##_t>(a, next, tasks, batch);                                                    \
   }
 
 using AVX512_t = Avx512;
@@ -537,16 +546,16 @@ template <class T>
 struct Entries;
 template <>
 struct Entries<float> {
-  static constexpr void (*forward[3])(const ForwardArgs<float>&, index_t, index_t) = {
+  static constexpr void (*forward[3])(const ForwardArgs<float>&, std::atomic<index_t>&, index_t, index_t) = {
       forward_BASELINE_float, forward_AVX2_float, forward_AVX512_float};
-  static constexpr void (*backward[3])(const BackwardArgs<float>&, index_t, index_t) = {
+  static constexpr void (*backward[3])(const BackwardArgs<float>&, std::atomic<index_t>&, index_t, index_t) = {
       backward_BASELINE_float, backward_AVX2_float, backward_AVX512_float};
 };
 template <>
 struct Entries<double> {
-  static constexpr void (*forward[3])(const ForwardArgs<double>&, index_t, index_t) = {
+  static constexpr void (*forward[3])(const ForwardArgs<double>&, std::atomic<index_t>&, index_t, index_t) = {
       forward_BASELINE_double, forward_AVX2_double, forward_AVX512_double};
-  static constexpr void (*backward[3])(const BackwardArgs<double>&, index_t, index_t) = {
+  static constexpr void (*backward[3])(const BackwardArgs<double>&, std::atomic<index_t>&, index_t, index_t) = {
       backward_BASELINE_double, backward_AVX2_double, backward_AVX512_double};
 };
 
@@ -563,9 +572,17 @@ at::ScalarType compute_type(const at::Tensor& input) {
   return input.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
 }
 
-// Rough work per task, so that at::parallel_for does not split tiny problems across threads.
-index_t grain(index_t flops_per_task) {
-  return std::max<index_t>(1, 200000 / std::max<index_t>(1, flops_per_task));
+// Runs entry(next, tasks, batch) on every thread, the threads taking batches of tasks from the shared counter
+// `next` until none are left. A static split would make the whole op wait for a preempted thread's half on a
+// shared machine; each task's result is the same whichever thread computes it, so this stays deterministic.
+template <class Entry>
+void parallel_tasks(index_t tasks, index_t flops_per_task, const Entry& entry) {
+  const index_t min_batch = std::max<index_t>(1, 200000 / std::max<index_t>(1, flops_per_task));  // ~0.1 ms
+  const index_t threads = std::min<index_t>(at::get_num_threads(), ceil_div(tasks, min_batch));
+  const index_t batch = std::max<index_t>(min_batch, tasks / (16 * std::max<index_t>(1, threads)));
+  std::atomic<index_t> next{0};
+  at::parallel_for(0, std::max<index_t>(1, threads), 1,
+                   [&](index_t, index_t) { entry(next, tasks, batch); });  // nested: one call does it all
 }
 
 template <class T>
@@ -590,8 +607,8 @@ void run_forward(const Problem& pb, const at::Tensor& input1, const at::Tensor& 
   args.shared_tile = shared_tile;
   const auto entry = Entries<T>::forward[static_cast<int>(level)];
   const index_t tasks = pb.batch * pb.out_h * pb.side;
-  at::parallel_for(0, tasks, grain(2 * pb.side * pb.out_w * pb.k * pb.k * pb.channels),
-                   [&](index_t begin, index_t end) { entry(args, begin, end); });
+  parallel_tasks(tasks, 2 * pb.side * pb.out_w * pb.k * pb.k * pb.channels,
+                 [&](std::atomic<index_t>& next, index_t n, index_t batch) { entry(args, next, n, batch); });
 }
 
 template <class T>
@@ -617,8 +634,8 @@ void run_backward(const Problem& pb, const at::Tensor& grad_out, const at::Tenso
   args.table_rows = table_rows;
   const auto entry = Entries<T>::backward[static_cast<int>(level)];
   const index_t tasks = 2 * pb.batch * pb.height;
-  at::parallel_for(0, tasks, grain(2 * pb.side * pb.side * pb.width * pb.channels),
-                   [&](index_t begin, index_t end) { entry(args, begin, end); });
+  parallel_tasks(tasks, 2 * pb.side * pb.side * pb.width * pb.channels,
+                 [&](std::atomic<index_t>& next, index_t n, index_t batch) { entry(args, next, n, batch); });
 }
 
 at::Tensor correlation_cpu(const at::Tensor& input1, const at::Tensor& input2, int64_t kernel_size,

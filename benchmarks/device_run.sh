@@ -41,5 +41,7 @@ fi
 if has train; then
   log "bench train"
   python3 benchmarks/bench_train.py --csv "$OUT/train.csv" 2>&1 | tee "$OUT/bench_train.log"
+  log "bench loader (this host's CPUs)"
+  python3 benchmarks/bench_loader.py --workers 0 4 8 16 --frames 200 --batches 30 2>&1 | tee "$OUT/bench_loader.log"
 fi
 log "done"

@@ -74,6 +74,26 @@ def test_16bit_layouts_within_twice_torchs_own_error(dtype, layout):
     assert max_error(out, ref) <= tolerance_bound(dtype, input1, input2, FLOWNETC, ref)
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])
+@pytest.mark.parametrize("shape,config", [
+    ((2, 256, 32, 96), FLOWNETC),          # 5 n-tiles per m-tile, one x-tile
+    ((2, 40, 9, 150), (1, 4, 1, 2, 4)),    # 3 n-tiles, two x-tiles, C not a multiple of 32
+    ((1, 24, 11, 61), (1, 4, 1, 1, 4)),    # s2 = 1
+    ((1, 16, 13, 50), (1, 6, 1, 3, 2)),    # s2 = 3, P < d
+    ((1, 8, 7, 20), (1, 2, 1, 1, 5)),      # P > d: zero rows and columns staged
+], ids=["flownetc", "xtiles", "s2_1", "s2_3", "pad_gt_d"])
+def test_16bit_forward_tensor_core_path(dtype, shape, config):
+    """sm_80+: the mma.sync forward against float64, within twice torch's own 16-bit error; on older GPUs the
+    same test covers the FFMA path."""
+    input1, input2 = make_inputs(shape, dtype, "cuda")
+    ref = corr(input1.double(), input2.double(), config)
+    out = corr(input1, input2, config)
+    assert out.dtype == dtype and torch.isfinite(out).all()
+    plain = ref.to(dtype)  # rounding the exact result once: the best any 16-bit kernel can do
+    bound = 2 * max_error(plain, ref) + torch.finfo(dtype).eps * ref.abs().max().item()
+    assert max_error(out, ref) <= bound
+
+
 def test_float16_accumulates_in_float32():
     """C=256 products of ~60*60 would overflow a float16 sum (65504); the kernels sum in float32, scale by 1/C."""
     input1, input2 = (60 * t for t in make_inputs((1, 256, 8, 24), torch.float32, "cuda"))

@@ -1,6 +1,8 @@
 // CUDA kernels of distancenet_ops::correlation and ::correlation_backward (schema in csrc/correlation.cpp).
 //
-// Two paths, chosen on the host:
+// Three paths, chosen on the host:
+//  * k = 1, s1 = 1, float16 / bfloat16 on sm_80+, R <= 12: tensor-core band GEMMs (mma.sync m16n8k16, fp32
+//    accumulators, one rounding), in correlation_mma.cuh, whose header states the tiling. Forward only so far.
 //  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float32 / float16 / bfloat16: shared-memory tiled
 //    band kernels on plain FFMA with float32 accumulation (float32-accurate; no TF32 anywhere).
 //  * everything else (any odd k, any s1, float64): simple gather kernels, one thread per output element.
@@ -488,6 +490,9 @@ bool plan_backward(const Geometry& g, int TO, BackwardTiling& t) {
   return true;
 }
 
+// ---- tensor-core path (16-bit, sm_80+) -------------------------------------------------------------------------
+#include "correlation_mma.cuh"
+
 // ---- host ----------------------------------------------------------------------------------------------------
 
 template <int TO, typename scalar_t>
@@ -524,6 +529,17 @@ at::Tensor correlation_cuda(const at::Tensor& input1, const at::Tensor& input2, 
   const auto f2 = input2.contiguous();
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda", [&] {
+    if constexpr (std::is_same_v<scalar_t, at::Half> || std::is_same_v<scalar_t, at::BFloat16>) {
+      if (g.k == 1 && g.s1 == 1 && device_has_mma(f1)) {
+        const int NT = mma_forward_nt(g);
+        MmaForwardTiling t;
+        if (plan_forward_mma(g, NT, t)) {
+          if (NT == 3) launch_forward_mma<3, scalar_t>(f1, f2, out, g, t, stream);
+          else launch_forward_mma<5, scalar_t>(f1, f2, out, g, t, stream);
+          return;
+        }
+      }
+    }
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (g.k == 1 && g.s1 == 1) {
         const int TO = pick_to(g.D);

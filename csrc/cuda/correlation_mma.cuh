@@ -1,0 +1,267 @@
+// Tensor-core (mma.sync m16n8k16, sm_80+) kernels of correlation for float16 / bfloat16, k = 1, s1 = 1.
+// Included by correlation.cu inside its anonymous namespace (needs Geometry and ceil_div from there).
+//
+// Forward, for one image b, NY output rows of one row class (y = yb + s2*j) and NP vertical displacements
+// (p = p0 + pl): S[x, x'] = sum_c f1[c, y+e, x+e] * f2[c, y+e+p*s2, x'+e] is a GEMM whose result is needed only on
+// the band x' = x + o*s2, |o| <= R. Grouping columns by residue class q = x mod s2 ("class units" u, x = x0+q+s2*u)
+// turns the band into u' - u in [-R, R], so a 16-unit m-tile meets only 16 + 2R f2 units: NT n-tiles of 8
+// (NT = 5 at FlowNetC, 52 % of the products useful instead of 15 % for the full row GEMM).
+//  * block: 32 * s2 * MT threads, warp (q, mt) owns m-tile mt of class q for all NY x NP (y, p) pairs, so each A
+//    fragment (f1) is loaded once per 16 channels for NP pairs and each B fragment (f2 row m) serves the pairs
+//    (j, m - j): NY + NP - 1 staged f2 rows for NY * NP pairs.
+//  * channels stream through shared memory CC at a time, staged as [channel][class][unit] (16-bit, raw bits) so a
+//    k-major 8 x 8 ldmatrix.trans tile is one 16-byte row per channel; channel pitches are odd multiples of 16 bytes,
+//    so the 8 rows of one ldmatrix phase fall on distinct bank groups.
+//  * accumulators stay in fp32 registers over all C; the band then goes through shared memory (rounded once to
+//    16 bit) and leaves as contiguous runs along x of one (p, o) output channel.
+// Bound: L2 -> SM traffic of the staged rows (~1 staged f2 row per (y, p) pair: ~1.2 GB at FlowNetC, batch 36)
+// and ldmatrix issue; the HBM traffic (inputs once, output once) is ~150 MB.
+
+constexpr int kMmaNY = 2;   // output rows of one class per block
+constexpr int kMmaNP = 3;   // vertical displacements per block
+constexpr int kMmaCC = 32;  // channels per shared-memory stage (two k-steps of 16)
+
+struct MmaForwardTiling {
+  int mt;              // m-tiles of 16 class units per class
+  int u1, u2;          // staged class units per class: f1 16*mt, f2 window 16*(mt-1) + 8*NT
+  int pitch1, pitch2;  // channel pitches of the staged rows (16-bit elements)
+  int cols;            // output columns per block, s2 * 16 * mt
+  int threads;
+  int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
+  size_t smem;
+};
+
+__device__ __forceinline__ uint32_t smem_address(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+
+__device__ __forceinline__ void ldmatrix_x4_trans(uint32_t (&r)[4], const uint16_t* p) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(smem_address(p))
+               : "memory");
+#endif
+}
+
+__device__ __forceinline__ void ldmatrix_x2_trans(uint32_t (&r)[2], const uint16_t* p) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm volatile("ldmatrix.sync.aligned.m8n8.x2.trans.shared.b16 {%0, %1}, [%2];\n"
+               : "=r"(r[0]), "=r"(r[1])
+               : "r"(smem_address(p))
+               : "memory");
+#endif
+}
+
+__device__ __forceinline__ void ldmatrix_x4(uint32_t (&r)[4], const uint16_t* p) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0, %1, %2, %3}, [%4];\n"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(smem_address(p))
+               : "memory");
+#endif
+}
+
+// D += A * B, A 16x16 row-major (4 regs), B 16x8 col-major (2 regs), D 16x8 fp32.
+template <typename scalar_t>
+__device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  if constexpr (std::is_same_v<scalar_t, at::BFloat16>) {
+    asm volatile("mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, "
+                 "{%8, %9}, {%0, %1, %2, %3};\n"
+                 : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+                 : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+  } else {
+    asm volatile("mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, "
+                 "{%8, %9}, {%0, %1, %2, %3};\n"
+                 : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+                 : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+  }
+#endif
+}
+
+template <typename scalar_t>
+__device__ __forceinline__ uint16_t round_to_bits(float v) { return static_cast<scalar_t>(v).x; }
+
+// Odd multiple of 8 elements (16 bytes): consecutive channels' rows start in different 16-byte bank groups.
+int mma_pitch(int n) {
+  const int p = (n + 7) / 8 * 8;
+  return (p / 8) % 2 == 1 ? p : p + 8;
+}
+
+template <typename scalar_t, int NT>
+__global__ void __launch_bounds__(kMaxThreads)
+correlation_forward_mma(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2, scalar_t* __restrict__ out,
+                        Geometry g, MmaForwardTiling t) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  constexpr int NY = kMmaNY, NP = kMmaNP, CC = kMmaCC, ROWS2 = NY + NP - 1;
+  extern __shared__ __align__(16) unsigned char smem_bytes[];
+  uint16_t* f1s = reinterpret_cast<uint16_t*>(smem_bytes);  // [NY][CC][pitch1], class q unit u at q*u1 + u
+  uint16_t* f2s = f1s + NY * CC * t.pitch1;                   // [ROWS2][CC][pitch2], window unit w <-> u = w - R
+  uint16_t* os = f1s;                                         // epilogue: [NY][NP][D][cols], after the last stage
+  const uint16_t* f1h = reinterpret_cast<const uint16_t*>(f1);
+  const uint16_t* f2h = reinterpret_cast<const uint16_t*>(f2);
+  uint16_t* outh = reinterpret_cast<uint16_t*>(out);
+  const int s2 = g.s2, e = g.d - g.P;
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
+  const int q = warp % s2, mt = warp / s2;
+  const int row1 = s2 * t.u1, row2 = s2 * t.u2;  // staged columns per channel, in global order
+  const int64_t plane = g.H * g.W, DD = int64_t(g.D) * g.D;
+  const float scale = 1.f / float(g.C);
+  const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
+  // ldmatrix lane roles: lanes 8i..8i+7 give the 8 row addresses of matrix i.
+  const int lane_row = lane & 7, lane_m8 = ((lane >> 3) & 1) * 8, lane_m16 = (lane >> 4) * 8;
+
+  for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
+    int64_t r2 = bid;
+    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
+    const int pt = int(r2 % t.n_ptiles); r2 /= t.n_ptiles;
+    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
+    const int qy = int(r2 % s2);
+    const int64_t b = r2 / s2;
+    const int x0 = xt * t.cols;
+    const int p0 = -g.R + pt * NP;
+    const int yb = qy + s2 * yt * NY;
+    const uint16_t* f1b = f1h + b * g.C * plane;
+    const uint16_t* f2b = f2h + b * g.C * plane;
+
+    float acc[NY][NP][NT][4];
+#pragma unroll
+    for (int j = 0; j < NY; ++j)
+#pragma unroll
+      for (int pl = 0; pl < NP; ++pl)
+#pragma unroll
+        for (int n = 0; n < NT; ++n)
+#pragma unroll
+          for (int r = 0; r < 4; ++r) acc[j][pl][n][r] = 0.f;
+
+    for (int c0 = 0; c0 < g.C; c0 += CC) {
+      __syncthreads();  // the previous stage (or the previous block's epilogue) is consumed
+      // Consecutive threads take consecutive global columns (coalesced) and scatter them to their class rows.
+      for (int v = threadIdx.x; v < NY * CC * row1; v += blockDim.x) {
+        const int col = v % row1, cl = (v / row1) % CC, j = v / (row1 * CC);
+        const int64_t c = c0 + cl, y1 = yb + int64_t(s2) * j + e, x1 = int64_t(x0) + e + col;
+        uint16_t val = 0;  // +0.0 in both 16-bit formats
+        if (c < g.C && y1 >= 0 && y1 < g.H && x1 >= 0 && x1 < g.W) val = f1b[c * plane + y1 * g.W + x1];
+        f1s[(j * CC + cl) * t.pitch1 + (col % s2) * t.u1 + col / s2] = val;
+      }
+      for (int v = threadIdx.x; v < ROWS2 * CC * row2; v += blockDim.x) {
+        const int col = v % row2, cl = (v / row2) % CC, m = v / (row2 * CC);
+        const int64_t c = c0 + cl, y2 = yb + e + int64_t(s2) * (p0 + m);
+        const int64_t x2 = int64_t(x0) + e - int64_t(s2) * g.R + col;
+        uint16_t val = 0;
+        if (c < g.C && y2 >= 0 && y2 < g.H && x2 >= 0 && x2 < g.W) val = f2b[c * plane + y2 * g.W + x2];
+        f2s[(m * CC + cl) * t.pitch2 + (col % s2) * t.u2 + col / s2] = val;
+      }
+      __syncthreads();
+#pragma unroll
+      for (int ks = 0; ks < CC / 16; ++ks) {
+        // A (16 units x 16 channels): matrices (units 0-7 | 8-15) x (channels 0-7 | 8-15), transposed on load.
+        uint32_t a[NY][4];
+#pragma unroll
+        for (int j = 0; j < NY; ++j)
+          ldmatrix_x4_trans(a[j], f1s + (j * CC + ks * 16 + lane_m16 + lane_row) * t.pitch1 + q * t.u1 + 16 * mt +
+                                      lane_m8);
+#pragma unroll
+        for (int m = 0; m < ROWS2; ++m) {
+          // B (16 channels x 8 units) of n-tiles n, n+1: matrices (channels 0-7 | 8-15) x (tile n | n+1).
+          const uint16_t* bp = f2s + (m * CC + ks * 16 + lane_m8 + lane_row) * t.pitch2 + q * t.u2 + 16 * mt + lane_m16;
+#pragma unroll
+          for (int n = 0; n < NT; n += 2) {
+            uint32_t bq[4];
+            if (n + 1 < NT) {
+              ldmatrix_x4_trans(bq, bp + 8 * n);
+            } else {
+              uint32_t b2[2];
+              ldmatrix_x2_trans(b2, bp + 8 * n);  // lanes 0-15's addresses: tile n only
+              bq[0] = b2[0];
+              bq[1] = b2[1];
+              bq[2] = bq[3] = 0;
+            }
+#pragma unroll
+            for (int j = 0; j < NY; ++j) {
+              const int pl = m - j;  // f2 row m pairs output row j with displacement p0 + m - j
+              if (pl < 0 || pl >= NP) continue;
+              mma_16816<scalar_t>(acc[j][pl][n], a[j], bq[0], bq[1]);
+              if (n + 1 < NT) mma_16816<scalar_t>(acc[j][pl][n + 1], a[j], bq[2], bq[3]);
+            }
+          }
+        }
+      }
+    }
+
+    // Band to shared memory. Fragment element r of lane (gq = lane/4, tq = lane%4): unit row 16*mt + gq + 8*(r/2),
+    // window unit 16*mt + 8*n + 2*tq + r%2, so o + R = 8*n + 2*tq + r%2 - gq - 8*(r/2).
+    __syncthreads();
+    const int gq = lane >> 2, tq = lane & 3;
+#pragma unroll
+    for (int j = 0; j < NY; ++j)
+#pragma unroll
+      for (int pl = 0; pl < NP; ++pl)
+#pragma unroll
+        for (int n = 0; n < NT; ++n)
+#pragma unroll
+          for (int r = 0; r < 4; ++r) {
+            const int oi = 8 * n + 2 * tq + (r & 1) - gq - 8 * (r >> 1);
+            if (oi < 0 || oi >= g.D) continue;
+            const int col = q + s2 * (16 * mt + gq + 8 * (r >> 1));
+            os[((j * NP + pl) * g.D + oi) * t.cols + col] = round_to_bits<scalar_t>(acc[j][pl][n][r] * scale);
+          }
+    __syncthreads();
+    for (int v = threadIdx.x; v < NY * NP * g.D * t.cols; v += blockDim.x) {
+      const int col = v % t.cols, oi = (v / t.cols) % g.D, pl = (v / (t.cols * g.D)) % NP;
+      const int j = v / (t.cols * g.D * NP);
+      const int p = p0 + pl;
+      const int64_t y = yb + int64_t(s2) * j, x = int64_t(x0) + col;
+      if (p > g.R || y >= g.Ho || x >= g.Wo) continue;
+      outh[((b * DD + int64_t(p + g.R) * g.D + oi) * g.Ho + y) * g.Wo + x] = os[v];
+    }
+  }
+#endif
+}
+
+// n-tiles a 16-unit m-tile's band needs, rounded up to an instantiated count; 0 when the band is too wide.
+int mma_forward_nt(const Geometry& g) {
+  const int need = int(ceil_div(16 + 2 * int64_t(g.R), 8));
+  if (need <= 3) return 3;
+  if (need <= 5) return 5;  // R <= 12: every FlowNet / PWC-Net configuration
+  return 0;
+}
+
+bool plan_forward_mma(const Geometry& g, int NT, MmaForwardTiling& t) {
+  if (NT == 0 || g.s2 > 8) return false;
+  const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
+  t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
+  t.u1 = 16 * t.mt;
+  t.u2 = 16 * (t.mt - 1) + 8 * NT;
+  t.pitch1 = mma_pitch(g.s2 * t.u1);
+  t.pitch2 = mma_pitch(g.s2 * t.u2);
+  t.cols = g.s2 * t.u1;
+  t.threads = 32 * g.s2 * t.mt;
+  const size_t stage = size_t(kMmaCC) * (kMmaNY * t.pitch1 + (kMmaNY + kMmaNP - 1) * t.pitch2);
+  const size_t band = size_t(kMmaNY) * kMmaNP * g.D * t.cols;
+  t.smem = std::max(stage, band) * sizeof(uint16_t);
+  if (t.smem > 96 * 1024) return false;
+  t.n_xtiles = ceil_div(g.Wo, t.cols);
+  t.n_ptiles = ceil_div(g.D, kMmaNP);
+  t.n_ytiles = ceil_div(class_h, kMmaNY);
+  t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
+  return true;
+}
+
+template <int NT, typename scalar_t>
+void launch_forward_mma(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
+                        const MmaForwardTiling& t, cudaStream_t stream) {
+  // Above 48 KiB of dynamic shared memory needs the opt-in; a function attribute, not a stream operation.
+  C10_CUDA_CHECK(cudaFuncSetAttribute(correlation_forward_mma<scalar_t, NT>,
+                                      cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  correlation_forward_mma<scalar_t, NT><<<grid_for(t.blocks), t.threads, t.smem, stream>>>(
+      f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// sm_80+ and a 16-bit dtype: the caller's condition for the tensor-core path.
+bool device_has_mma(const at::Tensor& t) {
+  const cudaDeviceProp* prop = at::cuda::getDeviceProperties(t.device().index());
+  return prop->major >= 8;
+}

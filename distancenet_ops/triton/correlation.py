@@ -37,6 +37,7 @@ Sizes (B, H, W and strides) are runtime arguments excluded from specialisation a
 image size neither recompiles nor re-tunes; the key is (C, D, h, the patch size and the dtypes).
 """
 
+import contextlib
 import math
 import os
 
@@ -278,6 +279,9 @@ def dot_precision(dtype: torch.dtype) -> str:
 
 def _check_supported(input1: torch.Tensor, input2: torch.Tensor) -> None:
     for name, tensor in (("input1", input1), ("input2", input2)):
+        if tensor.dim() != 4:
+            raise ValueError(f"correlation: {name} must be 4-D (batch, channels, height, width), got shape "
+                             f"{tuple(tensor.shape)}")
         if tensor.dtype == torch.float64:
             raise TypeError(f"correlation: the triton backend has no float64 kernels (Triton's dots stop at "
                             f"float32); use backend='cuda' or backend='torch' for float64 {name}")
@@ -295,15 +299,7 @@ def _check_supported(input1: torch.Tensor, input2: torch.Tensor) -> None:
 
 def _device_guard(tensor: torch.Tensor):
     # Triton launches on the current device's current stream: make the tensors' device the current one.
-    return torch.cuda.device(tensor.device) if tensor.device.type == "cuda" else _NullContext()
-
-
-class _NullContext:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
+    return torch.cuda.device(tensor.device) if tensor.device.type == "cuda" else contextlib.nullcontext()
 
 
 def _launches(tensor: torch.Tensor) -> bool:

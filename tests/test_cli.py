@@ -34,10 +34,10 @@ def test_evaluate_poses_json(kitti_shared):
 def test_bad_input_gives_one_line_and_status_2(tmp_path, capsys):
     assert main(["evaluate-poses", "--gt", str(tmp_path / "missing.txt"), "--est", str(tmp_path / "x.txt")]) == 2
     assert "distancenet evaluate-poses: error:" in capsys.readouterr().err
-    assert main(["train", "--preset", "tiny", "--data", str(tmp_path), "--run", str(tmp_path / "run"),
+    assert main(["train", "--preset", "tiny", "--data", str(tmp_path), "--run-dir", str(tmp_path / "run"),
                  "--no-progress", "--device", "cpu"]) == 2
     assert "not a usable cache" in capsys.readouterr().err
-    assert main(["train", "--preset", "tiny", "--set", "no_such_key=1", "--run", str(tmp_path / "r2")]) == 2
+    assert main(["train", "--preset", "tiny", "--set", "no_such_key=1", "--run-dir", str(tmp_path / "r2")]) == 2
     assert "unknown config key 'no_such_key'" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # argparse: unknown preset, listing the choices
         main(["train", "--preset", "nope"])
@@ -46,7 +46,7 @@ def test_bad_input_gives_one_line_and_status_2(tmp_path, capsys):
 
 def test_train_then_evaluate_through_the_cli(tmp_path, capsys):
     cache = make_tiny_cache(tmp_path)
-    common = ["--preset", "tiny", "--data", str(cache), "--run", str(tmp_path / "run"), "--epochs", "1",
+    common = ["--preset", "tiny", "--data", str(cache), "--run-dir", str(tmp_path / "run"), "--epochs", "1",
               "--micro-batch", "4", "--effective-batch", "8", "--workers", "0", "--device", "cpu", "--no-progress",
               "--set", "model=" + json.dumps(TINY_MODEL)]
     assert main(["train", *common]) == 0
@@ -58,6 +58,8 @@ def test_train_then_evaluate_through_the_cli(tmp_path, capsys):
                  "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["split"] == "synth" and report["sequences"]["all"]["windows"] == 32
+    assert main(["evaluate", str(tmp_path / "run" / "best.pt"), "--data", str(cache), "--preset", "reg"]) == 2
+    assert "holds preset 'tiny', not 'reg'" in capsys.readouterr().err
 
 
 def test_demo_config_overrides_defaults(tmp_path):

@@ -97,7 +97,7 @@ def test_resume_after_sigkill_is_bitwise_equal(tiny_cache, uninterrupted, tmp_pa
     config_file.write_text(json.dumps({k: v for k, v in tiny_config(tiny_cache).items() if k != "train_preset"}))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "models"), os.environ.get("PYTHONPATH", "")]))
     process = subprocess.Popen([sys.executable, "-m", "distancenet", "train", "--preset", "tiny", "--config",
-                                str(config_file), "--run", str(run_dir), "--checkpoint-every", "1"],
+                                str(config_file), "--run-dir", str(run_dir), "--checkpoint-every", "1"],
                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120

@@ -73,9 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="override one config key (JSON value; model.X reaches build_model), repeatable")
     train.add_argument("--data", help="cache made by `distancenet prepare`")
     train.add_argument("--split", help="paper-a, paper-b or synth")
-    train.add_argument("--run", type=Path, help="run directory to create (default runs/<preset>)")
+    # Not "--run": torchrun would take it for an abbreviation of its own --run-path.
+    train.add_argument("--run-dir", type=Path, help="run directory to create (default runs/<preset>)")
     train.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue the run in RUN_DIR where it stopped")
-    train.add_argument("--overwrite", action="store_true", help="replace the run that --run already holds")
+    train.add_argument("--overwrite", action="store_true", help="replace the run that --run-dir already holds")
     train.add_argument("--epochs", type=int)
     train.add_argument("--lr", type=float)
     train.add_argument("--micro-batch", type=_micro_batch, help="windows per forward pass, or 'auto' (CUDA)")
@@ -95,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--split", default=None, help="split (default: the one the model was trained on)")
     evaluate.add_argument("--part", default="test", help="which part of the split (default test)")
     evaluate.add_argument("--out", type=Path, help="folder for metrics.json, predictions.csv and the plots")
+    evaluate.add_argument("--preset", help="refuse a checkpoint of any other preset")
     evaluate.add_argument("--device", default="auto")
     evaluate.add_argument("--batch-size", type=int, default=32)
     evaluate.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
@@ -146,8 +148,14 @@ def cmd_train(args):
         run_dir, config = args.resume, {}
     else:
         config = _train_config(args)
-        run_dir = args.run or Path("runs") / args.preset
-    summary = train(config, run_dir, resume=args.resume is not None, overwrite=args.overwrite)
+        run_dir = args.run_dir or Path("runs") / args.preset
+    from . import distributed
+    try:
+        summary = train(config, run_dir, resume=args.resume is not None, overwrite=args.overwrite)
+    finally:
+        distributed.shutdown()  # torchrun: leave the process group cleanly on every rank
+    if os.environ.get("RANK", "0") != "0":
+        return
     print(f"finished {summary['epoch']} epochs ({summary['step']} steps); best validation RMSE "
           f"{summary['best_rmse']:.3f} m; run {run_dir}")
 
@@ -161,7 +169,7 @@ def cmd_evaluate(args):
         split = torch.load(args.checkpoint, map_location="cpu", weights_only=False)["config"]["split"] \
             if args.checkpoint.is_file() else "paper-a"
     report = evaluate(args.checkpoint, args.data, split=split, part=args.part, out=args.out, device=args.device,
-                      batch_size=args.batch_size)
+                      batch_size=args.batch_size, preset=args.preset)
     print(json.dumps(nan_to_none(report), indent=1) if args.json else format_report(report))
 
 

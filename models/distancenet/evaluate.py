@@ -85,7 +85,7 @@ def load_trained_model(checkpoint, device="cpu", preset=None):
 
 
 def evaluate(checkpoint, data, split="paper-a", part="test", out=None, device="auto", batch_size=32,
-             plot_frames=500) -> dict:
+             plot_frames=500, preset=None) -> dict:
     """Metrics of a trained model on the test sequences of `split`; writes metrics.json, predictions.csv and one
     Figure-3 plot per sequence into `out` (when given)."""
     from . import data as data_module
@@ -94,7 +94,7 @@ def evaluate(checkpoint, data, split="paper-a", part="test", out=None, device="a
     from .train import write_atomically
 
     torch_device = pick_device(device)
-    model, state = load_trained_model(checkpoint, torch_device)
+    model, state = load_trained_model(checkpoint, torch_device, preset=preset)
     cache = data_module.open_cache(data)
     parts = data_module.resolve_split(split, cache.sequences)
     if part not in parts:

@@ -220,9 +220,10 @@ def _autocast(device: torch.device, amp: str):
     return torch.autocast(device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16)
 
 
-def _log(info, *args):
+def _log(info, message):
     if info.is_main:
-        print(*args, file=sys.stderr, flush=True)
+        from tqdm import tqdm
+        tqdm.write(message, file=sys.stderr)  # above the progress bar rather than glued to its line
 
 
 def _class_balance(config, train_set):

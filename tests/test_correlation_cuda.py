@@ -82,9 +82,9 @@ def test_16bit_layouts_within_twice_torchs_own_error(dtype, layout):
     ((1, 16, 13, 50), (1, 6, 1, 3, 2)),    # s2 = 3, P < d
     ((1, 8, 7, 20), (1, 2, 1, 1, 5)),      # P > d: zero rows and columns staged
 ], ids=["flownetc", "xtiles", "s2_1", "s2_3", "pad_gt_d"])
-def test_16bit_forward_tensor_core_path(dtype, shape, config):
-    """sm_80+: the mma.sync forward against float64, within twice torch's own 16-bit error; on older GPUs the
-    same test covers the FFMA path."""
+def test_16bit_tensor_core_path(dtype, shape, config):
+    """sm_80+: the mma.sync kernels against float64, within twice the error of rounding the exact result to 16 bit
+    (fp32 accumulation, one rounding); on older GPUs the same test covers the FFMA path."""
     input1, input2 = make_inputs(shape, dtype, "cuda")
     ref = corr(input1.double(), input2.double(), config)
     out = corr(input1, input2, config)
@@ -92,6 +92,14 @@ def test_16bit_forward_tensor_core_path(dtype, shape, config):
     plain = ref.to(dtype)  # rounding the exact result once: the best any 16-bit kernel can do
     bound = 2 * max_error(plain, ref) + torch.finfo(dtype).eps * ref.abs().max().item()
     assert max_error(out, ref) <= bound
+    # backward: the mma band GEMMs (sm_80+) of both gradients against float64, same kind of bound
+    grad = torch.randn(out.shape, device="cuda").to(dtype)
+    got = grads(input1, input2, config, grad)
+    want = grads(input1.double(), input2.double(), config, grad.double())
+    for g, r in zip(got, want):
+        assert g.dtype == dtype and g.is_contiguous() and torch.isfinite(g).all()
+        bound = 2 * max_error(r.to(dtype), r) + torch.finfo(dtype).eps * r.abs().max().item()
+        assert max_error(g, r) <= bound
 
 
 def test_float16_accumulates_in_float32():

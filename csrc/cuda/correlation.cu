@@ -2,7 +2,7 @@
 //
 // Three paths, chosen on the host:
 //  * k = 1, s1 = 1, float16 / bfloat16 on sm_80+, R <= 12: tensor-core band GEMMs (mma.sync m16n8k16, fp32
-//    accumulators, one rounding), in correlation_mma.cuh, whose header states the tiling. Forward only so far.
+//    accumulators, one rounding), forward and backward, in correlation_mma.cuh, whose comments state the tiling.
 //  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float32 / float16 / bfloat16: shared-memory tiled
 //    band kernels on plain FFMA with float32 accumulation (float32-accurate; no TF32 anywhere).
 //  * everything else (any odd k, any s1, float64): simple gather kernels, one thread per output element.
@@ -585,6 +585,17 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cuda(const at::Tensor& g
   const auto f2 = input2.contiguous();
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda", [&] {
+    if constexpr (std::is_same_v<scalar_t, at::Half> || std::is_same_v<scalar_t, at::BFloat16>) {
+      if (g.k == 1 && g.s1 == 1 && device_has_mma(f1)) {
+        const int KS = mma_backward_ks(g);
+        MmaBackwardTiling t;
+        if (plan_backward_mma(g, KS, t)) {
+          if (KS == 2) launch_backward_mma<2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+          else launch_backward_mma<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+          return;
+        }
+      }
+    }
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (g.k == 1 && g.s1 == 1) {
         const int TO = pick_to(g.D);

@@ -265,3 +265,189 @@ bool device_has_mma(const at::Tensor& t) {
   const cudaDeviceProp* prop = at::cuda::getDeviceProperties(t.device().index());
   return prop->major >= 8;
 }
+
+// ---- backward ---------------------------------------------------------------------------------------------------
+// Both gradients are, per input row Y and vertical displacement p, a band matrix times the other input's row:
+//   grad1[Xu, c] += sum_w G[u, w] * f2[c, Y + p*s2, Xw],  G[u, w] = g[(p, o = w - R - u), Y - e, Xu - e]
+//   grad2[Xu, c] += sum_w G[u, w] * f1[c, Y - p*s2, Xw],  G[u, w] = g[(p, o = u - w + R), Y - e - p*s2, Xw - e]
+// with Xu = X0 + q + s2*u (the written columns) and Xw = X0 + q + s2*(w - R) (the other input's window), so
+// with kk = w - 16*mt and i = u - 16*mt, kk - i lies in [0, 2R]: a 16 x K band (K = 16*KS >= 16 + 2R) per m-tile,
+// zeros elsewhere.
+//  * block: NY input rows of one class (Y = yb + s2*j), CB channels, 32 * s2 * MT threads; warp (q, mt) owns
+//    the 16 x CB gradient tiles of m-tile mt, class q, for its NY rows in fp32 registers.
+//  * it walks the other input's rows m (row yb + s2*(m - R)); each staged row window (CB channels, [c][q][w]:
+//    k-contiguous, so B fragments come from plain ldmatrix) serves the NY pairs (j, p) that meet it, each with its
+//    own band A built in shared memory from one row of g ([i][kk], row-major ldmatrix). Rows outside the image
+//    are skipped (block-uniform). Every element is summed by one thread in a fixed order: deterministic.
+// Bound: L2 -> SM traffic (the other input's rows once per NY rows and channel tile, g once per channel tile:
+// ~1 GB per gradient at FlowNetC, batch 36) and the mma work (band fill 2R+1 of K: 44 %).
+
+constexpr int kMmaBwdNY = 2;   // input rows of one class per block
+constexpr int kMmaBwdCB = 64;  // channels per block (8 n-tiles)
+
+struct MmaBackwardTiling {
+  int mt, u2, pitch2, pitch_a, cols, threads;
+  int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
+  size_t smem, b_bytes;  // the A bands start at b_bytes
+};
+
+template <typename scalar_t, int KS, bool kGrad2>
+__global__ void __launch_bounds__(kMaxThreads)
+correlation_backward_mma(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
+                         scalar_t* __restrict__ out, Geometry g, MmaBackwardTiling t) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  constexpr int NY = kMmaBwdNY, CB = kMmaBwdCB;
+  extern __shared__ __align__(16) unsigned char smem_bytes[];
+  uint16_t* fs = reinterpret_cast<uint16_t*>(smem_bytes);               // [CB][pitch2]: class q unit w at q*u2 + w
+  uint16_t* as = reinterpret_cast<uint16_t*>(smem_bytes + t.b_bytes);   // [NY][s2*mt][16][pitch_a]
+  uint16_t* os = fs;                                                     // epilogue: [NY][CB][cols]
+  const uint16_t* gh = reinterpret_cast<const uint16_t*>(grad);
+  const uint16_t* oh = reinterpret_cast<const uint16_t*>(other);
+  uint16_t* outh = reinterpret_cast<uint16_t*>(out);
+  const int s2 = g.s2, e = g.d - g.P;
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
+  const int q = warp % s2, mt = warp / s2;
+  const int row2 = s2 * t.u2, a_tiles = s2 * t.mt;
+  const int a_elems = NY * a_tiles * 16 * t.pitch_a;
+  const int64_t plane = g.H * g.W, oplane = g.Ho * g.Wo;
+  const float scale = 1.f / float(g.C);
+  const int64_t total = g.B * s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
+  const int lane_row = lane & 7, lane_m8 = ((lane >> 3) & 1) * 8, lane_m16 = (lane >> 4) * 8;
+
+  for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
+    int64_t r2 = bid;
+    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
+    const int ct = int(r2 % t.n_ctiles); r2 /= t.n_ctiles;
+    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
+    const int qy = int(r2 % s2);
+    const int64_t b = r2 / s2;
+    const int X0 = xt * t.cols, c0 = ct * CB, yb = qy + s2 * yt * NY;
+    const uint16_t* ob = oh + b * g.C * plane;
+    const uint16_t* gb = gh + b * int64_t(g.D) * g.D * oplane;
+
+    __syncthreads();  // the previous block's epilogue is consumed
+    for (int v = threadIdx.x; v < a_elems; v += blockDim.x) as[v] = 0;  // off-band entries stay zero
+
+    float acc[NY][CB / 8][4];
+#pragma unroll
+    for (int j = 0; j < NY; ++j)
+#pragma unroll
+      for (int n = 0; n < CB / 8; ++n)
+#pragma unroll
+        for (int r = 0; r < 4; ++r) acc[j][n][r] = 0.f;
+
+    for (int m = 0; m < NY + 2 * g.R; ++m) {
+      const int64_t y_other = yb + int64_t(s2) * (m - g.R);
+      if (y_other < 0 || y_other >= g.H) continue;  // block-uniform: the barriers stay matched
+      __syncthreads();  // the previous row's stage is consumed
+      for (int v = threadIdx.x; v < CB * row2; v += blockDim.x) {
+        const int col = v % row2, cl = v / row2;
+        const int64_t c = c0 + cl, xw = int64_t(X0) - int64_t(s2) * g.R + col;
+        uint16_t val = 0;
+        if (c < g.C && xw >= 0 && xw < g.W) val = ob[c * plane + y_other * g.W + xw];
+        fs[cl * t.pitch2 + (col % s2) * t.u2 + col / s2] = val;
+      }
+      // The band of pair (j, p): row i = u - 16*mt, kk = w - 16*mt = i + oi (grad1) or i - oi + 2R (grad2).
+      for (int v = threadIdx.x; v < NY * g.D * t.cols; v += blockDim.x) {
+        const int col = v % t.cols, oi = (v / t.cols) % g.D, j = v / (t.cols * g.D);
+        const int p = kGrad2 ? j + g.R - m : m - g.R - j;
+        const int u = col / s2, qq = col % s2, i = u % 16, mm = u / 16;
+        const int kk = kGrad2 ? i - oi + 2 * g.R : i + oi;
+        const int64_t Y = yb + int64_t(s2) * j;
+        const int64_t yg = (kGrad2 ? Y - int64_t(p) * s2 : Y) - e;
+        const int64_t xg = int64_t(X0) + col + (kGrad2 ? int64_t(s2) * (g.R - oi) : 0) - e;
+        uint16_t val = 0;
+        if (p >= -g.R && p <= g.R && Y < g.H && yg >= 0 && yg < g.Ho && xg >= 0 && xg < g.Wo)
+          val = gb[(int64_t(p + g.R) * g.D + oi) * oplane + yg * g.Wo + xg];
+        as[((j * a_tiles + mm * s2 + qq) * 16 + i) * t.pitch_a + kk] = val;
+      }
+      __syncthreads();
+#pragma unroll
+      for (int ks = 0; ks < KS; ++ks) {
+        // A (16 rows x 16 k): matrices (rows 0-7 | 8-15) x (k 0-7 | 8-15); B (16 k x 8 channels) of n-tiles n, n+1:
+        // matrices (k 0-7 | 8-15) x (tile n | n+1), stored channel-major so no transpose.
+        uint32_t a[NY][4];
+#pragma unroll
+        for (int j = 0; j < NY; ++j)
+          ldmatrix_x4(a[j], as + ((j * a_tiles + mt * s2 + q) * 16 + lane_m8 + lane_row) * t.pitch_a + ks * 16 +
+                                lane_m16);
+        const uint16_t* bp = fs + (lane_m16 + lane_row) * t.pitch2 + q * t.u2 + 16 * mt + ks * 16 + lane_m8;
+#pragma unroll
+        for (int n = 0; n < CB / 8; n += 2) {
+          uint32_t bq[4];
+          ldmatrix_x4(bq, bp + 8 * n * t.pitch2);
+#pragma unroll
+          for (int j = 0; j < NY; ++j) {
+            mma_16816<scalar_t>(acc[j][n], a[j], bq[0], bq[1]);
+            mma_16816<scalar_t>(acc[j][n + 1], a[j], bq[2], bq[3]);
+          }
+        }
+      }
+    }
+
+    // Tiles to shared memory (rounded once), then contiguous runs along x of one channel row.
+    // Fragment element r of lane (gq, tq): row i = gq + 8*(r/2), channel 8*n + 2*tq + r%2.
+    __syncthreads();
+    const int gq = lane >> 2, tq = lane & 3;
+#pragma unroll
+    for (int j = 0; j < NY; ++j)
+#pragma unroll
+      for (int n = 0; n < CB / 8; ++n)
+#pragma unroll
+        for (int r = 0; r < 4; ++r) {
+          const int col = q + s2 * (16 * mt + gq + 8 * (r >> 1));
+          os[(j * CB + 8 * n + 2 * tq + (r & 1)) * t.cols + col] = round_to_bits<scalar_t>(acc[j][n][r] * scale);
+        }
+    __syncthreads();
+    for (int v = threadIdx.x; v < NY * CB * t.cols; v += blockDim.x) {
+      const int col = v % t.cols, cl = (v / t.cols) % CB, j = v / (t.cols * CB);
+      const int64_t c = c0 + cl, Y = yb + int64_t(s2) * j, X = int64_t(X0) + col;
+      if (c >= g.C || Y >= g.H || X >= g.W) continue;
+      outh[(b * g.C + c) * plane + Y * g.W + X] = os[v];
+    }
+  }
+#endif
+}
+
+// k-steps of 16 a band of 16 + 2R window units needs; 0 when too wide for the instantiated ones.
+int mma_backward_ks(const Geometry& g) {
+  const int64_t need = ceil_div(16 + 2 * int64_t(g.R), 16);
+  return need <= 2 ? 2 : need <= 3 ? 3 : 0;
+}
+
+bool plan_backward_mma(const Geometry& g, int KS, MmaBackwardTiling& t) {
+  if (KS == 0 || g.s2 > 8) return false;
+  const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
+  t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
+  t.u2 = 16 * (t.mt - 1) + 16 * KS;
+  t.pitch2 = mma_pitch(g.s2 * t.u2);
+  t.pitch_a = mma_pitch(16 * KS);
+  t.cols = g.s2 * 16 * t.mt;
+  t.threads = 32 * g.s2 * t.mt;
+  t.b_bytes = size_t(kMmaBwdCB) * t.pitch2 * sizeof(uint16_t);
+  const size_t a_bytes = size_t(kMmaBwdNY) * g.s2 * t.mt * 16 * t.pitch_a * sizeof(uint16_t);
+  const size_t out_bytes = size_t(kMmaBwdNY) * kMmaBwdCB * t.cols * sizeof(uint16_t);
+  // the epilogue tile may overlay the A bands: every block zeroes them again before its first row
+  t.smem = std::max(t.b_bytes + a_bytes, out_bytes);
+  if (t.smem > 96 * 1024) return false;
+  t.n_xtiles = ceil_div(g.W, t.cols);
+  t.n_ctiles = ceil_div(g.C, kMmaBwdCB);
+  t.n_ytiles = ceil_div(class_h, kMmaBwdNY);
+  t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
+  return true;
+}
+
+template <int KS, typename scalar_t>
+void launch_backward_mma(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2, at::Tensor& grad1,
+                         at::Tensor& grad2, const Geometry& g, const MmaBackwardTiling& t, cudaStream_t stream) {
+  C10_CUDA_CHECK(cudaFuncSetAttribute(correlation_backward_mma<scalar_t, KS, false>,
+                                      cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  C10_CUDA_CHECK(cudaFuncSetAttribute(correlation_backward_mma<scalar_t, KS, true>,
+                                      cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  correlation_backward_mma<scalar_t, KS, false><<<grid_for(t.blocks), t.threads, t.smem, stream>>>(
+      grad.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(), grad1.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  correlation_backward_mma<scalar_t, KS, true><<<grid_for(t.blocks), t.threads, t.smem, stream>>>(
+      grad.const_data_ptr<scalar_t>(), f1.const_data_ptr<scalar_t>(), grad2.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}

@@ -217,6 +217,8 @@ correlation_forward_mma(const scalar_t* __restrict__ f1, const scalar_t* __restr
       outh[((b * DD + int64_t(p + g.R) * g.D + oi) * g.Ho + y) * g.Wo + x] = os[v];
     }
   }
+#elif defined(__CUDA_ARCH__)
+  __trap();  // built only for pre-sm_80 code yet run on an sm_80+ GPU (JIT from old PTX): fail loudly, not silently
 #endif
 }
 
@@ -406,6 +408,8 @@ correlation_backward_mma(const scalar_t* __restrict__ grad, const scalar_t* __re
       outh[(b * g.C + c) * plane + Y * g.W + X] = os[v];
     }
   }
+#elif defined(__CUDA_ARCH__)
+  __trap();  // see correlation_forward_mma
 #endif
 }
 

@@ -57,13 +57,19 @@ PRESETS = {
     "flownets": _variant(preset="flownets", encoder="flownets",
                          widths={k: v for k, v in FLOWNET_WIDTHS.items() if k != "conv_redir"},
                          frozen=["conv1", "conv2", "conv3", "conv3_1"]),
-    # Same structure, small enough to train on a CPU; the demo's learnability settings are tuned separately.
+    # Same structure, small enough to train on a CPU; tuned for the demo by the synth teammate (configs/demo.json
+    # also sets input_size [48, 128] to match the synthetic images). BatchNorm: GroupNorm over the 2x4 / 1x2 maps of
+    # conv5/conv6 normalises away the per-window magnitude that carries the distance (with it nothing was learnt).
+    # Correlation d=4 at stride 1 on the stride-8 conv3 maps covers the ground flow at 14 m/s (<= 2.3 feature pixels
+    # at the bottom rows). A 2-channel conv_redir and narrow widths leave little room to memorise the training
+    # sequences' appearance (the wider default fitted them and lost to a constant on held-out sequences).
+    # final_states: both LSTM directions have seen all 9 pairs.
     "tiny": _variant(
         preset="tiny", input_size=[64, 192],
-        widths={"conv1": 16, "conv2": 32, "conv3": 64, "conv_redir": 16, "conv3_1": 64, "conv4": 96,
-                "conv4_1": 96, "conv5": 128, "conv5_1": 128, "conv6": 128, "conv6_1": 128},
-        norm="group", corr_max_displacement=4, corr_stride2=1, pool="avg", lstm_hidden=64, dropout=0.1,
-        frozen=[]),
+        widths={"conv1": 16, "conv2": 32, "conv3": 32, "conv_redir": 2, "conv3_1": 32, "conv4": 32,
+                "conv4_1": 32, "conv5": 32, "conv5_1": 32, "conv6": 32, "conv6_1": 32},
+        norm="batch", corr_max_displacement=4, corr_stride2=1, pool="avg", lstm_hidden=32, dropout=0.3,
+        readout="final_states", frozen=[]),
 }
 
 ENCODERS = ("flownetc", "flownets")

@@ -76,6 +76,9 @@ else:
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 128}, num_warps=8, num_stages=2),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 128}, num_warps=4, num_stages=3),
     ]
+    if os.environ.get("DISTANCENET_OPS_TRITON_AUTOTUNE", "1") == "0":
+        # Test runs on a GPU compile each new configuration once instead of once per candidate block shape.
+        _FORWARD_CONFIGS, _BACKWARD_CONFIGS = _FORWARD_CONFIGS[:1], _BACKWARD_CONFIGS[:1]
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
 _TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2"]
 _SIZE_ARGS = ["C", "H", "W", "Ho", "Wo"]

@@ -5,7 +5,8 @@
     python benchmarks/bench_correlation.py --quick --backends cpu,torch
 
 Prints a table and appends one CSV row per measurement to benchmarks/results/correlation.csv (--csv PATH).
-Every backend is first checked against the `torch` backend on the benchmark's own inputs; a mismatch aborts.
+Every backend is first checked against the `torch` backend on the benchmark's own inputs; one that does not match
+is reported and not timed (the others still are).
 
 FLOPs: 2*B*C*D*D*Ho*Wo for the forward, twice that for the backward. The floor is what the device measured in the
 same run allows: on a GPU max(minimum bytes / copy bandwidth, FLOPs / matmul rate of the unit the backend uses),
@@ -32,14 +33,17 @@ import distancenet_ops
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CSV = ROOT / "benchmarks" / "results" / "correlation.csv"
 COLUMNS = ["op", "backend", "pass", "shape", "dtype", "median_ms", "gflops_achieved", "floor_ms",
-           "fraction_of_floor", "speedup_vs_torch", "device", "torch", "cuda", "git_sha", "date"]
+           "fraction_of_floor", "speedup_vs_torch", "speedup_vs_peer", "device", "torch", "cuda", "git_sha", "date"]
 FLOWNETC = dict(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
 PEER = "spatial_correlation_sampler"
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "float64": torch.float64}
 # Which GPU unit each backend's inner product runs on, to pick the matmul rate of its floor. The CUDA kernel and
 # the peer are FMA (CUDA-core) kernels; the Triton kernel uses tl.dot (TF32 for float32, tensor cores for 16-bit);
 # the torch backend is cuBLAS bmm, TF32 only if the user enabled it.
+# The arithmetic unit each backend's kernels use on a GPU, which sets its floor: the cuda backend runs float32 on
+# FFMA and 16-bit inputs on mma.sync tensor cores; Triton's tl.dot is always on tensor cores (float32 as 3xTF32).
 GPU_UNIT = {"cuda": "ffma", PEER: "ffma", "triton": "tensor", "torch": "cublas"}
+TENSOR_CORES_FOR_16BIT = {"cuda"}
 
 
 def parse_args(argv=None):
@@ -176,6 +180,8 @@ def matmul_rate(backend, dtype, ceiling):
     if dtype == torch.float64:
         return ceiling["ffma"] / 2  # no float64 matmul measured; FP64 FMA units are at most this fast
     unit = GPU_UNIT.get(backend, "ffma")
+    if backend in TENSOR_CORES_FOR_16BIT and dtype in (torch.bfloat16, torch.float16):
+        unit = "tensor"
     if dtype in (torch.bfloat16, torch.float16) and unit in ("tensor", "cublas"):
         return ceiling["bfloat16" if dtype == torch.bfloat16 else "float16"]
     if unit == "tensor" or (unit == "cublas" and torch.backends.cuda.matmul.allow_tf32):
@@ -278,7 +284,8 @@ def time_pass(forward, pass_name, pairs, device, repeats, warmup):
 # ---- verification ---------------------------------------------------------------------------------------------
 
 def verify(backend, forward, pairs, dtype, passes, shape):
-    """Abort unless the backend's output (and gradients, when timed) match the torch backend's on these inputs."""
+    """None if the backend's output (and gradients, when timed) match the torch backend's on these inputs, else
+    what does not."""
     a, b = (t.detach().clone().requires_grad_(True) for t in pairs[0])
     ra, rb = (t.detach().clone().requires_grad_(True) for t in pairs[0])
     out = as_ours(backend, forward(a, b), shape)
@@ -293,8 +300,9 @@ def verify(backend, forward, pairs, dtype, passes, shape):
         error = (got.double() - want.double()).abs().max().item()
         bound = relative * want.double().abs().max().item() + 1e-30
         if not error <= bound:  # also catches NaN
-            sys.exit(f"bench_correlation: backend {backend!r} does not match the torch backend ({what}, shape "
-                     f"{shape}, {dtype}): max abs error {error:.3g} > {bound:.3g}; not timing a wrong kernel")
+            return (f"backend {backend!r} does not match the torch backend ({what}, shape {shape}, {dtype}): "
+                    f"max abs error {error:.3g} > {bound:.3g}; not timing a wrong kernel")
+    return None
 
 
 # ---- report ---------------------------------------------------------------------------------------------------
@@ -339,9 +347,13 @@ def append_csv(path, rows):
         raise
 
 
+def ratio(times, key, seconds):
+    return f"{times[key] / seconds:.2f}" if key in times else ""
+
+
 def print_table(rows):
     header = ["backend", "pass", "shape", "dtype", "median_ms", "gflops_achieved", "floor_ms", "fraction_of_floor",
-              "speedup_vs_torch"]
+              "speedup_vs_torch", "speedup_vs_peer"]
     widths = [max(len(h), *(len(str(r[h])) for r in rows)) for h in header]
     print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
     for r in rows:
@@ -372,7 +384,10 @@ def main(argv=None):
                 if backend == PEER and dtype not in (torch.float32, torch.float64):
                     continue  # the peer has no 16-bit kernels
                 forward = make_forward(backend, shape)
-                verify(backend, forward, pairs, dtype, passes, shape)
+                mismatch = verify(backend, forward, pairs, dtype, passes, shape)
+                if mismatch:
+                    print(f"  MISMATCH: {mismatch}", flush=True)
+                    continue
                 for pass_name in passes:
                     seconds = time_pass(forward, pass_name, pairs, device, repeats, warmup)
                     flops, nbytes = work(shape, dtype, pass_name)
@@ -380,13 +395,14 @@ def main(argv=None):
                     if "bandwidth" in ceiling:
                         floor = max(floor, nbytes / ceiling["bandwidth"])
                     key = (pass_name, shape, dtype)
-                    if backend == "torch":
-                        torch_ms[key] = seconds
+                    if backend in ("torch", PEER):
+                        torch_ms[(backend,) + key] = seconds
                     rows.append(dict(common, backend=backend, **{"pass": pass_name},
                                      shape="x".join(map(str, shape)), dtype=str(dtype).replace("torch.", ""),
                                      median_ms=f"{seconds * 1e3:.3f}", gflops_achieved=f"{flops / seconds / 1e9:.1f}",
                                      floor_ms=f"{floor * 1e3:.3f}", fraction_of_floor=f"{floor / seconds:.3f}",
-                                     speedup_vs_torch=f"{torch_ms[key] / seconds:.2f}" if key in torch_ms else ""))
+                                     speedup_vs_torch=ratio(torch_ms, ("torch",) + key, seconds),
+                                     speedup_vs_peer=ratio(torch_ms, (PEER,) + key, seconds)))
                     print(f"  {backend:>28} {pass_name:<17} {rows[-1]['shape']:<14} {rows[-1]['dtype']:<9}"
                           f" {rows[-1]['median_ms']:>9} ms", flush=True)
     print()

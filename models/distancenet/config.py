@@ -26,6 +26,9 @@ PAPER = {
     "lr": 1e-4,
     "betas": [0.9, 0.999],
     "weight_decay": 1e-3,
+    "lr_schedule": "constant",  # "constant" (the paper's) or "onecycle": linear warm-up to lr over lr_warmup of
+                                # the optimizer steps, then cosine annealing to lr/25/1e4 (per optimizer step)
+    "lr_warmup": 0.3,           # onecycle only: the fraction of all optimizer steps spent warming up
     "effective_batch": 512,
     "micro_batch": "auto",      # an int, or "auto": fitted to the GPU's memory on the first step
     "lstm_clip": 1.0,           # max gradient norm of the LSTM parameters (None: no clipping)
@@ -56,6 +59,7 @@ TRAIN_PRESETS = {
 }
 
 AMP_MODES = ("none", "bf16", "fp16")
+LR_SCHEDULES = ("constant", "onecycle")
 
 
 def preset_config(name: str) -> dict:
@@ -136,6 +140,12 @@ def validate(config: dict) -> None:
             raise ValueError(f"{key} must be a positive integer, got {config[key]!r}")
     if not 0.0 <= float(config["flip_prob"]) <= 1.0:
         raise ValueError(f"flip_prob must lie in [0, 1], got {config['flip_prob']!r}")
+    # .get: runs saved before these keys existed trained with a constant learning rate
+    if config.get("lr_schedule", "constant") not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {config['lr_schedule']!r}")
+    warmup = config.get("lr_warmup", PAPER["lr_warmup"])
+    if isinstance(warmup, bool) or not isinstance(warmup, (int, float)) or not 0.0 < warmup < 1.0:
+        raise ValueError(f"lr_warmup must be a fraction of the optimizer steps in (0, 1), got {warmup!r}")
     if config["optimizer"] != "adam":
         raise ValueError(f"optimizer: only 'adam' (the paper's) is implemented, got {config['optimizer']!r}")
     if not isinstance(config["model"], dict):

@@ -38,6 +38,16 @@ def layer_names(variant: str):
     return tuple(name for name, _, _ in (FLOWNETC_LAYERS if variant == "flownetc" else FLOWNETS_LAYERS))
 
 
+def layer_specs(trunk_strides=(2, 2, 2)) -> dict:
+    """{name: (kernel, stride)} of the FlowNetC layers with conv1..conv3's strides replaced by `trunk_strides`.
+    FlowNet's (2, 2, 2) puts the correlation at 1/8 of the image; on small images a stride of 1 somewhere in the
+    trunk keeps the ground flow between frames at more than a pixel of the correlated maps."""
+    specs = {name: (kernel, stride) for name, kernel, stride in FLOWNETC_LAYERS}
+    for name, stride in zip(TRUNK, trunk_strides):
+        specs[name] = (specs[name][0], int(stride))
+    return specs
+
+
 def conv_output_size(size: int, kernel: int, stride: int) -> int:
     """Output size of a conv with FlowNet's padding (k-1)/2."""
     return (size + 2 * ((kernel - 1) // 2) - kernel) // stride + 1
@@ -66,12 +76,14 @@ class FlowNetEncoder(nn.Module):
     """
 
     def __init__(self, variant="flownetc", widths=None, input_size=(256, 768), norm="none",
-                 corr_max_displacement=20, corr_stride2=2, corr_backend="auto", channels_last=False):
+                 corr_max_displacement=20, corr_stride2=2, corr_backend="auto", channels_last=False,
+                 trunk_strides=(2, 2, 2)):
         super().__init__()
         self.variant = variant
         self.channels_last = channels_last
         self.layer_order = layer_names(variant)
-        specs = {name: (kernel, stride) for name, kernel, stride in FLOWNETC_LAYERS}
+        specs = layer_specs(trunk_strides)
+        self.specs = specs
         in_channels = {"conv1": 3 if variant == "flownetc" else 6}
         previous = "conv1"
         for name in self.layer_order[1:]:

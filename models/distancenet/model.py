@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from . import losses, ordinal
-from .encoder import FLOWNETC_LAYERS, TRUNK, FlowNetEncoder, conv_output_size
+from .encoder import TRUNK, FlowNetEncoder, conv_output_size
 from .presets import resolve_config
 from .recurrent import TraveledDistanceRNN, pool_features
 
@@ -26,7 +26,8 @@ class DistanceNet(nn.Module):
         self.register_buffer("_mean", torch.tensor(self.input_mean).view(3, 1, 1), persistent=False)
         self.encoder = FlowNetEncoder(
             config["encoder"], config["widths"], self.input_size, config["norm"], config["corr_max_displacement"],
-            config["corr_stride2"], config["corr_backend"], config["channels_last"])
+            config["corr_stride2"], config["corr_backend"], config["channels_last"],
+            trunk_strides=config["trunk_strides"])
         channels, height, width = self.encoder.output_shape
         in_features = channels * height * width if config["pool"] == "flatten" else channels
         self.rnn = TraveledDistanceRNN(in_features, config["lstm_hidden"], config["lstm_layers"],
@@ -77,9 +78,10 @@ class DistanceNet(nn.Module):
         summary = self.rnn(pool_features(features, self.config["pool"]))
         return self.head(summary)
 
-    def decode(self, logits: torch.Tensor, threshold: float = 0.5, mode: str = "leading") -> torch.Tensor:
-        """Logits -> distances in metres (N,): ordinal decoding of sigmoid(logits) (see ordinal.decode), or the
-        regressed value for the "mse" variant."""
+    def decode(self, logits: torch.Tensor, threshold: float = 0.5, mode=None) -> torch.Tensor:
+        """Logits -> distances in metres (N,): ordinal decoding of sigmoid(logits) (see ordinal.decode; mode None:
+        the config's `decode`), or the regressed value for the "mse" variant."""
+        mode = self.config["decode"] if mode is None else mode
         if self.config["loss"] == "mse":
             return logits[..., 0]
         return ordinal.decode(torch.sigmoid(logits), threshold, mode, self.config["d_max"])
@@ -128,7 +130,7 @@ def count_flops(model: DistanceNet, naive: bool = False) -> dict:
     config, encoder = model.config, model.encoder
     frames, pairs = model.num_frames, model.num_frames - 1
     height, width = model.input_size
-    specs = {name: (kernel, stride) for name, kernel, stride in FLOWNETC_LAYERS}
+    specs = encoder.specs
     trunk_images = 2 * pairs if naive else frames
     order = encoder.layer_order
 

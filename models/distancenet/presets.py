@@ -22,6 +22,7 @@ _PAPER = {
     "num_frames": 10,               # 10 frames -> 9 pairs, one per LSTM step (paper Sec. 3)
     "input_mean": [0.411, 0.432, 0.45],  # RGB mean subtracted from [0, 1] images (paper Sec. 3.1)
     "widths": dict(FLOWNET_WIDTHS),
+    "trunk_strides": [2, 2, 2],     # strides of conv1, conv2, conv3 (FlowNet: 2, 2, 2 -> correlation at 1/8)
     "norm": "none",                 # "none" (FlowNet), "batch" or "group" after every conv
     "corr_max_displacement": 20,    # FlowNetC: k=1, d=20, s1=1, s2=2, padding d -> 441 channels
     "corr_stride2": 2,
@@ -38,6 +39,8 @@ _PAPER = {
     "d_max": 15.5,                  # metres; d_step = d_max / K = 0.1 m
     "loss": "focal",                # "focal", "bce" (ordinal) or "mse" (regression of one output)
     "focal_gamma": 2.0,
+    "decode": "leading",            # default ordinal decoding (ordinal.decode): "leading" ones (paper Sec. 3.3),
+                                    # "count" or "expected" (d_step * sum of the sigmoids)
     "frozen": ["conv1", "conv2", "conv3", "conv_redir", "conv3_1"],  # pretrained FlowNetC layers kept fixed
 }
 
@@ -75,6 +78,7 @@ PRESETS = {
 ENCODERS = ("flownetc", "flownets")
 NORMS = ("none", "batch", "group")
 POOLS = ("flatten", "avg")
+DECODES = ("leading", "count", "expected")  # ordinal.DECODE_MODES
 LOSSES = ("focal", "bce", "mse")
 READOUTS = ("last", "final_states")
 
@@ -113,7 +117,7 @@ def _validate(config):
     from .encoder import layer_names  # the layer list depends on the encoder variant
 
     for key, choices in (("encoder", ENCODERS), ("norm", NORMS), ("pool", POOLS), ("loss", LOSSES),
-                         ("readout", READOUTS)):
+                         ("readout", READOUTS), ("decode", DECODES)):
         _choice(config, key, choices)
     for key in ("num_frames", "lstm_hidden", "lstm_layers", "num_outputs", "corr_stride2"):
         _positive_int(config, key)
@@ -126,6 +130,12 @@ def _validate(config):
     if len(config["input_mean"]) != 3:
         raise ValueError(f"build_model: input_mean must be 3 floats (R, G, B), got {config['input_mean']!r}")
     config["input_mean"] = [float(m) for m in config["input_mean"]]
+    strides = config["trunk_strides"]
+    if (not isinstance(strides, (list, tuple)) or len(strides) != 3
+            or any(isinstance(s, bool) or not isinstance(s, int) or s not in (1, 2) for s in strides)):
+        raise ValueError(f"build_model: trunk_strides must be 3 strides (conv1, conv2, conv3), each 1 or 2, "
+                         f"got {strides!r}")
+    config["trunk_strides"] = [int(s) for s in strides]
     layers = layer_names(config["encoder"])
     if sorted(config["widths"]) != sorted(layers):
         raise ValueError(f"build_model: widths must give the channels of exactly the layers {list(layers)}, "

@@ -4,7 +4,7 @@ Run directory (only rank 0 writes; every file is written to a temporary name and
   run.json     the marker: which run this is and its status; written first, so a directory without it is no run
   config.json  the resolved training config
   metrics.csv  one row per epoch (and TensorBoard events under tensorboard/ where tensorboard is importable)
-  last.pt      model, optimizer, scaler, epoch, step, sampler position, RNG states, config, preset
+  last.pt      model, optimizer, scaler, lr scheduler, epoch, step, sampler position, RNG states, config, preset
   best.pt      the weights with the lowest validation RMSE
 
 Exact resumption: the epoch's order of windows comes from DistributedSampler(seed, epoch) and the flips from
@@ -209,6 +209,21 @@ def _smaller(size: int, per_rank_batch: int) -> int:
 # ----------------------------------------------------------------------------------------------------------------
 # Training
 
+def lr_scheduler(optimizer, config: dict, total_steps: int):
+    """The config's learning-rate schedule, stepped once per optimizer step; None for a constant rate (the paper).
+
+    "onecycle" (Smith & Topin, 2018): linear warm-up from lr/25 to lr over the first `lr_warmup` of the steps,
+    then cosine annealing to lr/25/1e4. A short run from scratch tolerates a higher peak rate after a warm-up, and
+    the annealed end settles the weights. Adam's betas stay fixed (no momentum cycling).
+    """
+    schedule = config.get("lr_schedule", "constant")
+    if schedule == "constant":
+        return None
+    return torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=config["lr"], total_steps=max(total_steps, 1), pct_start=float(config["lr_warmup"]),
+        anneal_strategy="cos", div_factor=25.0, final_div_factor=1e4, cycle_momentum=False)
+
+
 def _lstm_parameters(model: nn.Module):
     return [p for module in model.modules() if isinstance(module, nn.LSTM)
             for p in module.parameters() if p.requires_grad]
@@ -371,11 +386,14 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
     windows_per_rank = len(sampler)
     steps_per_epoch = math.ceil(windows_per_rank / group_size)
 
+    scheduler = lr_scheduler(optimizer, config, config["epochs"] * steps_per_epoch)
     epoch, position, step, best_rmse, rows = 0, 0, 0, math.inf, []
     if state is not None:
         core.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scaler.load_state_dict(state["scaler"])
+        if scheduler is not None:
+            scheduler.load_state_dict(state["scheduler"])
         epoch, position, step, best_rmse = state["epoch"], state["position"], state["step"], state["best_rmse"]
         set_rng_state(state["rng"][info.rank])
         rows = read_metrics_rows(run_dir / "metrics.csv", step)
@@ -410,6 +428,7 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
             return
         save_atomically({
             "model": core.state_dict(), "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
+            "scheduler": scheduler.state_dict() if scheduler is not None else None,
             "epoch": epoch_done, "position": position_now, "step": step, "best_rmse": best_rmse,
             "micro_batch": micro, "world_size": info.world_size, "rng": states, "config": config,
             "preset": config["preset"], "model_config": getattr(core, "config", {}),
@@ -461,6 +480,8 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
                     nn.utils.clip_grad_norm_(lstm_parameters, config["lstm_clip"])
                 scaler.step(optimizer)
                 scaler.update()
+                if scheduler is not None:
+                    scheduler.step()
                 optimizer.zero_grad(set_to_none=True)
                 step += 1
                 rate = seen * info.world_size / max(time.perf_counter() - started, 1e-9)

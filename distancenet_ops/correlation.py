@@ -14,6 +14,7 @@ from pathlib import Path
 import torch
 
 from . import _backends
+from ._autograd import register_correlation_autograd
 from ._params import CorrelationParams, check_inputs, check_params
 from . import reference
 
@@ -66,17 +67,7 @@ if _C is not None:
         return torch.empty_like(input1, memory_format=torch.contiguous_format), \
             torch.empty_like(input2, memory_format=torch.contiguous_format)
 
-    def _setup_context(ctx, inputs, output):
-        input1, input2, *args = inputs
-        ctx.save_for_backward(input1, input2)
-        ctx.args = args
-
-    def _backward(ctx, grad_output):
-        input1, input2 = ctx.saved_tensors
-        grad1, grad2 = torch.ops.distancenet_ops.correlation_backward(grad_output, input1, input2, *ctx.args)
-        return grad1, grad2, None, None, None, None, None
-
-    torch.library.register_autograd(_OP_NAME, _backward, setup_context=_setup_context)
+    register_correlation_autograd(_OP_NAME, torch.ops.distancenet_ops.correlation_backward)
 
 
 def _register_backends():

@@ -34,17 +34,17 @@ CONFIGS = {
 }
 
 
-def loop_reference(input1, input2, kernel_size, max_displacement, stride1, stride2, padding):
-    """The op's formula, one (p, o, j, i) slice at a time, in float64."""
+def loop_reference(input1, input2, kernel_size, max_displacement, stride1, stride2, padding, dtype=torch.float64):
+    """The op's formula, one (p, o, j, i) slice at a time, computed in `dtype` (float64 unless asked)."""
     k, d, s1, s2, pad = kernel_size, max_displacement, stride1, stride2, padding
-    f1 = F.pad(input1.double(), (pad,) * 4)
-    f2 = F.pad(input2.double(), (pad,) * 4)
+    f1 = F.pad(input1.to(dtype), (pad,) * 4)
+    f2 = F.pad(input2.to(dtype), (pad,) * 4)
     batch, channels, height, width = input1.shape
     radius = d // s2
     side = 2 * radius + 1
     out_h = -(-(height + 2 * pad - 2 * (d + (k - 1) // 2)) // s1)
     out_w = -(-(width + 2 * pad - 2 * (d + (k - 1) // 2)) // s1)
-    out = torch.zeros(batch, side * side, out_h, out_w, dtype=torch.float64, device=input1.device)
+    out = torch.zeros(batch, side * side, out_h, out_w, dtype=dtype, device=input1.device)
     for p in range(-radius, radius + 1):
         for o in range(-radius, radius + 1):
             total = 0
@@ -95,33 +95,9 @@ def tolerance_bound(dtype, input1, input2, config, ref):
     if dtype == torch.float32:
         return 2e-6 * scale
     plain = loop_reference(input1, input2, *config).to(dtype)  # output rounding alone
-    lowp_products = _lowp_loop(input1, input2, config)
+    lowp_products = loop_reference(input1, input2, *config, dtype=dtype)  # products and sums in the dtype
     own_error = max((plain.double() - ref).abs().max().item(), (lowp_products.double() - ref).abs().max().item())
     return 2 * own_error + torch.finfo(dtype).eps * scale
-
-
-def _lowp_loop(input1, input2, config):
-    """The formula computed by plain torch in the 16-bit dtype (products and sums rounded to it)."""
-    k, d, s1, s2, pad = config
-    out64 = loop_reference(input1, input2, *config)
-    # plain torch in the low dtype: products rounded, summed with torch.sum in that dtype
-    f1 = F.pad(input1, (pad,) * 4)
-    f2 = F.pad(input2, (pad,) * 4)
-    radius, side = d // s2, 2 * (d // s2) + 1
-    out_h, out_w = out64.shape[2:]
-    out = torch.zeros_like(out64, dtype=input1.dtype)
-    for p in range(-radius, radius + 1):
-        for o in range(-radius, radius + 1):
-            total = 0
-            for j in range(k):
-                for i in range(k):
-                    y0, x0 = d + j, d + i
-                    a = f1[:, :, y0:y0 + (out_h - 1) * s1 + 1:s1, x0:x0 + (out_w - 1) * s1 + 1:s1]
-                    b = f2[:, :, y0 + p * s2:y0 + p * s2 + (out_h - 1) * s1 + 1:s1,
-                           x0 + o * s2:x0 + o * s2 + (out_w - 1) * s1 + 1:s1]
-                    total = total + (a * b).sum(1)
-            out[:, (p + radius) * side + (o + radius)] = total / (k * k * input1.shape[1])
-    return out
 
 
 def skip_unsupported(backend, dtype):

@@ -47,6 +47,7 @@ import triton.language as tl
 from torch.library import triton_op, wrap_triton
 
 from .. import _backends
+from .._autograd import register_correlation_autograd
 from .._params import CorrelationParams, check_params
 
 INTERPRETED = os.environ.get("TRITON_INTERPRET") == "1"
@@ -381,19 +382,7 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
     return grad1, grad2
 
 
-def _setup_context(ctx, inputs, output):
-    input1, input2, *args = inputs
-    ctx.save_for_backward(input1, input2)
-    ctx.args = args
-
-
-def _backward(ctx, grad_output):
-    input1, input2 = ctx.saved_tensors
-    grad1, grad2 = torch.ops.distancenet_ops.correlation_triton_backward(grad_output, input1, input2, *ctx.args)
-    return grad1, grad2, None, None, None, None, None
-
-
-correlation_triton.register_autograd(_backward, setup_context=_setup_context)
+register_correlation_autograd(correlation_triton, correlation_triton_backward)
 
 
 def _keep_opaque(mode, op, types, args, kwargs):

@@ -66,7 +66,9 @@ PRESETS = {
     # Correlation d=4 at stride 1 on the stride-8 conv3 maps covers the ground flow at 14 m/s (<= 2.3 feature pixels
     # at the bottom rows). A 2-channel conv_redir and narrow widths leave little room to memorise the training
     # sequences' appearance (the wider default fitted them and lost to a constant on held-out sequences).
-    # final_states: both LSTM directions have seen all 9 pairs.
+    # final_states: both LSTM directions have seen all 9 pairs. The demo (configs/demo.json) runs it at 128x48 with
+    # trunk_strides [2, 2, 1]: at stride 8 the ground flow of a frame (<= ~10 px at the bottom rows, 1.4 m at 14 m/s)
+    # is about a pixel of the correlated maps; at stride 4 it is 1-3 pixels, within d=4.
     "tiny": _variant(
         preset="tiny", input_size=[64, 192],
         widths={"conv1": 16, "conv2": 32, "conv3": 32, "conv_redir": 2, "conv3_1": 32, "conv4": 32,

@@ -219,8 +219,10 @@ def lr_scheduler(optimizer, config: dict, total_steps: int):
     schedule = config.get("lr_schedule", "constant")
     if schedule == "constant":
         return None
+    # One more than the optimizer steps: OneCycleLR's last rate (the floor) is then where the run ends, instead of
+    # one step past its end, where the cosine would rise again (the rate logged after the last step).
     return torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, max_lr=config["lr"], total_steps=max(total_steps, 1), pct_start=float(config["lr_warmup"]),
+        optimizer, max_lr=config["lr"], total_steps=total_steps + 1, pct_start=float(config["lr_warmup"]),
         anneal_strategy="cos", div_factor=25.0, final_div_factor=1e4, cycle_momentum=False)
 
 

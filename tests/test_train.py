@@ -116,9 +116,11 @@ def test_resume_after_sigkill_is_bitwise_equal(tiny_cache, uninterrupted, tmp_pa
 
 
 def test_accumulation_matches_one_big_micro_batch(tiny_cache, uninterrupted, tmp_path):
-    # 4 x 2 accumulated must give the update of 8 at once (GroupNorm: no statistics across the batch).
-    config = tiny_config(tiny_cache, micro_batch=8, model={**TINY_MODEL, "dropout": 0.0})
-    reference = tiny_config(tiny_cache, model={**TINY_MODEL, "dropout": 0.0})
+    # 4 x 2 accumulated must give the update of 8 at once; GroupNorm, since BatchNorm (the tiny preset's) keeps
+    # statistics across the micro-batch and so legitimately differs.
+    model = {**TINY_MODEL, "dropout": 0.0, "norm": "group"}
+    config = tiny_config(tiny_cache, micro_batch=8, model=model)
+    reference = tiny_config(tiny_cache, model=model)
     train(config, tmp_path / "big")
     train(reference, tmp_path / "accumulated")
     assert_same_weights(final_weights(tmp_path / "big"), final_weights(tmp_path / "accumulated"), exact=False)

@@ -3,6 +3,8 @@ FlowNetPytorch, built here with random tensors at the tiny preset's widths."""
 
 import warnings
 
+import re
+
 import pytest
 import torch
 
@@ -83,8 +85,11 @@ def test_checkpoint_of_another_architecture_is_refused(tmp_path):
         load_flownet_checkpoint(flownetc, path)
     assert load_flownet_checkpoint(flownets, path)["loaded"] == sorted(s_weights)
     # same keys, other widths: the shapes are listed
-    wide = _encoder_tensors(build_model("tiny", norm="none", widths={"conv6_1": 64}), torch.Generator())
-    with pytest.raises(ValueError, match=r"conv6_1.0.weight: checkpoint \(64, 128, 3, 3\), model \(128, 128, 3, 3\)"):
+    wider = 2 * flownetc.config["widths"]["conv6_1"]
+    wide = _encoder_tensors(build_model("tiny", norm="none", widths={"conv6_1": wider}), torch.Generator())
+    listed = (f"conv6_1.0.weight: checkpoint {tuple(wide['conv6_1.0.weight'].shape)}, "
+              f"model {tuple(flownetc.encoder.conv6_1[0].weight.shape)}")
+    with pytest.raises(ValueError, match=re.escape(listed)):
         load_flownet_checkpoint(flownetc, _save(tmp_path, "w.pth", {"state_dict": wide}))
     with pytest.raises(ValueError, match="FlowNetS"):
         stacked = dict(_encoder_tensors(flownetc, torch.Generator()), **{"conv1.0.weight": torch.randn(16, 6, 7, 7)})

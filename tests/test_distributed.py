@@ -34,7 +34,8 @@ def _rank(rank, world_size, port, config, run_dir, out_dir):
 def _config(cache):
     # Dropout off: its masks come from each process's own RNG, which differ between 1 and 2 processes.
     # Flips stay on: they are a function of (seed, epoch, window), the same in both.
-    return tiny_config(cache, model={**TINY_MODEL, "dropout": 0.0}, deterministic=False, epochs=1)
+    # GroupNorm: BatchNorm (the tiny preset's) keeps per-rank batch statistics, so ranks legitimately differ
+    return tiny_config(cache, model={**TINY_MODEL, "dropout": 0.0, "norm": "group"}, deterministic=False, epochs=1)
 
 
 def test_two_gloo_ranks_match_one_process(tmp_path):

@@ -31,7 +31,7 @@ info: build
 test: build
 	$(BIN)/python -m distancenet_ops.info
 	$(BIN)/python -m pytest -q tests
-	TRITON_INTERPRET=1 $(BIN)/python -m pytest -q tests/test_correlation.py -k triton
+	TRITON_INTERPRET=1 $(BIN)/python -m pytest -q tests/test_correlation.py tests/test_correlation_triton.py -k triton
 
 demo: build
 	$(BIN)/python -m distancenet demo --out runs/demo

@@ -20,7 +20,6 @@ import contextlib
 import csv
 import datetime
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -33,17 +32,10 @@ sys.path[:0] = [str(ROOT), str(ROOT / "models")]
 import distancenet  # noqa: E402
 import distancenet_ops  # noqa: E402
 from distancenet.losses import class_balance_weights  # noqa: E402
+from bench_correlation import git_sha  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 EFFECTIVE_BATCH = 512
 GIB = 2 ** 30
-
-
-def git_sha():
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def cuda_time(fn, repeats):

@@ -215,3 +215,37 @@ def test_count_flops_of_the_paper_preset(paper_meta):
     backward = {name: back for name, _, back in cost["layers"]}
     assert all(backward[name] == 0 for name in PAPER_FROZEN + ["correlation"])
     assert backward["conv4"] > 0
+
+
+def _cost_volume(model, frames, feature_scale=None):
+    """The cost volume conv3_1 receives (after conv_redir's channels), with conv3's output optionally scaled."""
+    encoder, captured = model.encoder, []
+    redirect = encoder.conv_redir[0].out_channels
+    hooks = [encoder.conv3_1.register_forward_pre_hook(lambda m, args: captured.append(args[0][:, redirect:]))]
+    if feature_scale is not None:
+        hooks.append(encoder.conv3.register_forward_hook(lambda m, args, out: out * feature_scale(out)))
+    try:
+        with torch.no_grad():
+            model(frames)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    return captured[0]
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_corr_normalize_makes_the_cost_volume_blind_to_feature_contrast(normalize):
+    torch.manual_seed(0)
+    model = build_model("tiny", norm="none", corr_normalize=normalize).eval()
+    frames = torch.randn(1, model.num_frames, 3, *model.input_size)
+    generator = torch.Generator().manual_seed(1)
+
+    def contrast(out):  # a positive factor per pixel: more or less texture contrast, same pattern
+        return torch.rand(out.shape[0], 1, *out.shape[2:], generator=generator) * 3 + 0.5
+    plain, scaled = _cost_volume(model, frames), _cost_volume(model, frames, contrast)
+    assert torch.allclose(plain, scaled, atol=1e-5) == normalize
+
+
+def test_corr_normalize_must_be_a_bool():
+    with pytest.raises(ValueError, match="corr_normalize must be true or false"):
+        build_model("tiny", corr_normalize="yes")

@@ -77,8 +77,9 @@ class FlowNetEncoder(nn.Module):
 
     def __init__(self, variant="flownetc", widths=None, input_size=(256, 768), norm="none",
                  corr_max_displacement=20, corr_stride2=2, corr_backend="auto", channels_last=False,
-                 trunk_strides=(2, 2, 2)):
+                 trunk_strides=(2, 2, 2), corr_normalize=False):
         super().__init__()
+        self.corr_normalize = corr_normalize
         self.variant = variant
         self.channels_last = channels_last
         self.layer_order = layer_names(variant)
@@ -172,6 +173,12 @@ class FlowNetEncoder(nn.Module):
             redirected = self.conv_redir(first)
         with self._grad_context(prefix, "conv3"):
             # The correlation kernels want contiguous NCHW; its output (the cost volume) is contiguous anyway.
+            if self.corr_normalize:
+                # Cosine correlation: unit-length feature vectors, so the cost volume says how well pixels match,
+                # not how much texture contrast they have (a cue to the scene rather than to the motion).
+                channels = first.shape[1]
+                first = nn.functional.normalize(first, dim=1) * channels ** 0.5
+                second = nn.functional.normalize(second, dim=1) * channels ** 0.5
             cost_volume = nn.functional.leaky_relu(self.correlation(first.contiguous(), second.contiguous()),
                                                    LEAKY_SLOPE)
             cost_volume = cost_volume.contiguous(memory_format=memory_format)

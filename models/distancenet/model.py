@@ -27,7 +27,7 @@ class DistanceNet(nn.Module):
         self.encoder = FlowNetEncoder(
             config["encoder"], config["widths"], self.input_size, config["norm"], config["corr_max_displacement"],
             config["corr_stride2"], config["corr_backend"], config["channels_last"],
-            trunk_strides=config["trunk_strides"])
+            trunk_strides=config["trunk_strides"], corr_normalize=config["corr_normalize"])
         channels, height, width = self.encoder.output_shape
         in_features = channels * height * width if config["pool"] == "flatten" else channels
         self.rnn = TraveledDistanceRNN(in_features, config["lstm_hidden"], config["lstm_layers"],

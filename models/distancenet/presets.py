@@ -23,6 +23,7 @@ _PAPER = {
     "input_mean": [0.411, 0.432, 0.45],  # RGB mean subtracted from [0, 1] images (paper Sec. 3.1)
     "widths": dict(FLOWNET_WIDTHS),
     "trunk_strides": [2, 2, 2],     # strides of conv1, conv2, conv3 (FlowNet: 2, 2, 2 -> correlation at 1/8)
+    "corr_normalize": False,        # correlate unit-length features (cosine) instead of FlowNet's raw products
     "norm": "none",                 # "none" (FlowNet), "batch" or "group" after every conv
     "corr_max_displacement": 20,    # FlowNetC: k=1, d=20, s1=1, s2=2, padding d -> 441 channels
     "corr_stride2": 2,
@@ -138,6 +139,8 @@ def _validate(config):
         raise ValueError(f"build_model: trunk_strides must be 3 strides (conv1, conv2, conv3), each 1 or 2, "
                          f"got {strides!r}")
     config["trunk_strides"] = [int(s) for s in strides]
+    if not isinstance(config["corr_normalize"], bool):
+        raise ValueError(f"build_model: corr_normalize must be true or false, got {config['corr_normalize']!r}")
     layers = layer_names(config["encoder"])
     if sorted(config["widths"]) != sorted(layers):
         raise ValueError(f"build_model: widths must give the channels of exactly the layers {list(layers)}, "

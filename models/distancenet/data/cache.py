@@ -254,15 +254,22 @@ def _build_atomically(out, fill):
         fill(tmp)
         if out.exists():
             _check_replaceable(out)
-            old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
-            os.replace(out, old / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        swap_in_directory(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def swap_in_directory(staging: Path, out: Path) -> None:
+    """Put the finished folder `staging` at `out`, replacing what is there with renames only, so a reader sees the
+    old folder or the new one, never a half-written one."""
+    if out.exists():
+        retired = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
+        os.replace(out, retired / out.name)
+        os.replace(staging, out)
+        shutil.rmtree(retired, ignore_errors=True)
+    else:
+        os.replace(staging, out)
 
 
 def _check_replaceable(out):

@@ -30,6 +30,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from .cache import swap_in_directory
+
 FPS = 10.0
 CAMERA_HEIGHT = 1.65  # metres above the ground, as KITTI's colour cameras
 MAX_SPEED = 14.0  # m/s: the top of the simulated speed profiles
@@ -580,13 +582,7 @@ def render_dataset(out_root, sequences: int = 8, frames: int = 400, size=(128, 4
         else:
             for job in jobs:
                 _render_one(job)
-        if out_root.exists():
-            retired = Path(tempfile.mkdtemp(prefix=f".{out_root.name}.old.", dir=out_root.parent))
-            os.replace(out_root, retired / "data")
-            os.replace(staging, out_root)
-            shutil.rmtree(retired, ignore_errors=True)
-        else:
-            os.replace(staging, out_root)
+        swap_in_directory(staging, out_root)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

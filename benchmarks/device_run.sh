@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: build the extension, build the peer (spatial-correlation-sampler, from a carried
 # sdist in .carry/) alongside, run the correlation tests on the GPU, and time every backend side by side.
-# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [train]   (default: all three)
+# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [train] [ncu]
+# (default: tests bench train; ncu profiles each GPU kernel once with Nsight Compute)
 # Each stage has a timeout (TEST_TIMEOUT, BENCH_TIMEOUT, TRAIN_TIMEOUT seconds) so a call ends inside its limit;
 # BENCH_ARGS / TRAIN_ARGS pass options through. Logs and CSV rows go under $OUT (benchmarks/results/ without it).
 set -uo pipefail
@@ -54,5 +55,16 @@ if has train; then
   log "bench loader (this host's CPUs)"
   timeout 120 python3 benchmarks/bench_loader.py --workers 0 4 8 16 --frames 200 --batches 30 --no-csv 2>&1 \
     | tee "$OUT/bench_loader.log" | tail -8
+fi
+if has ncu; then
+  log "ncu (hardware counters of each correlation kernel)"
+  for backend in ${NCU_BACKENDS:-cuda triton}; do
+    DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --launch-count 12 --section SpeedOfLight --section LaunchStats \
+      --section Occupancy --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
+      --kernel-name regex:"correlation|_corr" python3 benchmarks/profile_correlation.py --backend "$backend" \
+      > "$OUT/ncu_$backend.log" 2>&1
+    grep -E "correlation|_corr|Duration|Throughput|Registers|Achieved Occupancy|Theoretical Occupancy|Block Size|Grid Size|Shared Memory Config|Executed Ipc|L1/TEX Hit|L2 Hit|Dynamic Shared" \
+      "$OUT/ncu_$backend.log" | head -120
+  done
 fi
 log "done"

@@ -46,6 +46,12 @@ GPU_UNIT = {"cuda": "ffma", PEER: "ffma", "triton": "tensor", "torch": "cublas"}
 TENSOR_CORES_FOR_16BIT = {"cuda"}
 
 
+try:
+    from distancenet_ops.triton.correlation import LAYOUT as DEFAULT_TRITON_LAYOUT
+except ImportError:  # no triton installed
+    DEFAULT_TRITON_LAYOUT = None
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -57,6 +63,9 @@ def parse_args(argv=None):
     parser.add_argument("--backends", default=None,
                         help=f"comma-separated (default: every available one, and {PEER} if importable)")
     parser.add_argument("--repeats", type=int, default=None, help="timed repetitions (default: cpu 15, cuda 100)")
+    parser.add_argument("--triton-layouts", default="",
+                        help="comma-separated extra layouts of the triton backend to time beside its default, as "
+                        "rows 'triton[LAYOUT]' (see distancenet_ops.triton.correlation.LAYOUTS)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -110,18 +119,35 @@ def backends_for(args):
         runnable = [name for name in runnable if name != "triton"]
     if peer_module() is not None:
         runnable.append(PEER)
+    wanted = args.backends.split(",") if args.backends else list(runnable)
+    if "triton" in runnable:
+        wanted += [f"triton[{layout}]" for layout in filter(None, args.triton_layouts.split(","))]
     if not args.backends:
-        return runnable
-    wanted = args.backends.split(",")
+        return wanted
     for name in wanted:
-        if name not in runnable:
+        if split_variant(name)[0] not in runnable:
             reason = status.get(name, {}).get("reason") or ("not importable" if name == PEER else "unknown backend")
             sys.exit(f"--backends: {name!r} cannot run on {args.device}: {reason}")
     return wanted
 
 
+def split_variant(backend):
+    """'triton[given]' -> ('triton', 'given'); 'cuda' -> ('cuda', None)."""
+    name, _, variant = backend.partition("[")
+    return name, variant.rstrip("]") or None
+
+
+def use_variant(backend):
+    """Make the backend's kernels run in its variant (the triton layout) until the next call."""
+    name, variant = split_variant(backend)
+    if name == "triton":
+        from distancenet_ops.triton import correlation as triton_correlation
+        triton_correlation.LAYOUT = variant or DEFAULT_TRITON_LAYOUT
+
+
 def make_forward(backend, shape):
     """f(input1, input2) -> the cost volume as that backend computes it."""
+    backend = split_variant(backend)[0]
     if backend != PEER:
         return lambda a, b: distancenet_ops.correlation(a, b, **FLOWNETC, backend=backend)
     side = 2 * (FLOWNETC["max_displacement"] // FLOWNETC["stride2"]) + 1
@@ -179,6 +205,7 @@ def matmul_rate(backend, dtype, ceiling):
         return ceiling["gemm_float32"]  # the CPU kernels compute in float32 whatever the input dtype
     if dtype == torch.float64:
         return ceiling["ffma"] / 2  # no float64 matmul measured; FP64 FMA units are at most this fast
+    backend = split_variant(backend)[0]
     unit = GPU_UNIT.get(backend, "ffma")
     if backend in TENSOR_CORES_FOR_16BIT and dtype in (torch.bfloat16, torch.float16):
         unit = "tensor"
@@ -383,6 +410,7 @@ def main(argv=None):
             for backend in backends:
                 if backend == PEER and dtype not in (torch.float32, torch.float64):
                     continue  # the peer has no 16-bit kernels
+                use_variant(backend)
                 forward = make_forward(backend, shape)
                 mismatch = verify(backend, forward, pairs, dtype, passes, shape)
                 if mismatch:

@@ -70,6 +70,8 @@ else:
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
         triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=8, num_stages=3),
+        triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
     ]
     _BACKWARD_CONFIGS = [
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
@@ -80,6 +82,17 @@ else:
     if os.environ.get("DISTANCENET_OPS_TRITON_AUTOTUNE", "1") == "0":
         # Test runs on a GPU compile each new configuration once instead of once per candidate block shape.
         _FORWARD_CONFIGS, _BACKWARD_CONFIGS = _FORWARD_CONFIGS[:1], _BACKWARD_CONFIGS[:1]
+# How the kernels see their tensors (the kernels take any strides; this picks what the wrappers hand them):
+#   "nhwc" (default): the inputs and grad_output in channels-last layout, so that each tile column a kernel loads
+#       is one contiguous run of channels (NCHW rows are read at stride s2, wasting half of every sector, and the
+#       backward's band of grad_out gathers one element per channel plane); a conversion is one pass over a tensor.
+#   "nhwc-all": also the output and the gradients written channels-last, then converted to the caller's layout.
+#   "given": the tensors as they come.
+# DISTANCENET_OPS_TRITON_LAYOUT overrides it (benchmarks/bench_correlation.py times the three side by side).
+LAYOUTS = ("nhwc", "nhwc-all", "given")
+LAYOUT = os.environ.get("DISTANCENET_OPS_TRITON_LAYOUT", "nhwc")
+if LAYOUT not in LAYOUTS:
+    raise ValueError(f"DISTANCENET_OPS_TRITON_LAYOUT must be one of {LAYOUTS}, got {LAYOUT!r}")
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
 _TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2"]
 _SIZE_ARGS = ["C", "H", "W", "Ho", "Wo"]
@@ -90,7 +103,7 @@ _SIZE_ARGS = ["C", "H", "W", "Ho", "Wo"]
 def _correlation_forward_kernel(
         f1_ptr, f2_ptr, out_ptr, scale,
         C, H, W, Ho, Wo,
-        s1b, s1c, s1h, s1w, s2b, s2c, s2h, s2w,
+        s1b, s1c, s1h, s1w, s2b, s2c, s2h, s2w, sob, soc, soh, sow,
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
         BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
@@ -109,7 +122,7 @@ def _correlation_forward_kernel(
     SPAN = HSTEP * (BLOCK_X - 1) + D  # window columns the band of the tile touches
     f1_base = f1_ptr + b.to(tl.int64) * s1b
     f2_base = f2_ptr + b.to(tl.int64) * s2b
-    out_base = out_ptr + b.to(tl.int64) * (D * D) * Ho * Wo + y * Wo
+    out_base = out_ptr + b.to(tl.int64) * sob + y.to(tl.int64) * soh
     for p0 in range(0, D, BLOCK_P):
         p_idx = p0 + r // BLOCK_N  # vertical displacement p = p_idx - R
         p_ok = p_idx < D
@@ -147,7 +160,7 @@ def _correlation_forward_kernel(
             band = m[:, None] - HSTEP * i[None, :]
             keep = (band >= 0) & (band < D) & x_ok[None, :] & p_ok[:, None]
             channel = (p_idx[:, None] * D + band).to(tl.int64)
-            tl.store(out_base + channel * Ho * Wo + x[None, :], (acc * scale).to(out_ptr.dtype.element_ty),
+            tl.store(out_base + channel * soc + x[None, :] * sow, (acc * scale).to(out_ptr.dtype.element_ty),
                      mask=keep)
 
 
@@ -156,7 +169,7 @@ def _correlation_forward_kernel(
 def _correlation_grad1_kernel(
         go_ptr, f2_ptr, g1_ptr, scale,
         C, H, W, Ho, Wo,
-        sgb, sgc, sgh, sgw, s2b, s2c, s2h, s2w,
+        sgb, sgc, sgh, sgw, s2b, s2c, s2h, s2w, sxb, sxc, sxh, sxw,
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, PRECISION: tl.constexpr,
         BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr):
@@ -208,7 +221,8 @@ def _correlation_grad1_kernel(
                         acc = tl.dot(f2.to(tl.float32), g.to(tl.float32), acc, input_precision="ieee")
                     else:
                         acc = tl.dot(f2, g.to(f2.dtype), acc, input_precision=PRECISION)
-    out_ptrs = g1_ptr + ((b.to(tl.int64) * C + cc.to(tl.int64)[:, None]) * H + row) * W + cols[None, :]
+    out_ptrs = (g1_ptr + b.to(tl.int64) * sxb + cc.to(tl.int64)[:, None] * sxc + row.to(tl.int64) * sxh
+                + cols[None, :] * sxw)
     tl.store(out_ptrs, (acc * scale).to(g1_ptr.dtype.element_ty), mask=c_ok[:, None] & (cols < W)[None, :])
 
 
@@ -217,7 +231,7 @@ def _correlation_grad1_kernel(
 def _correlation_grad2_kernel(
         go_ptr, f1_ptr, g2_ptr, scale,
         C, H, W, Ho, Wo,
-        sgb, sgc, sgh, sgw, s1b, s1c, s1h, s1w,
+        sgb, sgc, sgh, sgw, s1b, s1c, s1h, s1w, sxb, sxc, sxh, sxw,
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, PRECISION: tl.constexpr,
         BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr):
@@ -268,7 +282,8 @@ def _correlation_grad2_kernel(
                         acc = tl.dot(f1.to(tl.float32), g.to(tl.float32), acc, input_precision="ieee")
                     else:
                         acc = tl.dot(f1, g.to(f1.dtype), acc, input_precision=PRECISION)
-    out_ptrs = g2_ptr + ((b.to(tl.int64) * C + cc.to(tl.int64)[:, None]) * H + row) * W + cols[None, :]
+    out_ptrs = (g2_ptr + b.to(tl.int64) * sxb + cc.to(tl.int64)[:, None] * sxc + row.to(tl.int64) * sxh
+                + cols[None, :] * sxw)
     tl.store(out_ptrs, (acc * scale).to(g2_ptr.dtype.element_ty), mask=c_ok[:, None] & (cols < W)[None, :])
 
 
@@ -313,6 +328,14 @@ def _launches(tensor: torch.Tensor) -> bool:
     return not (INTERPRETED and torch._subclasses.fake_tensor.is_fake(tensor))
 
 
+def _is_channels_last(tensor: torch.Tensor) -> bool:
+    return tensor.is_contiguous(memory_format=torch.channels_last) and not tensor.is_contiguous()
+
+
+def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
+    return tensor.contiguous(memory_format=torch.channels_last)
+
+
 def _geometry(params: CorrelationParams):
     k, d, s1, s2, pad = params.as_args()
     gcd = math.gcd(s1, s2)
@@ -333,6 +356,9 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     if out.numel() == 0:
         return out  # no launch with an empty grid
     geometry, step, h_step = _geometry(params)
+    if LAYOUT != "given":
+        input1, input2 = _channels_last(input1), _channels_last(input2)
+    target = out.contiguous(memory_format=torch.channels_last) if LAYOUT == "nhwc-all" else out
 
     def grid(meta):
         return (batch * out_h, step * triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"]))
@@ -341,10 +367,10 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
         return out
     with _device_guard(input1):
         wrap_triton(_correlation_forward_kernel)[grid](
-            input1, input2, out, 1.0 / (kernel_size ** 2 * channels),
-            channels, height, width, out_h, out_w, *input1.stride(), *input2.stride(),
+            input1, input2, target, 1.0 / (kernel_size ** 2 * channels),
+            channels, height, width, out_h, out_w, *input1.stride(), *input2.stride(), *target.stride(),
             G=step, HSTEP=h_step, PRECISION=dot_precision(input1.dtype), **geometry)
-    return out
+    return target.contiguous() if target is not out else out
 
 
 @triton_op(_BACKWARD_OP, mutates_args=())
@@ -358,11 +384,16 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
     expected = (batch, params.side ** 2, out_h, out_w)
     if tuple(grad_output.shape) != expected:
         raise ValueError(f"correlation: grad_output must have shape {expected}, got {tuple(grad_output.shape)}")
-    grad1 = torch.empty(input1.shape, dtype=input1.dtype, device=input1.device)
-    grad2 = torch.empty(input2.shape, dtype=input2.dtype, device=input2.device)
+    # gradients in the layout of their input, as PyTorch's own operators return them
+    formats = [torch.channels_last if _is_channels_last(t) else torch.contiguous_format for t in (input1, input2)]
+    write_format = [torch.channels_last] * 2 if LAYOUT == "nhwc-all" else formats
+    grad1 = torch.empty(input1.shape, dtype=input1.dtype, device=input1.device, memory_format=write_format[0])
+    grad2 = torch.empty(input2.shape, dtype=input2.dtype, device=input2.device, memory_format=write_format[1])
     if grad1.numel() == 0:
         return grad1, grad2
     geometry, _, _ = _geometry(params)
+    if LAYOUT != "given":
+        grad_output, input1, input2 = (_channels_last(t) for t in (grad_output, input1, input2))
     scale = 1.0 / (kernel_size ** 2 * channels)
     precision = dot_precision(input1.dtype)
 
@@ -375,10 +406,12 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
     with _device_guard(input1):
         wrap_triton(_correlation_grad1_kernel)[grid](
             grad_output, input2, grad1, scale, channels, height, width, out_h, out_w,
-            *grad_output.stride(), *input2.stride(), PRECISION=precision, **geometry)
+            *grad_output.stride(), *input2.stride(), *grad1.stride(), PRECISION=precision, **geometry)
         wrap_triton(_correlation_grad2_kernel)[grid](
             grad_output, input1, grad2, scale, channels, height, width, out_h, out_w,
-            *grad_output.stride(), *input1.stride(), PRECISION=precision, **geometry)
+            *grad_output.stride(), *input1.stride(), *grad2.stride(), PRECISION=precision, **geometry)
+    if LAYOUT == "nhwc-all":
+        grad1, grad2 = grad1.contiguous(memory_format=formats[0]), grad2.contiguous(memory_format=formats[1])
     return grad1, grad2
 
 

@@ -37,13 +37,15 @@ COLUMNS = ["op", "backend", "pass", "shape", "dtype", "median_ms", "gflops_achie
 FLOWNETC = dict(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
 PEER = "spatial_correlation_sampler"
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "float64": torch.float64}
-# Which GPU unit each backend's inner product runs on, to pick the matmul rate of its floor. The CUDA kernel and
-# the peer are FMA (CUDA-core) kernels; the Triton kernel uses tl.dot (TF32 for float32, tensor cores for 16-bit);
-# the torch backend is cuBLAS bmm, TF32 only if the user enabled it.
-# The arithmetic unit each backend's kernels use on a GPU, which sets its floor: the cuda backend runs float32 on
-# FFMA and 16-bit inputs on mma.sync tensor cores; Triton's tl.dot is always on tensor cores (float32 as 3xTF32).
-GPU_UNIT = {"cuda": "ffma", PEER: "ffma", "triton": "tensor", "torch": "cublas"}
-TENSOR_CORES_FOR_16BIT = {"cuda"}
+# The GPU unit each backend's kernels run on, per pass, which sets the arithmetic part of its floor: the cuda
+# backend's forward is on tensor cores (mma.sync; float32 as 3xTF32), its backward on tensor cores for 16-bit and
+# on FFMA for float32; Triton's tl.dot is on tensor cores for every dtype (float32 as 3xTF32); the torch backend is
+# cuBLAS (TF32 only where allowed); the peer is FFMA throughout.
+def gpu_unit(backend, dtype, pass_name):
+    backend = split_variant(backend)[0]
+    if backend == "cuda":
+        return "tensor" if pass_name == "forward" or dtype in (torch.bfloat16, torch.float16) else "ffma"
+    return {"triton": "tensor", "torch": "cublas"}.get(backend, "ffma")
 
 
 try:
@@ -63,9 +65,9 @@ def parse_args(argv=None):
     parser.add_argument("--backends", default=None,
                         help=f"comma-separated (default: every available one, and {PEER} if importable)")
     parser.add_argument("--repeats", type=int, default=None, help="timed repetitions (default: cpu 15, cuda 100)")
-    parser.add_argument("--triton-layouts", default="",
-                        help="comma-separated extra layouts of the triton backend to time beside its default, as "
-                        "rows 'triton[LAYOUT]' (see distancenet_ops.triton.correlation.LAYOUTS)")
+    parser.add_argument("--variants", default="",
+                        help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT] (see "
+                        "distancenet_ops.triton.correlation.LAYOUTS), cuda[nchw] (the forward on the NCHW kernels)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -120,8 +122,7 @@ def backends_for(args):
     if peer_module() is not None:
         runnable.append(PEER)
     wanted = args.backends.split(",") if args.backends else list(runnable)
-    if "triton" in runnable:
-        wanted += [f"triton[{layout}]" for layout in filter(None, args.triton_layouts.split(","))]
+    wanted += [v for v in filter(None, args.variants.split(",")) if split_variant(v)[0] in runnable]
     if not args.backends:
         return wanted
     for name in wanted:
@@ -143,6 +144,11 @@ def use_variant(backend):
     if name == "triton":
         from distancenet_ops.triton import correlation as triton_correlation
         triton_correlation.LAYOUT = variant or DEFAULT_TRITON_LAYOUT
+    if name == "cuda":  # the extension reads this on every call
+        if variant:
+            os.environ["DISTANCENET_OPS_CUDA_FORWARD"] = variant
+        else:
+            os.environ.pop("DISTANCENET_OPS_CUDA_FORWARD", None)
 
 
 def make_forward(backend, shape):
@@ -200,20 +206,28 @@ def ceilings(device):
     }
 
 
-def matmul_rate(backend, dtype, ceiling):
+def matmul_rate(backend, dtype, ceiling, pass_name):
+    """FLOP/s of the unit this backend's pass runs on (for float32 on tensor cores: the TF32 rate over the three
+    products per multiply-add of 3xTF32, unless TF32 itself is allowed)."""
     if "gemm_float32" in ceiling:
         return ceiling["gemm_float32"]  # the CPU kernels compute in float32 whatever the input dtype
     if dtype == torch.float64:
         return ceiling["ffma"] / 2  # no float64 matmul measured; FP64 FMA units are at most this fast
-    backend = split_variant(backend)[0]
-    unit = GPU_UNIT.get(backend, "ffma")
-    if backend in TENSOR_CORES_FOR_16BIT and dtype in (torch.bfloat16, torch.float16):
-        unit = "tensor"
+    unit = gpu_unit(backend, dtype, pass_name)
     if dtype in (torch.bfloat16, torch.float16) and unit in ("tensor", "cublas"):
         return ceiling["bfloat16" if dtype == torch.bfloat16 else "float16"]
-    if unit == "tensor" or (unit == "cublas" and torch.backends.cuda.matmul.allow_tf32):
+    tf32_allowed = torch.get_float32_matmul_precision() != "highest"
+    if unit == "tensor":
+        return ceiling["tf32"] / (1 if tf32_allowed else 3)
+    if unit == "cublas" and torch.backends.cuda.matmul.allow_tf32:
         return ceiling["tf32"]
     return ceiling["ffma"]
+
+
+def arithmetic_seconds(backend, dtype, shape, pass_name, ceiling):
+    """FLOPs / unit rate, per kernel pass (forward+backward may use two units)."""
+    parts = ["forward", "backward"] if pass_name == "forward+backward" else [pass_name]
+    return sum(work(shape, dtype, part)[0] / matmul_rate(backend, dtype, ceiling, part) for part in parts)
 
 
 def work(shape, dtype, pass_name):
@@ -419,7 +433,7 @@ def main(argv=None):
                 for pass_name in passes:
                     seconds = time_pass(forward, pass_name, pairs, device, repeats, warmup)
                     flops, nbytes = work(shape, dtype, pass_name)
-                    floor = flops / matmul_rate(backend, dtype, ceiling)
+                    floor = arithmetic_seconds(backend, dtype, shape, pass_name, ceiling)
                     if "bandwidth" in ceiling:
                         floor = max(floor, nbytes / ceiling["bandwidth"])
                     key = (pass_name, shape, dtype)

@@ -40,7 +40,8 @@ def max_error(got, want):
 @pytest.mark.parametrize("config", [FLOWNETC, (1, 4, 1, 1, 4), (1, 6, 1, 3, 2), (1, 3, 1, 1, 5)],
                          ids=["flownetc", "pwc_d4", "s2_3_pad2", "pad_gt_d"])
 def test_tiled_path_matches_float64_at_feature_size(config):
-    """float32 runs the tiled FFMA kernels, float64 the generic ones: both must agree at C=256, 32x96."""
+    """float32 runs the tensor-core forward (3xTF32) and the tiled FFMA backward, float64 the generic kernels:
+    both must agree at C=256, 32x96."""
     input1, input2 = make_inputs((2, 256, 32, 96), torch.float32, "cuda")
     out = corr(input1, input2, config)
     ref = corr(input1.double(), input2.double(), config)
@@ -52,16 +53,62 @@ def test_tiled_path_matches_float64_at_feature_size(config):
         assert max_error(got, want) <= 1e-5 * want.abs().max().item()
 
 
-def test_float32_is_not_tf32_even_when_allowed_elsewhere():
-    """The FFMA path keeps float32 accuracy whatever the matmul precision says (TF32 would be ~1e-3)."""
+@pytest.mark.parametrize("precision", ["highest", "high"])
+def test_float32_is_tf32_only_on_opt_in(precision):
+    """float32 keeps float32 accuracy (3xTF32) by default; one TF32 product (~1e-3 relative) only after
+    torch.set_float32_matmul_precision('high'), the switch that lets torch.matmul use TF32."""
     previous = torch.get_float32_matmul_precision()
     try:
-        torch.set_float32_matmul_precision("highest")
+        torch.set_float32_matmul_precision(precision)
         input1, input2 = make_inputs((1, 256, 16, 48), torch.float32, "cuda")
         ref = corr(input1.double(), input2.double(), FLOWNETC)
-        assert max_error(corr(input1, input2, FLOWNETC), ref) <= 1e-5 * ref.abs().max().item()
+        bound = 1e-5 if precision == "highest" else 1e-2
+        assert max_error(corr(input1, input2, FLOWNETC), ref) <= bound * ref.abs().max().item()
     finally:
         torch.set_float32_matmul_precision(previous)
+
+
+NHWC_CASES = {
+    "flownetc": ((2, 256, 32, 96), FLOWNETC),        # 5 n-tiles, 8 stages of channels
+    "xtiles_ctail": ((2, 40, 9, 150), (1, 4, 1, 2, 4)),  # 3 n-tiles, two x-tiles, a partial last stage
+    "s2_1": ((1, 24, 11, 61), (1, 4, 1, 1, 4)),
+    "s2_3": ((1, 16, 13, 50), (1, 6, 1, 3, 2)),
+    "pad_gt_d": ((1, 8, 7, 20), (1, 2, 1, 1, 5)),    # zero rows and columns staged by zero-filling copies
+}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
+@pytest.mark.parametrize("case", list(NHWC_CASES))
+def test_channels_last_forward_matches_nchw_kernels(monkeypatch, dtype, layout, case):
+    """The channels-last tensor-core forward (cp.async staging) against float64 and against the NCHW kernels
+    (DISTANCENET_OPS_CUDA_FORWARD=nchw), for every input layout."""
+    shape, config = NHWC_CASES[case]
+    input1, input2 = make_inputs(shape, dtype, "cuda", layout)
+    ref = corr(input1.double(), input2.double(), config)
+    out = corr(input1, input2, config)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD", "nchw")
+    nchw = corr(input1, input2, config)
+    assert out.dtype == dtype and out.is_contiguous() and torch.isfinite(out).all()
+    if dtype == torch.float32:
+        bound = 1e-5 * ref.abs().max().item()
+    else:
+        bound = 2 * max_error(ref.to(dtype), ref) + torch.finfo(dtype).eps * ref.abs().max().item()
+    assert max_error(out, ref) <= bound
+    assert max_error(nchw, ref) <= bound
+
+
+def test_misaligned_channels_last_input_falls_back():
+    """cp.async needs 16-byte aligned pixels: a channels-last view 2 bytes into its storage takes another path."""
+    shape, config = NHWC_CASES["s2_1"]
+    b, c, h, w = shape
+    storage = torch.randn(b * c * h * w + 1, device="cuda").to(torch.bfloat16)
+    views = [storage[1:].view(b, h, w, c).permute(0, 3, 1, 2) for _ in range(2)]
+    assert views[0].is_contiguous(memory_format=torch.channels_last) and views[0].data_ptr() % 16 != 0
+    input1, input2 = views[0], views[1].flip(0)
+    ref = corr(input1.double(), input2.double(), config)
+    bound = 2 * max_error(ref.to(torch.bfloat16), ref) + torch.finfo(torch.bfloat16).eps * ref.abs().max().item()
+    assert max_error(corr(input1, input2, config), ref) <= bound
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])

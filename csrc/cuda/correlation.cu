@@ -1,10 +1,16 @@
 // CUDA kernels of distancenet_ops::correlation and ::correlation_backward (schema in csrc/correlation.cpp).
 //
-// Three paths, chosen on the host:
-//  * k = 1, s1 = 1, float16 / bfloat16 on sm_80+, R <= 12: tensor-core band GEMMs (mma.sync m16n8k16, fp32
-//    accumulators, one rounding), forward and backward, in correlation_mma.cuh, whose comments state the tiling.
+// Paths, chosen on the host:
+//  * forward, k = 1, s1 = 1, float16 / bfloat16 / float32 on sm_80+, R <= 12, C a multiple of 16 bytes: tensor-core
+//    band GEMMs on channels-last inputs (one transposing copy for NCHW ones), cp.async staging, mma.sync m16n8k16
+//    for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32
+//    matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc).
+//  * k = 1, s1 = 1, float16 / bfloat16 on sm_80+, R <= 12: tensor-core band GEMMs on NCHW inputs (mma.sync
+//    m16n8k16, fp32 accumulators, one rounding): the backward, and the forward where the channels-last one does
+//    not apply (or DISTANCENET_OPS_CUDA_FORWARD=nchw), in correlation_mma.cuh, whose comments state the tiling.
 //  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float32 / float16 / bfloat16: shared-memory tiled
-//    band kernels on plain FFMA with float32 accumulation (float32-accurate; no TF32 anywhere).
+//    band kernels on plain FFMA with float32 accumulation (float32-accurate, no TF32): the float32 backward, and
+//    what the paths above leave.
 //  * everything else (any odd k, any s1, float64): simple gather kernels, one thread per output element.
 // Every gradient element is summed by exactly one thread in a fixed order (gather, no atomics), so the backward
 // is deterministic. All global offsets are int64; blocks walk a grid-stride loop, so no grid-dimension limit.
@@ -24,6 +30,8 @@
 #include <algorithm>
 #include <climits>
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <tuple>
 #include <type_traits>
 
@@ -514,6 +522,47 @@ void launch_backward_k1(const at::Tensor& grad, const at::Tensor& f1, const at::
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
+// DISTANCENET_OPS_CUDA_FORWARD=nchw keeps the forward on the NCHW kernels (16-bit mma.sync, float32 FFMA) instead
+// of the channels-last tensor-core kernel, for side-by-side timing (read on every call, so one process can time
+// both).
+bool nhwc_forward_enabled() {
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_FORWARD");
+  return value == nullptr || std::strcmp(value, "nchw") != 0;
+}
+
+template <int NT, typename scalar_t>
+void launch_forward_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
+                         const NhwcForwardTiling& t, cudaStream_t stream) {
+  // float32: 3xTF32 unless the caller allowed TF32 matmuls (the switch torch.matmul obeys)
+  if (std::is_same_v<scalar_t, float> &&
+      at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST)
+    launch_forward_mma_nhwc<NT, true, scalar_t>(f1, f2, out, g, t, stream);
+  else
+    launch_forward_mma_nhwc<NT, false, scalar_t>(f1, f2, out, g, t, stream);
+}
+
+// The channels-last tensor-core forward (k = 1, s1 = 1, sm_80+, not float64), if it takes this call.
+bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor& out, const Geometry& g,
+                  cudaStream_t stream) {
+  if (g.k != 1 || g.s1 != 1 || input1.scalar_type() == at::kDouble || !device_has_mma(input1) ||
+      !nhwc_forward_enabled())
+    return false;
+  const int NT = mma_forward_nt(g);
+  NhwcForwardTiling t;
+  if (!plan_forward_mma_nhwc(g, NT, input1.element_size(), t)) return false;
+  // one transposing copy for NCHW inputs (a no-op for channels-last ones)
+  const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);
+  const auto f2 = input2.contiguous(at::MemoryFormat::ChannelsLast);
+  if (!nhwc_chunks_fit(f1, f2, g)) return false;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda_nhwc", [&] {
+    if constexpr (!std::is_same_v<scalar_t, double>) {
+      if (NT == 3) launch_forward_nhwc<3, scalar_t>(f1, f2, out, g, t, stream);
+      else launch_forward_nhwc<5, scalar_t>(f1, f2, out, g, t, stream);
+    }
+  });
+  return true;
+}
+
 constexpr int kGenericThreads = 256;
 
 int64_t generic_blocks(int64_t n) { return std::min<int64_t>(ceil_div(n, kGenericThreads), int64_t(1) << 20); }
@@ -524,10 +573,11 @@ at::Tensor correlation_cuda(const at::Tensor& input1, const at::Tensor& input2, 
   const c10::cuda::CUDAGuard guard(input1.device());
   auto out = at::empty({g.B, int64_t(g.D) * g.D, g.Ho, g.Wo}, input1.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
-  // The kernels read NCHW; channels_last or sliced inputs get one contiguous copy (a no-op when already so).
+  const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  if (forward_nhwc(input1, input2, out, g, stream)) return out;
+  // The other kernels read NCHW; channels_last or sliced inputs get one contiguous copy (a no-op when already so).
   const auto f1 = input1.contiguous();
   const auto f2 = input2.contiguous();
-  const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda", [&] {
     if constexpr (std::is_same_v<scalar_t, at::Half> || std::is_same_v<scalar_t, at::BFloat16>) {
       if (g.k == 1 && g.s1 == 1 && device_has_mma(f1)) {

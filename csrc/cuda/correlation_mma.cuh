@@ -455,3 +455,309 @@ void launch_backward_mma(const at::Tensor& grad, const at::Tensor& f1, const at:
       grad.const_data_ptr<scalar_t>(), f1.const_data_ptr<scalar_t>(), grad2.mutable_data_ptr<scalar_t>(), g, t);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
+
+// ---- forward on channels-last inputs: cp.async staging, 16-bit mma or float32 as 3xTF32 ------------------------
+// The same tiling as correlation_forward_mma (block: NY rows of one class, NP displacements, warp (q, mt) owns an
+// m-tile), but the inputs are NHWC, so the channels of one pixel are contiguous: a stage is 64 bytes of channels
+// (32 of a 16-bit type, 16 floats) of every staged pixel, copied as four 16-byte cp.async chunks straight into
+// [row][class][unit][80-byte pitch] (k-contiguous rows: plain ldmatrix, the 8 rows of one phase on distinct bank
+// groups), two stages in flight. The NCHW kernel above gathers 2-byte elements with per-element index arithmetic;
+// here every thread moves 16 bytes per instruction, and the next stage's copy overlaps this stage's mma work.
+// In bytes the ldmatrix pattern is the same for both element sizes: A = 16 units x 32 bytes (k16 of 16-bit or k8
+// of tf32), B = 8 units x 32 bytes per n-tile. float32 runs three TF32 products per multiply-add (hi*lo + lo*hi +
+// hi*hi with hi = tf32(x), lo = tf32(x - hi)), which keeps float32-level error; one TF32 product (kSinglePass) only
+// when the caller allowed TF32 for float32 matmuls (torch.set_float32_matmul_precision("high" / "medium")).
+constexpr int kNhwcStageBytes = 64;  // channel bytes of one staged pixel per stage
+constexpr int kNhwcPitch = 80;       // its row pitch in shared memory: 20 words, so 8 rows cover all 32 banks
+constexpr int kNhwcStages = 2;
+
+struct NhwcForwardTiling {
+  int mt, u1, u2, cols, threads;
+  int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
+  size_t stage_bytes, smem;
+};
+
+__device__ __forceinline__ void cp_async_16(void* smem_dst, const void* src, bool valid) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  // src-size 0 zero-fills the 16 bytes (borders, channel tail) without reading memory
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n"
+               :
+               : "r"(smem_address(smem_dst)), "l"(src), "r"(valid ? 16 : 0)
+               : "memory");
+#endif
+}
+
+__device__ __forceinline__ void cp_async_commit() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm volatile("cp.async.commit_group;\n" ::: "memory");
+#endif
+}
+
+template <int N>
+__device__ __forceinline__ void cp_async_wait() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
+#endif
+}
+
+__device__ __forceinline__ void ldmatrix_x4_bytes(uint32_t (&r)[4], const unsigned char* p) {
+  ldmatrix_x4(r, reinterpret_cast<const uint16_t*>(p));
+}
+
+__device__ __forceinline__ void ldmatrix_x2_bytes(uint32_t (&r)[2], const unsigned char* p) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm volatile("ldmatrix.sync.aligned.m8n8.x2.shared.b16 {%0, %1}, [%2];\n"
+               : "=r"(r[0]), "=r"(r[1])
+               : "r"(smem_address(p))
+               : "memory");
+#endif
+}
+
+__device__ __forceinline__ uint32_t to_tf32(float x) {
+  uint32_t r = 0;
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm("cvt.rna.tf32.f32 %0, %1;\n" : "=r"(r) : "f"(x));
+#endif
+  return r;
+}
+
+// D += A * B, A 16x8 tf32 row-major (4 regs), B 8x8 tf32 col-major (2 regs), D 16x8 fp32.
+__device__ __forceinline__ void mma_1688_tf32(float (&d)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm volatile("mma.sync.aligned.m16n8k8.row.col.f32.tf32.tf32.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, "
+               "{%8, %9}, {%0, %1, %2, %3};\n"
+               : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+               : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+#endif
+}
+
+// One k-step (32 bytes of channels) of one 16x8 tile: 16-bit mma, or float32 as one or three TF32 mmas.
+template <typename scalar_t, bool kSinglePass>
+struct NhwcMma {
+  static constexpr bool kFloat = std::is_same_v<scalar_t, float>;
+  // A operand as loaded (raw bits) and, for float32, split
+  struct A {
+    uint32_t hi[4], lo[4];
+  };
+  __device__ __forceinline__ static void split_a(const uint32_t (&raw)[4], A& a) {
+#pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      if constexpr (kFloat) {
+        const float x = __uint_as_float(raw[r]);
+        a.hi[r] = to_tf32(x);
+        a.lo[r] = kSinglePass ? 0u : to_tf32(x - __uint_as_float(a.hi[r]));
+      } else {
+        a.hi[r] = raw[r];
+      }
+    }
+  }
+  __device__ __forceinline__ static void mma(float (&d)[4], const A& a, uint32_t b0, uint32_t b1) {
+    if constexpr (kFloat) {
+      const uint32_t h0 = to_tf32(__uint_as_float(b0)), h1 = to_tf32(__uint_as_float(b1));
+      if constexpr (!kSinglePass) {
+        const uint32_t l0 = to_tf32(__uint_as_float(b0) - __uint_as_float(h0));
+        const uint32_t l1 = to_tf32(__uint_as_float(b1) - __uint_as_float(h1));
+        mma_1688_tf32(d, a.lo, h0, h1);  // the small terms first
+        mma_1688_tf32(d, a.hi, l0, l1);
+      }
+      mma_1688_tf32(d, a.hi, h0, h1);
+    } else {
+      mma_16816<scalar_t>(d, a.hi, b0, b1);
+    }
+  }
+};
+
+template <typename scalar_t, int NT, bool kSinglePass>
+__global__ void __launch_bounds__(kMaxThreads)
+correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
+                             scalar_t* __restrict__ out, Geometry g, NhwcForwardTiling t) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  using Mma = NhwcMma<scalar_t, kSinglePass>;
+  constexpr int NY = kMmaNY, NP = kMmaNP, ROWS2 = NY + NP - 1;
+  constexpr int EPC = 16 / sizeof(scalar_t);           // elements per 16-byte chunk
+  constexpr int CC = kNhwcStageBytes / sizeof(scalar_t);  // channels per stage
+  extern __shared__ __align__(16) unsigned char smem_bytes[];
+  scalar_t* os = reinterpret_cast<scalar_t*>(smem_bytes);  // epilogue: [NY][NP][D][cols], after the last stage
+  const int s2 = g.s2, e = g.d - g.P;
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
+  const int q = warp % s2, mt = warp / s2, nwarps = blockDim.x / 32;
+  const int row1 = s2 * t.u1, row2 = s2 * t.u2;  // staged pixels per row, in global column order
+  const int f1_chunks = NY * row1 * 4, all_chunks = f1_chunks + ROWS2 * row2 * 4;
+  const size_t f2_offset = size_t(NY) * row1 * kNhwcPitch;  // f2 rows follow the f1 rows within a stage
+  const int64_t DD = int64_t(g.D) * g.D;
+  const float scale = 1.f / float(g.C);
+  const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
+  const int n_stages = int((g.C + CC - 1) / CC);
+  // ldmatrix lane roles (bytes): A rows = units, lanes 8-15 / 24-31 the second 8 units, lanes 16-31 the second 16
+  // bytes; B rows = units of n-tile n (lanes 0-15) or n+1 (16-31), lanes 8-15 / 24-31 the second 16 bytes.
+  const int a_unit = (lane & 7) + 8 * ((lane >> 3) & 1), a_byte = 16 * (lane >> 4);
+  const int b_unit = (lane & 7) + 8 * (lane >> 4), b_byte = 16 * ((lane >> 3) & 1);
+
+  for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
+    int64_t r2 = bid;
+    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
+    const int pt = int(r2 % t.n_ptiles); r2 /= t.n_ptiles;
+    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
+    const int qy = int(r2 % s2);
+    const int64_t b = r2 / s2;
+    const int x0 = xt * t.cols;
+    const int p0 = -g.R + pt * NP;
+    const int yb = qy + s2 * yt * NY;
+
+    // Stage s into buffer s % 2: chunk v = (pixel, 16-byte part); f1 pixels first, then the f2 rows.
+    auto issue = [&](int s) {
+      unsigned char* buf = smem_bytes + size_t(s % kNhwcStages) * t.stage_bytes;
+      const int64_t c_first = int64_t(s) * CC;
+      for (int v = threadIdx.x; v < all_chunks; v += blockDim.x) {
+        const int part = v & 3;
+        const int64_t c = c_first + part * EPC;
+        int64_t y, x;
+        unsigned char* dst;
+        const scalar_t* base;
+        if (v < f1_chunks) {
+          const int pix = v >> 2, col = pix % row1, j = pix / row1;
+          y = yb + int64_t(s2) * j + e;
+          x = int64_t(x0) + e + col;
+          dst = buf + (size_t(j * s2 + col % s2) * t.u1 + col / s2) * kNhwcPitch;
+          base = f1;
+        } else {
+          const int pix = (v - f1_chunks) >> 2, col = pix % row2, m = pix / row2;
+          y = yb + e + int64_t(s2) * (p0 + m);
+          x = int64_t(x0) + e - int64_t(s2) * g.R + col;
+          dst = buf + f2_offset + (size_t(m * s2 + col % s2) * t.u2 + col / s2) * kNhwcPitch;
+          base = f2;
+        }
+        const bool valid = c < g.C && y >= 0 && y < g.H && x >= 0 && x < g.W;
+        const scalar_t* src = valid ? base + ((b * g.H + y) * g.W + x) * g.C + c : base;
+        cp_async_16(dst + part * 16, src, valid);
+      }
+      cp_async_commit();
+    };
+
+    float acc[NY][NP][NT][4];
+#pragma unroll
+    for (int j = 0; j < NY; ++j)
+#pragma unroll
+      for (int pl = 0; pl < NP; ++pl)
+#pragma unroll
+        for (int n = 0; n < NT; ++n)
+#pragma unroll
+          for (int r = 0; r < 4; ++r) acc[j][pl][n][r] = 0.f;
+
+    __syncthreads();  // the previous block's epilogue has left shared memory
+    issue(0);
+    for (int s = 0; s < n_stages; ++s) {
+      if (s + 1 < n_stages) {
+        issue(s + 1);
+        cp_async_wait<1>();
+      } else {
+        cp_async_wait<0>();
+      }
+      __syncthreads();  // stage s landed for every thread
+      const unsigned char* f1s = smem_bytes + size_t(s % kNhwcStages) * t.stage_bytes;
+      const unsigned char* f2s = f1s + f2_offset;
+#pragma unroll
+      for (int ks = 0; ks < kNhwcStageBytes / 32; ++ks) {
+        typename Mma::A a[NY];
+#pragma unroll
+        for (int j = 0; j < NY; ++j) {
+          uint32_t raw[4];
+          ldmatrix_x4_bytes(raw, f1s + (size_t(j * s2 + q) * t.u1 + 16 * mt + a_unit) * kNhwcPitch + 32 * ks + a_byte);
+          Mma::split_a(raw, a[j]);
+        }
+#pragma unroll
+        for (int m = 0; m < ROWS2; ++m) {
+          const unsigned char* bp = f2s + (size_t(m * s2 + q) * t.u2 + 16 * mt + b_unit) * kNhwcPitch + 32 * ks + b_byte;
+#pragma unroll
+          for (int n = 0; n < NT; n += 2) {
+            uint32_t bq[4];
+            if (n + 1 < NT) {
+              ldmatrix_x4_bytes(bq, bp + size_t(8 * n) * kNhwcPitch);
+            } else {
+              uint32_t b2[2];
+              ldmatrix_x2_bytes(b2, bp + size_t(8 * n) * kNhwcPitch);  // lanes 0-15's addresses: tile n only
+              bq[0] = b2[0];
+              bq[1] = b2[1];
+              bq[2] = bq[3] = 0;
+            }
+#pragma unroll
+            for (int j = 0; j < NY; ++j) {
+              const int pl = m - j;  // f2 row m pairs output row j with displacement p0 + m - j
+              if (pl < 0 || pl >= NP) continue;
+              Mma::mma(acc[j][pl][n], a[j], bq[0], bq[1]);
+              if (n + 1 < NT) Mma::mma(acc[j][pl][n + 1], a[j], bq[2], bq[3]);
+            }
+          }
+        }
+      }
+      __syncthreads();  // buffer s % 2 is consumed before stage s + 2 is copied into it
+    }
+
+    // Band to shared memory (rounded once), then contiguous runs along x of one (p, o) output channel per warp.
+    // Fragment element r of lane (gq, tq): unit row 16*mt + gq + 8*(r/2), window unit 16*mt + 8*n + 2*tq + r%2.
+    const int gq = lane >> 2, tq = lane & 3;
+#pragma unroll
+    for (int j = 0; j < NY; ++j)
+#pragma unroll
+      for (int pl = 0; pl < NP; ++pl)
+#pragma unroll
+        for (int n = 0; n < NT; ++n)
+#pragma unroll
+          for (int r = 0; r < 4; ++r) {
+            const int oi = 8 * n + 2 * tq + (r & 1) - gq - 8 * (r >> 1);
+            if (oi < 0 || oi >= g.D) continue;
+            const int col = q + s2 * (16 * mt + gq + 8 * (r >> 1));
+            os[((j * NP + pl) * g.D + oi) * t.cols + col] = static_cast<scalar_t>(acc[j][pl][n][r] * scale);
+          }
+    __syncthreads();
+    for (int row = warp; row < NY * NP * g.D; row += nwarps) {
+      const int oi = row % g.D, pl = (row / g.D) % NP, j = row / (g.D * NP);
+      const int p = p0 + pl;
+      const int64_t y = yb + int64_t(s2) * j;
+      if (p > g.R || y >= g.Ho) continue;
+      scalar_t* dst = out + ((b * DD + int64_t(p + g.R) * g.D + oi) * g.Ho + y) * g.Wo + x0;
+      const scalar_t* src = os + int64_t(row) * t.cols;
+      const int n_cols = int(std::min<int64_t>(t.cols, g.Wo - x0));
+      for (int col = lane; col < n_cols; col += 32) dst[col] = src[col];
+    }
+  }
+#elif defined(__CUDA_ARCH__)
+  __trap();  // see correlation_forward_mma
+#endif
+}
+
+// The channels-last path needs whole 16-byte chunks: C a multiple of the chunk and 16-byte aligned data.
+bool nhwc_chunks_fit(const at::Tensor& f1, const at::Tensor& f2, const Geometry& g) {
+  const int64_t epc = 16 / f1.element_size();
+  return g.C % epc == 0 && reinterpret_cast<uintptr_t>(f1.const_data_ptr()) % 16 == 0 &&
+         reinterpret_cast<uintptr_t>(f2.const_data_ptr()) % 16 == 0;
+}
+
+bool plan_forward_mma_nhwc(const Geometry& g, int NT, size_t element_size, NhwcForwardTiling& t) {
+  if (NT == 0 || g.s2 > 8) return false;
+  const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
+  t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
+  t.u1 = 16 * t.mt;
+  t.u2 = 16 * (t.mt - 1) + 8 * NT;
+  t.cols = g.s2 * t.u1;
+  t.threads = 32 * g.s2 * t.mt;
+  t.stage_bytes = size_t(g.s2) * (kMmaNY * t.u1 + (kMmaNY + kMmaNP - 1) * t.u2) * kNhwcPitch;
+  const size_t band = size_t(kMmaNY) * kMmaNP * g.D * t.cols * element_size;
+  t.smem = std::max(kNhwcStages * t.stage_bytes, band);
+  if (t.smem > 200 * 1024) return false;
+  t.n_xtiles = ceil_div(g.Wo, t.cols);
+  t.n_ptiles = ceil_div(g.D, kMmaNP);
+  t.n_ytiles = ceil_div(class_h, kMmaNY);
+  t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
+  return true;
+}
+
+template <int NT, bool kSinglePass, typename scalar_t>
+void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
+                             const NhwcForwardTiling& t, cudaStream_t stream) {
+  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, kSinglePass>;
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
+                                                           out.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}

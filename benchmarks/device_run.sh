@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: build the extension, build the peer (spatial-correlation-sampler, from a carried
 # sdist in .carry/) alongside, run the correlation tests on the GPU, and time every backend side by side.
-# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [train] [ncu]
-# (default: tests bench train; ncu profiles each GPU kernel once with Nsight Compute)
+# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [train] [ddp] [ncu]
+# (default: tests bench train; ddp runs benchmarks/bench_ddp.py on 1, 2, 4 GPUs as present; ncu profiles each GPU
+# kernel once with Nsight Compute)
 # Each stage has a timeout (TEST_TIMEOUT, BENCH_TIMEOUT, TRAIN_TIMEOUT seconds) so a call ends inside its limit;
 # BENCH_ARGS / TRAIN_ARGS pass options through. Logs and CSV rows go under $OUT (benchmarks/results/ without it).
 set -uo pipefail
@@ -55,6 +56,17 @@ if has train; then
   log "bench loader (this host's CPUs)"
   timeout 120 python3 benchmarks/bench_loader.py --workers 0 4 8 16 --frames 200 --batches 30 --no-csv 2>&1 \
     | tee "$OUT/bench_loader.log" | tail -8
+fi
+if has ddp; then
+  # issue 9: DDP scaling; world size 1 here, then every count up to the GPUs present (NVLink multicast stays off)
+  gpus=$(nvidia-smi -L | wc -l)
+  for n in 1 2 4 8; do
+    [ "$n" -le "$gpus" ] || break
+    log "bench ddp: $n GPU(s)"
+    NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 timeout "${DDP_TIMEOUT:-300}" \
+      torchrun --standalone --nproc_per_node="$n" benchmarks/bench_ddp.py ${DDP_ARGS:-} --csv "$OUT/ddp.csv" 2>&1 \
+      | tee -a "$OUT/bench_ddp.log" | grep -v "^W" | tail -4
+  done
 fi
 if has ncu; then
   log "ncu (hardware counters of each correlation kernel)"

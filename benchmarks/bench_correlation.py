@@ -67,7 +67,7 @@ def parse_args(argv=None):
     parser.add_argument("--repeats", type=int, default=None, help="timed repetitions (default: cpu 15, cuda 100)")
     parser.add_argument("--variants", default="",
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT] (see "
-                        "distancenet_ops.triton.correlation.LAYOUTS), cuda[nchw] (the forward on the NCHW kernels)")
+                        "distancenet_ops.triton.correlation.LAYOUTS), cuda[nchw] (the NCHW kernels)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -146,9 +146,9 @@ def use_variant(backend):
         triton_correlation.LAYOUT = variant or DEFAULT_TRITON_LAYOUT
     if name == "cuda":  # the extension reads this on every call
         if variant:
-            os.environ["DISTANCENET_OPS_CUDA_FORWARD"] = variant
+            os.environ["DISTANCENET_OPS_CUDA_LAYOUT"] = variant
         else:
-            os.environ.pop("DISTANCENET_OPS_CUDA_FORWARD", None)
+            os.environ.pop("DISTANCENET_OPS_CUDA_LAYOUT", None)
 
 
 def make_forward(backend, shape):

@@ -80,26 +80,37 @@ NHWC_CASES = {
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
-def test_channels_last_forward_matches_nchw_kernels(monkeypatch, dtype, layout, case):
-    """The channels-last tensor-core forward (cp.async staging) against float64 and against the NCHW kernels
-    (DISTANCENET_OPS_CUDA_FORWARD=nchw), for every input layout."""
+def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype, layout, case):
+    """The channels-last tensor-core forward and backward (cp.async staging) against float64 and against the NCHW
+    kernels (DISTANCENET_OPS_CUDA_LAYOUT=nchw), for every input layout."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", layout)
+
+    def bound_for(ref):
+        if dtype == torch.float32:
+            return 1e-5 * ref.abs().max().item()
+        return 2 * max_error(ref.to(dtype), ref) + torch.finfo(dtype).eps * ref.abs().max().item()
+
     ref = corr(input1.double(), input2.double(), config)
+    grad = torch.randn(ref.shape, device="cuda").to(dtype)
+    refs = grads(input1.double(), input2.double(), config, grad.double())
     out = corr(input1, input2, config)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD", "nchw")
+    got = grads(input1, input2, config, grad)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_LAYOUT", "nchw")
     nchw = corr(input1, input2, config)
+    nchw_grads = grads(input1, input2, config, grad)
     assert out.dtype == dtype and out.is_contiguous() and torch.isfinite(out).all()
-    if dtype == torch.float32:
-        bound = 1e-5 * ref.abs().max().item()
-    else:
-        bound = 2 * max_error(ref.to(dtype), ref) + torch.finfo(dtype).eps * ref.abs().max().item()
-    assert max_error(out, ref) <= bound
-    assert max_error(nchw, ref) <= bound
+    assert max_error(out, ref) <= bound_for(ref)
+    assert max_error(nchw, ref) <= bound_for(ref)
+    for g, n, r in zip(got, nchw_grads, refs):
+        assert g.dtype == dtype and g.is_contiguous() and torch.isfinite(g).all()
+        assert max_error(g, r) <= bound_for(r)
+        assert max_error(n, r) <= bound_for(r)
 
 
 def test_misaligned_channels_last_input_falls_back():
-    """cp.async needs 16-byte aligned pixels: a channels-last view 2 bytes into its storage takes another path."""
+    """cp.async needs 16-byte aligned pixels: a channels-last view 2 bytes into its storage takes another path,
+    forward and backward."""
     shape, config = NHWC_CASES["s2_1"]
     b, c, h, w = shape
     storage = torch.randn(b * c * h * w + 1, device="cuda").to(torch.bfloat16)
@@ -109,6 +120,10 @@ def test_misaligned_channels_last_input_falls_back():
     ref = corr(input1.double(), input2.double(), config)
     bound = 2 * max_error(ref.to(torch.bfloat16), ref) + torch.finfo(torch.bfloat16).eps * ref.abs().max().item()
     assert max_error(corr(input1, input2, config), ref) <= bound
+    grad = torch.randn(ref.shape, device="cuda").to(torch.bfloat16)
+    for g, r in zip(grads(input1, input2, config, grad), grads(input1.double(), input2.double(), config,
+                                                               grad.double())):
+        assert max_error(g, r) <= 2 * max_error(r.to(torch.bfloat16), r) + 0.01 * r.abs().max().item()
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])

@@ -5,12 +5,12 @@
 //    band GEMMs on channels-last inputs (one transposing copy for NCHW ones), cp.async staging, mma.sync m16n8k16
 //    for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32
 //    matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc).
+//    The backward likewise (correlation_backward_mma_nhwc, R <= 16): grad_out channels-last too.
 //  * k = 1, s1 = 1, float16 / bfloat16 on sm_80+, R <= 12: tensor-core band GEMMs on NCHW inputs (mma.sync
-//    m16n8k16, fp32 accumulators, one rounding): the backward, and the forward where the channels-last one does
-//    not apply (or DISTANCENET_OPS_CUDA_FORWARD=nchw), in correlation_mma.cuh, whose comments state the tiling.
+//    m16n8k16, fp32 accumulators, one rounding) where the channels-last ones do not apply (or
+//    DISTANCENET_OPS_CUDA_LAYOUT=nchw), in correlation_mma.cuh, whose comments state the tiling.
 //  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float32 / float16 / bfloat16: shared-memory tiled
-//    band kernels on plain FFMA with float32 accumulation (float32-accurate, no TF32): the float32 backward, and
-//    what the paths above leave.
+//    band kernels on plain FFMA with float32 accumulation (float32-accurate, no TF32): what the paths above leave.
 //  * everything else (any odd k, any s1, float64): simple gather kernels, one thread per output element.
 // Every gradient element is summed by exactly one thread in a fixed order (gather, no atomics), so the backward
 // is deterministic. All global offsets are int64; blocks walk a grid-stride loop, so no grid-dimension limit.
@@ -522,20 +522,24 @@ void launch_backward_k1(const at::Tensor& grad, const at::Tensor& f1, const at::
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// DISTANCENET_OPS_CUDA_FORWARD=nchw keeps the forward on the NCHW kernels (16-bit mma.sync, float32 FFMA) instead
-// of the channels-last tensor-core kernel, for side-by-side timing (read on every call, so one process can time
-// both).
-bool nhwc_forward_enabled() {
-  const char* value = std::getenv("DISTANCENET_OPS_CUDA_FORWARD");
+// DISTANCENET_OPS_CUDA_LAYOUT=nchw keeps forward and backward on the NCHW kernels (16-bit mma.sync, float32 FFMA)
+// instead of the channels-last tensor-core kernels, for side-by-side timing (read on every call, so one process can
+// time both).
+bool nhwc_enabled() {
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_LAYOUT");
   return value == nullptr || std::strcmp(value, "nchw") != 0;
+}
+
+bool tf32_allowed() {
+  // the switch torch.matmul obeys: torch.set_float32_matmul_precision("high" / "medium")
+  return at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST;
 }
 
 template <int NT, typename scalar_t>
 void launch_forward_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                          const NhwcForwardTiling& t, cudaStream_t stream) {
-  // float32: 3xTF32 unless the caller allowed TF32 matmuls (the switch torch.matmul obeys)
-  if (std::is_same_v<scalar_t, float> &&
-      at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST)
+  // float32: 3xTF32 unless the caller allowed TF32 matmuls
+  if (std::is_same_v<scalar_t, float> && tf32_allowed())
     launch_forward_mma_nhwc<NT, true, scalar_t>(f1, f2, out, g, t, stream);
   else
     launch_forward_mma_nhwc<NT, false, scalar_t>(f1, f2, out, g, t, stream);
@@ -544,8 +548,7 @@ void launch_forward_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor&
 // The channels-last tensor-core forward (k = 1, s1 = 1, sm_80+, not float64), if it takes this call.
 bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor& out, const Geometry& g,
                   cudaStream_t stream) {
-  if (g.k != 1 || g.s1 != 1 || input1.scalar_type() == at::kDouble || !device_has_mma(input1) ||
-      !nhwc_forward_enabled())
+  if (g.k != 1 || g.s1 != 1 || input1.scalar_type() == at::kDouble || !device_has_mma(input1) || !nhwc_enabled())
     return false;
   const int NT = mma_forward_nt(g);
   NhwcForwardTiling t;
@@ -558,6 +561,34 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (NT == 3) launch_forward_nhwc<3, scalar_t>(f1, f2, out, g, t, stream);
       else launch_forward_nhwc<5, scalar_t>(f1, f2, out, g, t, stream);
+    }
+  });
+  return true;
+}
+
+// The channels-last tensor-core backward (k = 1, s1 = 1, sm_80+, not float64), if it takes this call.
+bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, const at::Tensor& input2,
+                   at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, cudaStream_t stream) {
+  if (g.k != 1 || g.s1 != 1 || input1.scalar_type() == at::kDouble || !device_has_mma(input1) || !nhwc_enabled())
+    return false;
+  const int KS = mma_backward_ks(g);
+  NhwcBackwardTiling t;
+  if (!plan_backward_mma_nhwc(g, KS, input1.element_size(), t)) return false;
+  const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);
+  const auto f2 = input2.contiguous(at::MemoryFormat::ChannelsLast);
+  if (!nhwc_chunks_fit(f1, f2, g)) return false;
+  // the D*D displacements of one output pixel contiguous: the band gathers read runs of D values
+  const auto grad = grad_output.contiguous(at::MemoryFormat::ChannelsLast);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {
+    if constexpr (!std::is_same_v<scalar_t, double>) {
+      const bool single = std::is_same_v<scalar_t, float> && tf32_allowed();
+      if (KS == 2) {
+        if (single) launch_backward_mma_nhwc<2, true, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+        else launch_backward_mma_nhwc<2, false, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+      } else {
+        if (single) launch_backward_mma_nhwc<3, true, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+        else launch_backward_mma_nhwc<3, false, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+      }
     }
   });
   return true;
@@ -630,10 +661,11 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cuda(const at::Tensor& g
   auto grad1 = at::empty(input1.sizes(), opts);
   auto grad2 = at::empty(input2.sizes(), opts);
   if (grad1.numel() == 0) return {grad1, grad2};
+  const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  if (backward_nhwc(grad_output, input1, input2, grad1, grad2, g, stream)) return {grad1, grad2};
   const auto grad = grad_output.contiguous();
   const auto f1 = input1.contiguous();
   const auto f2 = input2.contiguous();
-  const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda", [&] {
     if constexpr (std::is_same_v<scalar_t, at::Half> || std::is_same_v<scalar_t, at::BFloat16>) {
       if (g.k == 1 && g.s1 == 1 && device_has_mma(f1)) {

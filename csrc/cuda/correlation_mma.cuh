@@ -761,3 +761,226 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
                                                            out.mutable_data_ptr<scalar_t>(), g, t);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
+
+// ---- backward on channels-last tensors --------------------------------------------------------------------------
+// The tiling of correlation_backward_mma (block: NY rows of one class and CB channels of the gradient; warp (q, mt)
+// owns the 16 x CB tiles of m-tile mt for its NY rows; the other input's rows m are walked, each serving the NY
+// (row, p) pairs that meet it, with a band A per pair built in shared memory), on NHWC inputs and grad_out:
+//  * the other input's row window is copied by 16-byte cp.async chunks into [class][window unit][CB channels],
+//    the next row's copy in flight during this row's work; B fragments by ldmatrix.trans for 16-bit, by 32-bit
+//    loads for float32 (a pitch of 8 words mod 32: conflict-free);
+//  * the band of grad_out is gathered from channels-last grad_out, where the D displacements o of one output pixel
+//    are contiguous: consecutive threads read consecutive addresses (in NCHW each o is another plane);
+//  * float32 runs 3xTF32 (TF32 alone only on opt-in), 16-bit mma.sync m16n8k16; fp32 accumulators, one rounding.
+// Every gradient element is summed by one thread in a fixed order: deterministic.
+constexpr int kNhwcBwdNY = 2;
+constexpr int kNhwcBwdCB = 64;
+
+struct NhwcBackwardTiling {
+  int mt, u2, cols, threads, window;            // window: staged columns of the other input, s2 * u2
+  int pitch_b, pitch_a;                         // bytes
+  int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
+  size_t b_bytes, a_offset, a_bytes, smem;      // two B buffers, then the A bands
+};
+
+__device__ __forceinline__ void ldmatrix_x4_trans_bytes(uint32_t (&r)[4], const unsigned char* p) {
+  ldmatrix_x4_trans(r, reinterpret_cast<const uint16_t*>(p));
+}
+
+template <typename scalar_t, int KS, bool kGrad2, bool kSinglePass>
+__global__ void __launch_bounds__(kMaxThreads)
+correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
+                              scalar_t* __restrict__ out, Geometry g, NhwcBackwardTiling t) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  using Mma = NhwcMma<scalar_t, kSinglePass>;
+  constexpr bool kFloat = std::is_same_v<scalar_t, float>;
+  constexpr int NY = kNhwcBwdNY, CB = kNhwcBwdCB, EPC = 16 / sizeof(scalar_t);
+  constexpr int KSUB = kFloat ? 2 : 1;  // mma k-steps per 16 window units (k8 for tf32, k16 for 16-bit)
+  extern __shared__ __align__(16) unsigned char smem_bytes[];
+  unsigned char* as = smem_bytes + t.a_offset;                   // [NY][s2*mt][16][pitch_a]
+  scalar_t* os = reinterpret_cast<scalar_t*>(smem_bytes);        // epilogue [NY][CB][cols], over the B buffers
+  const int s2 = g.s2, e = g.d - g.P;
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
+  const int q = warp % s2, mt = warp / s2;
+  const int a_tiles = s2 * t.mt;
+  const int64_t DD = int64_t(g.D) * g.D, plane = g.H * g.W;
+  const float scale = 1.f / float(g.C);
+  const int64_t total = g.B * s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
+  const int gq = lane >> 2, tq = lane & 3;
+  const int a_row = (lane & 7) + 8 * ((lane >> 3) & 1), a_byte = 16 * (lane >> 4);
+  // 16-bit B (ldmatrix.trans): rows = window units k, lanes 8-15 / 24-31 the second 8 k, lanes 16-31 n-tile n+1
+  const int b_krow = (lane & 7) + 8 * ((lane >> 3) & 1), b_ntile = lane >> 4;
+  // band sources per pair: grad1 reads one output pixel per written column, grad2 the 2*s2*R-wider window
+  const int src_cols = kGrad2 ? t.cols + 2 * s2 * g.R : t.cols;
+
+  for (int v = threadIdx.x; v < int(t.a_bytes / 4); v += blockDim.x)
+    reinterpret_cast<uint32_t*>(as)[v] = 0u;  // off-band entries stay zero: the band's place is the same always
+
+  for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
+    int64_t r2 = bid;
+    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
+    const int ct = int(r2 % t.n_ctiles); r2 /= t.n_ctiles;
+    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
+    const int qy = int(r2 % s2);
+    const int64_t b = r2 / s2;
+    const int X0 = xt * t.cols, c0 = ct * CB, yb = qy + s2 * yt * NY;
+    // the other input's rows yb + s2*(m - R) inside the image: one contiguous range of m
+    int m_lo = 0, m_hi = NY + 2 * g.R - 1;
+    while (m_lo <= m_hi && yb + int64_t(s2) * (m_lo - g.R) < 0) ++m_lo;
+    while (m_hi >= m_lo && yb + int64_t(s2) * (m_hi - g.R) >= g.H) --m_hi;
+
+    auto issue = [&](int m, int buffer) {
+      unsigned char* buf = smem_bytes + size_t(buffer) * t.b_bytes;
+      const int64_t y_other = yb + int64_t(s2) * (m - g.R);
+      for (int v = threadIdx.x; v < t.window * (CB / EPC); v += blockDim.x) {
+        const int part = v % (CB / EPC), col = v / (CB / EPC);
+        const int64_t xw = int64_t(X0) - int64_t(s2) * g.R + col, c = c0 + int64_t(part) * EPC;
+        const bool valid = c < g.C && xw >= 0 && xw < g.W;
+        const scalar_t* src = valid ? other + ((b * g.H + y_other) * g.W + xw) * g.C + c : other;
+        cp_async_16(buf + (size_t(col % s2) * t.u2 + col / s2) * t.pitch_b + part * 16, src, valid);
+      }
+      cp_async_commit();
+    };
+
+    float acc[NY][CB / 8][4];
+#pragma unroll
+    for (int j = 0; j < NY; ++j)
+#pragma unroll
+      for (int n = 0; n < CB / 8; ++n)
+#pragma unroll
+        for (int r = 0; r < 4; ++r) acc[j][n][r] = 0.f;
+
+    __syncthreads();  // the previous block's epilogue has left the B buffers
+    if (m_lo <= m_hi) issue(m_lo, 0);
+    for (int m = m_lo; m <= m_hi; ++m) {
+      const int it = m - m_lo;
+      if (m < m_hi) issue(m + 1, (it + 1) % 2);
+      // The band of pair (j, p) for this row, zero where its output pixel or displacement does not exist.
+      // grad1: A[i][kk = i + oi] = g[(p = m - R - j, oi), Y - e, X - e]
+      // grad2: A[i][kk = i - oi + 2R] = g[(p = j + R - m, oi), Y - p*s2 - e, X + s2*(R - oi) - e], gathered by
+      //        source pixel (column sc of the window): then the D values of one pixel are consecutive in memory.
+      for (int v = threadIdx.x; v < NY * src_cols * g.D; v += blockDim.x) {
+        const int oi = v % g.D, j = v / (g.D * src_cols);
+        const int sc = (v / g.D) % src_cols - (kGrad2 ? s2 * g.R : 0);  // source column - X0, in [-s2*R, ...)
+        const int p = kGrad2 ? j + g.R - m : m - g.R - j;
+        const int col = kGrad2 ? sc - s2 * (g.R - oi) : sc;  // the written column this value lands in
+        if (col < 0 || col >= t.cols) continue;
+        const int64_t Y = yb + int64_t(s2) * j;
+        const int64_t yg = (kGrad2 ? Y - int64_t(p) * s2 : Y) - e;
+        const int64_t xg = int64_t(X0) + sc - e;
+        scalar_t val = scalar_t(0.f);
+        if (p >= -g.R && p <= g.R && Y < g.H && yg >= 0 && yg < g.Ho && xg >= 0 && xg < g.Wo)
+          val = grad[((b * g.Ho + yg) * g.Wo + xg) * DD + int64_t(p + g.R) * g.D + oi];
+        const int u = col / s2, i = u % 16, mm = u / 16;
+        const int kk = kGrad2 ? i - oi + 2 * g.R : i + oi;
+        reinterpret_cast<scalar_t*>(as + (size_t((j * a_tiles + mm * s2 + col % s2) * 16 + i)) * t.pitch_a)[kk] = val;
+      }
+      if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
+      __syncthreads();  // this row's window and bands are in place
+      const unsigned char* bs = smem_bytes + size_t(it % 2) * t.b_bytes + (size_t(q) * t.u2 + 16 * mt) * t.pitch_b;
+#pragma unroll
+      for (int ks = 0; ks < KS; ++ks) {
+#pragma unroll
+        for (int sub = 0; sub < KSUB; ++sub) {
+          const int kbyte = (kFloat ? 32 * (2 * ks + sub) : 32 * ks);  // 32 bytes per mma k-step
+          typename Mma::A a[NY];
+#pragma unroll
+          for (int j = 0; j < NY; ++j) {
+            uint32_t raw[4];
+            ldmatrix_x4_bytes(raw, as + (size_t((j * a_tiles + mt * s2 + q) * 16 + a_row)) * t.pitch_a + kbyte + a_byte);
+            Mma::split_a(raw, a[j]);
+          }
+#pragma unroll
+          for (int n = 0; n < CB / 8; n += 2) {
+            uint32_t bq[4];
+            if constexpr (kFloat) {
+              // b0 = (k t, n g), b1 = (k t+4, n g) of n-tiles n and n+1
+              const unsigned char* base = bs + size_t(16 * ks + 8 * sub + tq) * t.pitch_b + 4 * (8 * n + gq);
+              bq[0] = *reinterpret_cast<const uint32_t*>(base);
+              bq[1] = *reinterpret_cast<const uint32_t*>(base + 4 * t.pitch_b);
+              bq[2] = *reinterpret_cast<const uint32_t*>(base + 32);
+              bq[3] = *reinterpret_cast<const uint32_t*>(base + 4 * t.pitch_b + 32);
+            } else {
+              ldmatrix_x4_trans_bytes(bq, bs + size_t(16 * ks + b_krow) * t.pitch_b +
+                                              size_t(8 * (n + b_ntile)) * sizeof(scalar_t));
+            }
+#pragma unroll
+            for (int j = 0; j < NY; ++j) {
+              Mma::mma(acc[j][n], a[j], bq[0], bq[1]);
+              Mma::mma(acc[j][n + 1], a[j], bq[2], bq[3]);
+            }
+          }
+        }
+      }
+      __syncthreads();  // buffer it % 2 and the bands are consumed
+    }
+
+    // Tiles to shared memory (rounded once), then contiguous runs along x of one (channel, row) of the NCHW
+    // gradient. Fragment element r of lane (gq, tq): unit row 16*mt + gq + 8*(r/2), channel 8*n + 2*tq + r%2.
+#pragma unroll
+    for (int j = 0; j < NY; ++j)
+#pragma unroll
+      for (int n = 0; n < CB / 8; ++n)
+#pragma unroll
+        for (int r = 0; r < 4; ++r) {
+          const int col = q + s2 * (16 * mt + gq + 8 * (r >> 1));
+          os[(j * CB + 8 * n + 2 * tq + (r & 1)) * t.cols + col] = static_cast<scalar_t>(acc[j][n][r] * scale);
+        }
+    __syncthreads();
+    const int nwarps = blockDim.x / 32;
+    for (int row = warp; row < NY * CB; row += nwarps) {
+      const int cl = row % CB, j = row / CB;
+      const int64_t c = c0 + cl, Y = yb + int64_t(s2) * j;
+      if (c >= g.C || Y >= g.H) continue;
+      scalar_t* dst = out + (b * g.C + c) * plane + Y * g.W + X0;
+      const scalar_t* src = os + int64_t(row) * t.cols;
+      const int n_cols = int(std::min<int64_t>(t.cols, g.W - X0));
+      for (int col = lane; col < n_cols; col += 32) dst[col] = src[col];
+    }
+  }
+#elif defined(__CUDA_ARCH__)
+  __trap();  // see correlation_forward_mma
+#endif
+}
+
+bool plan_backward_mma_nhwc(const Geometry& g, int KS, size_t element_size, NhwcBackwardTiling& t) {
+  if (KS == 0 || g.s2 > 8) return false;
+  const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
+  t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
+  t.u2 = 16 * (t.mt - 1) + 16 * KS;
+  t.window = g.s2 * t.u2;
+  t.cols = g.s2 * 16 * t.mt;
+  t.threads = 32 * g.s2 * t.mt;
+  // B rows: CB channels + 16 bytes (16-bit: ldmatrix phases on distinct bank groups) or + 32 bytes (float32:
+  // 8 words mod 32, so the 32 lanes' (k, n) words fall on distinct banks); A rows: 16*KS units + 16 bytes.
+  t.pitch_b = int(kNhwcBwdCB * element_size + (element_size == 4 ? 32 : 16));
+  t.pitch_a = int(16 * KS * element_size + 16);
+  t.b_bytes = size_t(g.s2) * t.u2 * t.pitch_b;
+  t.a_offset = 2 * t.b_bytes;
+  t.a_bytes = size_t(kNhwcBwdNY) * g.s2 * t.mt * 16 * t.pitch_a;
+  const size_t out_bytes = size_t(kNhwcBwdNY) * kNhwcBwdCB * t.cols * element_size;
+  if (out_bytes > t.a_offset) return false;  // the epilogue tile must fit over the B buffers, not the bands
+  t.smem = t.a_offset + t.a_bytes;
+  if (t.smem > 200 * 1024) return false;
+  t.n_xtiles = ceil_div(g.W, t.cols);
+  t.n_ctiles = ceil_div(g.C, kNhwcBwdCB);
+  t.n_ytiles = ceil_div(class_h, kNhwcBwdNY);
+  t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
+  return true;
+}
+
+template <int KS, bool kSinglePass, typename scalar_t>
+void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
+                              at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, const NhwcBackwardTiling& t,
+                              cudaStream_t stream) {
+  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, kSinglePass>;
+  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, kSinglePass>;
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
+                                                            grad1.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(), f1.const_data_ptr<scalar_t>(),
+                                                            grad2.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}

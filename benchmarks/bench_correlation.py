@@ -37,14 +37,14 @@ COLUMNS = ["op", "backend", "pass", "shape", "dtype", "median_ms", "gflops_achie
 FLOWNETC = dict(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
 PEER = "spatial_correlation_sampler"
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "float64": torch.float64}
-# The GPU unit each backend's kernels run on, per pass, which sets the arithmetic part of its floor: the cuda
-# backend's forward is on tensor cores (mma.sync; float32 as 3xTF32), its backward on tensor cores for 16-bit and
-# on FFMA for float32; Triton's tl.dot is on tensor cores for every dtype (float32 as 3xTF32); the torch backend is
-# cuBLAS (TF32 only where allowed); the peer is FFMA throughout.
+# The GPU unit each backend's kernels run on, which sets the arithmetic part of its floor: the cuda backend's NCHW
+# kernels use tensor cores (mma.sync) for 16-bit and FFMA for float32, its channels-last kernels (cuda[nhwc])
+# tensor cores for every dtype (float32 as 3xTF32); Triton's tl.dot is on tensor cores for every dtype (float32 as
+# 3xTF32); the torch backend is cuBLAS (TF32 only where allowed); the peer is FFMA throughout.
 def gpu_unit(backend, dtype, pass_name):
-    backend = split_variant(backend)[0]
+    backend, variant = split_variant(backend)
     if backend == "cuda":
-        return "tensor" if pass_name == "forward" or dtype in (torch.bfloat16, torch.float16) else "ffma"
+        return "tensor" if variant == "nhwc" or dtype in (torch.bfloat16, torch.float16) else "ffma"
     return {"triton": "tensor", "torch": "cublas"}.get(backend, "ffma")
 
 
@@ -67,7 +67,7 @@ def parse_args(argv=None):
     parser.add_argument("--repeats", type=int, default=None, help="timed repetitions (default: cpu 15, cuda 100)")
     parser.add_argument("--variants", default="",
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT] (see "
-                        "distancenet_ops.triton.correlation.LAYOUTS), cuda[nchw] (the NCHW kernels)")
+                        "distancenet_ops.triton.correlation.LAYOUTS), cuda[nhwc] (the channels-last kernels)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)

@@ -40,8 +40,7 @@ def max_error(got, want):
 @pytest.mark.parametrize("config", [FLOWNETC, (1, 4, 1, 1, 4), (1, 6, 1, 3, 2), (1, 3, 1, 1, 5)],
                          ids=["flownetc", "pwc_d4", "s2_3_pad2", "pad_gt_d"])
 def test_tiled_path_matches_float64_at_feature_size(config):
-    """float32 runs the tensor-core forward (3xTF32) and the tiled FFMA backward, float64 the generic kernels:
-    both must agree at C=256, 32x96."""
+    """float32 runs the tiled FFMA kernels, float64 the generic ones: both must agree at C=256, 32x96."""
     input1, input2 = make_inputs((2, 256, 32, 96), torch.float32, "cuda")
     out = corr(input1, input2, config)
     ref = corr(input1.double(), input2.double(), config)
@@ -53,13 +52,15 @@ def test_tiled_path_matches_float64_at_feature_size(config):
         assert max_error(got, want) <= 1e-5 * want.abs().max().item()
 
 
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
 @pytest.mark.parametrize("precision", ["highest", "high"])
-def test_float32_is_tf32_only_on_opt_in(precision):
+def test_float32_is_tf32_only_on_opt_in(monkeypatch, precision, layout):
     """float32 keeps float32 accuracy (3xTF32) by default; one TF32 product (~1e-3 relative) only after
     torch.set_float32_matmul_precision('high'), the switch that lets torch.matmul use TF32."""
     previous = torch.get_float32_matmul_precision()
     try:
         torch.set_float32_matmul_precision(precision)
+        monkeypatch.setenv("DISTANCENET_OPS_CUDA_LAYOUT", layout)
         input1, input2 = make_inputs((1, 256, 16, 48), torch.float32, "cuda")
         ref = corr(input1.double(), input2.double(), FLOWNETC)
         bound = 1e-5 if precision == "highest" else 1e-2
@@ -81,8 +82,8 @@ NHWC_CASES = {
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype, layout, case):
-    """The channels-last tensor-core forward and backward (cp.async staging) against float64 and against the NCHW
-    kernels (DISTANCENET_OPS_CUDA_LAYOUT=nchw), for every input layout."""
+    """The channels-last tensor-core forward and backward (DISTANCENET_OPS_CUDA_LAYOUT=nhwc, cp.async staging)
+    against float64 and against the NCHW kernels (the default), for every input layout."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", layout)
 
@@ -94,6 +95,7 @@ def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype
     ref = corr(input1.double(), input2.double(), config)
     grad = torch.randn(ref.shape, device="cuda").to(dtype)
     refs = grads(input1.double(), input2.double(), config, grad.double())
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_LAYOUT", "nhwc")
     out = corr(input1, input2, config)
     got = grads(input1, input2, config, grad)
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_LAYOUT", "nchw")
@@ -108,7 +110,7 @@ def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype
         assert max_error(n, r) <= bound_for(r)
 
 
-def test_misaligned_channels_last_input_falls_back():
+def test_misaligned_channels_last_input_falls_back(monkeypatch):
     """cp.async needs 16-byte aligned pixels: a channels-last view 2 bytes into its storage takes another path,
     forward and backward."""
     shape, config = NHWC_CASES["s2_1"]
@@ -117,6 +119,7 @@ def test_misaligned_channels_last_input_falls_back():
     views = [storage[1:].view(b, h, w, c).permute(0, 3, 1, 2) for _ in range(2)]
     assert views[0].is_contiguous(memory_format=torch.channels_last) and views[0].data_ptr() % 16 != 0
     input1, input2 = views[0], views[1].flip(0)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_LAYOUT", "nhwc")
     ref = corr(input1.double(), input2.double(), config)
     bound = 2 * max_error(ref.to(torch.bfloat16), ref) + torch.finfo(torch.bfloat16).eps * ref.abs().max().item()
     assert max_error(corr(input1, input2, config), ref) <= bound

@@ -1,14 +1,15 @@
 // CUDA kernels of distancenet_ops::correlation and ::correlation_backward (schema in csrc/correlation.cpp).
 //
 // Paths, chosen on the host:
-//  * forward, k = 1, s1 = 1, float16 / bfloat16 / float32 on sm_80+, R <= 12, C a multiple of 16 bytes: tensor-core
+//  * (DISTANCENET_OPS_CUDA_LAYOUT=nhwc, see nhwc_enabled) forward, k = 1, s1 = 1, float16 / bfloat16 / float32 on
+//    sm_80+, R <= 12, C a multiple of 16 bytes: tensor-core
 //    band GEMMs on channels-last inputs (one transposing copy for NCHW ones), cp.async staging, mma.sync m16n8k16
 //    for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32
 //    matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc).
 //    The backward likewise (correlation_backward_mma_nhwc, R <= 16): grad_out channels-last too.
 //  * k = 1, s1 = 1, float16 / bfloat16 on sm_80+, R <= 12: tensor-core band GEMMs on NCHW inputs (mma.sync
-//    m16n8k16, fp32 accumulators, one rounding) where the channels-last ones do not apply (or
-//    DISTANCENET_OPS_CUDA_LAYOUT=nchw), in correlation_mma.cuh, whose comments state the tiling.
+//    m16n8k16, fp32 accumulators, one rounding) where the channels-last ones do not run, in correlation_mma.cuh,
+//    whose comments state the tiling.
 //  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float32 / float16 / bfloat16: shared-memory tiled
 //    band kernels on plain FFMA with float32 accumulation (float32-accurate, no TF32): what the paths above leave.
 //  * everything else (any odd k, any s1, float64): simple gather kernels, one thread per output element.
@@ -522,12 +523,13 @@ void launch_backward_k1(const at::Tensor& grad, const at::Tensor& f1, const at::
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// DISTANCENET_OPS_CUDA_LAYOUT=nchw keeps forward and backward on the NCHW kernels (16-bit mma.sync, float32 FFMA)
-// instead of the channels-last tensor-core kernels, for side-by-side timing (read on every call, so one process can
-// time both).
+// DISTANCENET_OPS_CUDA_LAYOUT=nhwc runs forward and backward on the channels-last tensor-core kernels; unset (or
+// nchw), the NCHW kernels (16-bit mma.sync, float32 FFMA) run. Opt-in until the channels-last kernels have passed
+// the test suite on a GPU (they compile for every architecture, but no GPU run has checked them yet). Read on every
+// call, so one process can time both.
 bool nhwc_enabled() {
   const char* value = std::getenv("DISTANCENET_OPS_CUDA_LAYOUT");
-  return value == nullptr || std::strcmp(value, "nchw") != 0;
+  return value != nullptr && std::strcmp(value, "nhwc") == 0;
 }
 
 bool tf32_allowed() {

@@ -100,6 +100,39 @@ def test_float32_gradients_match_float64_formula(config_name):
 
 
 @needs_triton_here
+@pytest.mark.parametrize("layout", triton_correlation.LAYOUTS)
+@pytest.mark.parametrize("memory_format", ["contiguous", "channels_last"])
+def test_every_layout_gives_the_formula_and_the_callers_memory_format(monkeypatch, layout, memory_format):
+    """The wrappers may hand the kernels channels-last copies (LAYOUT, for speed): same values either way, the
+    output contiguous and each gradient in its input's memory format."""
+    monkeypatch.setattr(triton_correlation, "LAYOUT", layout)
+    config = GRAD_CONFIGS["flownetc"]
+    k, d, s1, s2, pad = config
+    input1, input2 = make_inputs((1, 4, 5, 9), torch.float32, DEVICE, memory_format, requires_grad=True)
+    out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
+                                      padding=pad, backend="triton")
+    grad = torch.randn_like(out)
+    got = torch.autograd.grad(out, (input1, input2), grad)
+    a = input1.detach().double().requires_grad_(True)
+    b = input2.detach().double().requires_grad_(True)
+    ref = loop_reference(a, b, *config)
+    want = torch.autograd.grad(ref, (a, b), grad.double())
+    assert out.is_contiguous() and (out.double() - ref).abs().max().item() <= 2e-6 * ref.abs().max().item()
+    wanted_format = torch.channels_last if memory_format == "channels_last" else torch.contiguous_format
+    for g, w in zip(got, want):
+        assert g.is_contiguous(memory_format=wanted_format)
+        assert (g.double() - w).abs().max().item() <= 2e-6 * w.abs().max().item()
+
+
+def test_layout_knob_rejects_unknown_values():
+    import subprocess
+    import sys
+    result = subprocess.run([sys.executable, "-c", "import distancenet_ops.triton.correlation"],
+                            env={**os.environ, "DISTANCENET_OPS_TRITON_LAYOUT": "nhcw"}, capture_output=True, text=True)
+    assert result.returncode != 0 and "DISTANCENET_OPS_TRITON_LAYOUT must be one of" in result.stderr
+
+
+@needs_triton_here
 def test_backward_takes_a_broadcast_grad_output():
     """sum().backward() hands the op an expanded (stride 0) grad_output; the kernels read it through its strides."""
     input1, input2 = make_inputs((1, 4, 6, 7), torch.float32, DEVICE, requires_grad=True)

@@ -775,6 +775,7 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
 // Every gradient element is summed by one thread in a fixed order: deterministic.
 constexpr int kNhwcBwdNY = 2;
 constexpr int kNhwcBwdCB = 64;
+constexpr int kBandBatch = 8;  // grad_out loads in flight per thread while the bands are filled
 
 struct NhwcBackwardTiling {
   int mt, u2, cols, threads, window;            // window: staged columns of the other input, s2 * u2
@@ -859,21 +860,35 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
       // grad1: A[i][kk = i + oi] = g[(p = m - R - j, oi), Y - e, X - e]
       // grad2: A[i][kk = i - oi + 2R] = g[(p = j + R - m, oi), Y - p*s2 - e, X + s2*(R - oi) - e], gathered by
       //        source pixel (column sc of the window): then the D values of one pixel are consecutive in memory.
-      for (int v = threadIdx.x; v < NY * src_cols * g.D; v += blockDim.x) {
-        const int oi = v % g.D, j = v / (g.D * src_cols);
-        const int sc = (v / g.D) % src_cols - (kGrad2 ? s2 * g.R : 0);  // source column - X0, in [-s2*R, ...)
-        const int p = kGrad2 ? j + g.R - m : m - g.R - j;
-        const int col = kGrad2 ? sc - s2 * (g.R - oi) : sc;  // the written column this value lands in
-        if (col < 0 || col >= t.cols) continue;
-        const int64_t Y = yb + int64_t(s2) * j;
-        const int64_t yg = (kGrad2 ? Y - int64_t(p) * s2 : Y) - e;
-        const int64_t xg = int64_t(X0) + sc - e;
-        scalar_t val = scalar_t(0.f);
-        if (p >= -g.R && p <= g.R && Y < g.H && yg >= 0 && yg < g.Ho && xg >= 0 && xg < g.Wo)
-          val = grad[((b * g.Ho + yg) * g.Wo + xg) * DD + int64_t(p + g.R) * g.D + oi];
-        const int u = col / s2, i = u % 16, mm = u / 16;
-        const int kk = kGrad2 ? i - oi + 2 * g.R : i + oi;
-        reinterpret_cast<scalar_t*>(as + (size_t((j * a_tiles + mm * s2 + col % s2) * 16 + i)) * t.pitch_a)[kk] = val;
+      // Loads are batched kBandBatch per thread (all issued before the first store), so that many are in flight:
+      // a load-store loop would wait out one L2 round trip per element.
+      const int band_elems = NY * src_cols * g.D;
+      for (int v0 = threadIdx.x; v0 < band_elems; v0 += kBandBatch * blockDim.x) {
+        scalar_t vals[kBandBatch];
+        int slots[kBandBatch];  // byte offset of the element in the bands, -1 if it lands outside this tile
+#pragma unroll
+        for (int k = 0; k < kBandBatch; ++k) {
+          const int v = v0 + k * blockDim.x;
+          slots[k] = -1;
+          vals[k] = scalar_t(0.f);
+          if (v >= band_elems) continue;
+          const int oi = v % g.D, j = v / (g.D * src_cols);
+          const int sc = (v / g.D) % src_cols - (kGrad2 ? s2 * g.R : 0);  // source column - X0
+          const int p = kGrad2 ? j + g.R - m : m - g.R - j;
+          const int col = kGrad2 ? sc - s2 * (g.R - oi) : sc;  // the written column this value lands in
+          if (col < 0 || col >= t.cols) continue;
+          const int64_t Y = yb + int64_t(s2) * j;
+          const int64_t yg = (kGrad2 ? Y - int64_t(p) * s2 : Y) - e;
+          const int64_t xg = int64_t(X0) + sc - e;
+          if (p >= -g.R && p <= g.R && Y < g.H && yg >= 0 && yg < g.Ho && xg >= 0 && xg < g.Wo)
+            vals[k] = grad[((b * g.Ho + yg) * g.Wo + xg) * DD + int64_t(p + g.R) * g.D + oi];
+          const int u = col / s2, i = u % 16, mm = u / 16;
+          const int kk = kGrad2 ? i - oi + 2 * g.R : i + oi;
+          slots[k] = ((j * a_tiles + mm * s2 + col % s2) * 16 + i) * t.pitch_a + kk * int(sizeof(scalar_t));
+        }
+#pragma unroll
+        for (int k = 0; k < kBandBatch; ++k)
+          if (slots[k] >= 0) *reinterpret_cast<scalar_t*>(as + slots[k]) = vals[k];
       }
       if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
       __syncthreads();  // this row's window and bands are in place

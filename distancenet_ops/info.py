@@ -1,11 +1,16 @@
 """`python -m distancenet_ops.info`: versions, build configuration and the status of every backend."""
 
 import json
+import os
 import platform
 import sys
 from pathlib import Path
 
 import torch
+
+
+KNOBS = ("DISTANCENET_OPS_BACKEND", "DISTANCENET_OPS_CPU_ISA", "DISTANCENET_OPS_CUDA_LAYOUT",
+         "DISTANCENET_OPS_TRITON_LAYOUT", "DISTANCENET_OPS_TRITON_AUTOTUNE")
 
 
 def collect() -> dict:
@@ -26,6 +31,8 @@ def collect() -> dict:
         "build": json.loads(config_path.read_text()) if config_path.exists() else None,
         "extension": distancenet_ops.build_info() or None,
         "backends": distancenet_ops.available_backends(),
+        # the knobs that change which kernels run (unset: the defaults)
+        "settings": {name: os.environ.get(name) for name in KNOBS},
     }
     try:
         import triton
@@ -54,6 +61,9 @@ def main() -> None:
     for name, status in info["backends"].items():
         state = "available" if status["available"] else f"unavailable: {status['reason']}"
         print(f"  {name:<8} [{', '.join(status['devices'])}] {state}")
+    chosen = {name: value for name, value in info["settings"].items() if value is not None}
+    print("settings:        " + (", ".join(f"{k}={v}" for k, v in chosen.items()) or "defaults (no "
+                                 "DISTANCENET_OPS_* variable set)"))
 
 
 if __name__ == "__main__":

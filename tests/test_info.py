@@ -1,0 +1,30 @@
+"""`python -m distancenet_ops.info`: every backend's status with a reason, and the DISTANCENET_OPS_* settings."""
+
+import json
+import os
+import subprocess
+import sys
+
+from distancenet_ops import info
+
+
+def run_info(*args, **env):
+    result = subprocess.run([sys.executable, "-m", "distancenet_ops.info", *args], capture_output=True, text=True,
+                            env={**{k: v for k, v in os.environ.items() if not k.startswith("DISTANCENET_OPS_")},
+                                 **env})
+    assert result.returncode == 0, result.stderr
+    return result.stdout
+
+
+def test_lists_every_backend_with_a_reason_when_unavailable():
+    collected = info.collect()
+    assert {"torch", "cpu", "cuda", "triton"} <= set(collected["backends"])
+    for status in collected["backends"].values():
+        assert status["available"] or status["reason"]
+
+
+def test_reports_the_settings_that_choose_kernels():
+    assert "defaults (no DISTANCENET_OPS_* variable set)" in run_info()
+    assert "DISTANCENET_OPS_CUDA_LAYOUT=nhwc" in run_info(DISTANCENET_OPS_CUDA_LAYOUT="nhwc")
+    settings = json.loads(run_info("--json", DISTANCENET_OPS_TRITON_AUTOTUNE="0"))["settings"]
+    assert settings["DISTANCENET_OPS_TRITON_AUTOTUNE"] == "0" and settings["DISTANCENET_OPS_CUDA_LAYOUT"] is None

@@ -150,6 +150,9 @@ def run(args):
                   peak_gib_per_rank=[round(p, 2) for p in peaks], losses=[round(v, 6) for v in losses],
                   device=torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
                   torch=torch.__version__, date=datetime.datetime.now().isoformat(timespec="seconds"))
+    # Free DDP's reducer while the process group lives: released after destroy_process_group, gloo's destructor
+    # joins a worker thread that waits for the GIL this thread holds (a hang at exit).
+    del ddp, model, optimizer
     shutdown()
     return result, info
 

@@ -84,19 +84,25 @@ GRAD_CONFIGS = {
 def test_float32_gradients_match_float64_formula(config_name):
     """The role of gradcheck for a backend without float64: both gradients against autograd of the formula."""
     config = GRAD_CONFIGS[config_name]
-    k, d, s1, s2, pad = config
+    k, d, _, _, pad = config
     grow = 2 * max(0, d + (k - 1) // 2 - pad)
     input1, input2 = make_inputs((2, 3, 5 + grow, 9 + grow), torch.float32, DEVICE, "sliced", requires_grad=True)
+    for g, w in zip(*triton_and_formula(input1, input2, config)[2:]):
+        assert g.dtype == torch.float32 and g.shape == w.shape
+        assert (g.double() - w).abs().max().item() <= 2e-6 * w.abs().max().item()
+
+
+def triton_and_formula(input1, input2, config):
+    """(triton output, float64 formula, triton gradients, formula gradients) for one random grad_output."""
+    k, d, s1, s2, pad = config
     out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
                                       padding=pad, backend="triton")
     grad = torch.randn_like(out)
     got = torch.autograd.grad(out, (input1, input2), grad)
     a = input1.detach().double().requires_grad_(True)
     b = input2.detach().double().requires_grad_(True)
-    want = torch.autograd.grad(loop_reference(a, b, *config), (a, b), grad.double())
-    for g, w in zip(got, want):
-        assert g.dtype == torch.float32 and g.shape == w.shape
-        assert (g.double() - w).abs().max().item() <= 2e-6 * w.abs().max().item()
+    ref = loop_reference(a, b, *config)
+    return out, ref, got, torch.autograd.grad(ref, (a, b), grad.double())
 
 
 @needs_triton_here
@@ -106,17 +112,8 @@ def test_every_layout_gives_the_formula_and_the_callers_memory_format(monkeypatc
     """The wrappers may hand the kernels channels-last copies (LAYOUT, for speed): same values either way, the
     output contiguous and each gradient in its input's memory format."""
     monkeypatch.setattr(triton_correlation, "LAYOUT", layout)
-    config = GRAD_CONFIGS["flownetc"]
-    k, d, s1, s2, pad = config
     input1, input2 = make_inputs((1, 4, 5, 9), torch.float32, DEVICE, memory_format, requires_grad=True)
-    out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
-                                      padding=pad, backend="triton")
-    grad = torch.randn_like(out)
-    got = torch.autograd.grad(out, (input1, input2), grad)
-    a = input1.detach().double().requires_grad_(True)
-    b = input2.detach().double().requires_grad_(True)
-    ref = loop_reference(a, b, *config)
-    want = torch.autograd.grad(ref, (a, b), grad.double())
+    out, ref, got, want = triton_and_formula(input1, input2, GRAD_CONFIGS["flownetc"])
     assert out.is_contiguous() and (out.double() - ref).abs().max().item() <= 2e-6 * ref.abs().max().item()
     wanted_format = torch.channels_last if memory_format == "channels_last" else torch.contiguous_format
     for g, w in zip(got, want):

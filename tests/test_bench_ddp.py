@@ -5,6 +5,7 @@ import csv
 import os
 import socket
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -41,7 +42,13 @@ def test_two_gloo_ranks_match_one_process(tmp_path, no_torchrun_env):
     path = tmp_path / "ddp.csv"
     single = bench_ddp.main(ARGS + ["--csv", str(path)])
     assert single["world_size"] == 1 and len(single["losses"]) == 3
-    mp.spawn(_rank, args=(2, _free_port(), ARGS + ["--csv", str(path)]), nprocs=2, join=True)
+    context = mp.spawn(_rank, args=(2, _free_port(), ARGS + ["--csv", str(path)]), nprocs=2, join=False)
+    deadline = time.monotonic() + 300  # a hung collective fails the test instead of stalling the suite
+    while not context.join(timeout=5):
+        if time.monotonic() > deadline:
+            for process in context.processes:
+                process.kill()
+            pytest.fail("the 2 gloo ranks did not finish within 300 s")
     rows = list(csv.DictReader(path.open()))
     assert [row["world_size"] for row in rows] == ["1", "2"]
     two = [float(v) for v in rows[1]["losses"].strip("[]").split(",")]

@@ -37,6 +37,11 @@ def max_error(got, want):
     return (got.double() - want.double()).abs().max().item()
 
 
+def rounding_bound(ref, dtype):
+    """Twice the error of rounding the exact result once to `dtype` (the best a 16-bit kernel can do), plus eps."""
+    return 2 * max_error(ref.to(dtype), ref) + torch.finfo(dtype).eps * ref.abs().max().item()
+
+
 @pytest.mark.parametrize("config", [FLOWNETC, (1, 4, 1, 1, 4), (1, 6, 1, 3, 2), (1, 3, 1, 1, 5)],
                          ids=["flownetc", "pwc_d4", "s2_3_pad2", "pad_gt_d"])
 def test_tiled_path_matches_float64_at_feature_size(config):
@@ -90,7 +95,7 @@ def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype
     def bound_for(ref):
         if dtype == torch.float32:
             return 1e-5 * ref.abs().max().item()
-        return 2 * max_error(ref.to(dtype), ref) + torch.finfo(dtype).eps * ref.abs().max().item()
+        return rounding_bound(ref, dtype)
 
     ref = corr(input1.double(), input2.double(), config)
     grad = torch.randn(ref.shape, device="cuda").to(dtype)
@@ -121,8 +126,7 @@ def test_misaligned_channels_last_input_falls_back(monkeypatch):
     input1, input2 = views[0], views[1].flip(0)
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_LAYOUT", "nhwc")
     ref = corr(input1.double(), input2.double(), config)
-    bound = 2 * max_error(ref.to(torch.bfloat16), ref) + torch.finfo(torch.bfloat16).eps * ref.abs().max().item()
-    assert max_error(corr(input1, input2, config), ref) <= bound
+    assert max_error(corr(input1, input2, config), ref) <= rounding_bound(ref, torch.bfloat16)
     grad = torch.randn(ref.shape, device="cuda").to(torch.bfloat16)
     for g, r in zip(grads(input1, input2, config, grad), grads(input1.double(), input2.double(), config,
                                                                grad.double())):
@@ -154,17 +158,14 @@ def test_16bit_tensor_core_path(dtype, shape, config):
     ref = corr(input1.double(), input2.double(), config)
     out = corr(input1, input2, config)
     assert out.dtype == dtype and torch.isfinite(out).all()
-    plain = ref.to(dtype)  # rounding the exact result once: the best any 16-bit kernel can do
-    bound = 2 * max_error(plain, ref) + torch.finfo(dtype).eps * ref.abs().max().item()
-    assert max_error(out, ref) <= bound
+    assert max_error(out, ref) <= rounding_bound(ref, dtype)
     # backward: the mma band GEMMs (sm_80+) of both gradients against float64, same kind of bound
     grad = torch.randn(out.shape, device="cuda").to(dtype)
     got = grads(input1, input2, config, grad)
     want = grads(input1.double(), input2.double(), config, grad.double())
     for g, r in zip(got, want):
         assert g.dtype == dtype and g.is_contiguous() and torch.isfinite(g).all()
-        bound = 2 * max_error(r.to(dtype), r) + torch.finfo(dtype).eps * r.abs().max().item()
-        assert max_error(g, r) <= bound
+        assert max_error(g, r) <= rounding_bound(r, dtype)
 
 
 def test_float16_accumulates_in_float32():

@@ -532,26 +532,15 @@ bool nhwc_enabled() {
   return value != nullptr && std::strcmp(value, "nhwc") == 0;
 }
 
-bool tf32_allowed() {
-  // the switch torch.matmul obeys: torch.set_float32_matmul_precision("high" / "medium")
-  return at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST;
+// Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit).
+bool nhwc_applies(const at::Tensor& input1, const Geometry& g) {
+  return g.k == 1 && g.s1 == 1 && input1.scalar_type() != at::kDouble && device_has_mma(input1) && nhwc_enabled();
 }
 
-template <int NT, typename scalar_t>
-void launch_forward_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
-                         const NhwcForwardTiling& t, cudaStream_t stream) {
-  // float32: 3xTF32 unless the caller allowed TF32 matmuls
-  if (std::is_same_v<scalar_t, float> && tf32_allowed())
-    launch_forward_mma_nhwc<NT, true, scalar_t>(f1, f2, out, g, t, stream);
-  else
-    launch_forward_mma_nhwc<NT, false, scalar_t>(f1, f2, out, g, t, stream);
-}
-
-// The channels-last tensor-core forward (k = 1, s1 = 1, sm_80+, not float64), if it takes this call.
+// The channels-last tensor-core forward, if it takes this call.
 bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor& out, const Geometry& g,
                   cudaStream_t stream) {
-  if (g.k != 1 || g.s1 != 1 || input1.scalar_type() == at::kDouble || !device_has_mma(input1) || !nhwc_enabled())
-    return false;
+  if (!nhwc_applies(input1, g)) return false;
   const int NT = mma_forward_nt(g);
   NhwcForwardTiling t;
   if (!plan_forward_mma_nhwc(g, NT, input1.element_size(), t)) return false;
@@ -561,18 +550,17 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   if (!nhwc_chunks_fit(f1, f2, g)) return false;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
-      if (NT == 3) launch_forward_nhwc<3, scalar_t>(f1, f2, out, g, t, stream);
-      else launch_forward_nhwc<5, scalar_t>(f1, f2, out, g, t, stream);
+      if (NT == 3) launch_forward_mma_nhwc<3, scalar_t>(f1, f2, out, g, t, stream);
+      else launch_forward_mma_nhwc<5, scalar_t>(f1, f2, out, g, t, stream);
     }
   });
   return true;
 }
 
-// The channels-last tensor-core backward (k = 1, s1 = 1, sm_80+, not float64), if it takes this call.
+// The channels-last tensor-core backward, if it takes this call.
 bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, const at::Tensor& input2,
                    at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, cudaStream_t stream) {
-  if (g.k != 1 || g.s1 != 1 || input1.scalar_type() == at::kDouble || !device_has_mma(input1) || !nhwc_enabled())
-    return false;
+  if (!nhwc_applies(input1, g)) return false;
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;
   if (!plan_backward_mma_nhwc(g, KS, input1.element_size(), t)) return false;
@@ -583,14 +571,8 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   const auto grad = grad_output.contiguous(at::MemoryFormat::ChannelsLast);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
-      const bool single = std::is_same_v<scalar_t, float> && tf32_allowed();
-      if (KS == 2) {
-        if (single) launch_backward_mma_nhwc<2, true, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-        else launch_backward_mma_nhwc<2, false, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-      } else {
-        if (single) launch_backward_mma_nhwc<3, true, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-        else launch_backward_mma_nhwc<3, false, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-      }
+      if (KS == 2) launch_backward_mma_nhwc<2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+      else launch_backward_mma_nhwc<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
     }
   });
   return true;

@@ -752,10 +752,18 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, size_t element_size, NhwcF
   return true;
 }
 
-template <int NT, bool kSinglePass, typename scalar_t>
+// float32 runs one TF32 product instead of three only where the caller allowed TF32 matmuls: the switch
+// torch.matmul obeys, torch.set_float32_matmul_precision("high" / "medium"). 16-bit types have one product anyway.
+bool tf32_allowed() {
+  return at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST;
+}
+
+template <int NT, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
-  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, kSinglePass>;
+  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false>;
+  if constexpr (std::is_same_v<scalar_t, float>)
+    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true>;
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
                                                            out.mutable_data_ptr<scalar_t>(), g, t);
@@ -984,12 +992,18 @@ bool plan_backward_mma_nhwc(const Geometry& g, int KS, size_t element_size, Nhwc
   return true;
 }
 
-template <int KS, bool kSinglePass, typename scalar_t>
+template <int KS, typename scalar_t>
 void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                               at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, const NhwcBackwardTiling& t,
                               cudaStream_t stream) {
-  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, kSinglePass>;
-  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, kSinglePass>;
+  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, false>;
+  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, false>;
+  if constexpr (std::is_same_v<scalar_t, float>) {
+    if (tf32_allowed()) {
+      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, true>;
+      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, true>;
+    }
+  }
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),

@@ -13,6 +13,7 @@ micro-batch that fits under a 12 GiB cap (Titan Xp class), a breakdown of one st
 LSTM, optimizer) and the optimizer variants (for-loop, foreach, fused Adam). Prints a table, appends CSV rows.
 
     python benchmarks/bench_train.py [--micro-batch 16] [--csv benchmarks/results/train.csv] [--quick]
+    python benchmarks/bench_train.py --device cpu --preset tiny --micro-batch 2 --repeats 1   # smoke run (CI)
 """
 
 import argparse
@@ -21,6 +22,7 @@ import csv
 import datetime
 import os
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -38,10 +40,18 @@ EFFECTIVE_BATCH = 512
 GIB = 2 ** 30
 
 
+DEVICE = "cuda"  # set by main(); "cpu" runs the same code at a small preset as a smoke test (CI)
+
+
 def cuda_time(fn, repeats):
-    """Median milliseconds of fn() over `repeats` runs, timed with CUDA events."""
+    """Median milliseconds of fn() over `repeats` runs, timed with CUDA events (a wall clock on the CPU)."""
     times = []
     for _ in range(repeats):
+        if DEVICE != "cuda":
+            start = time.perf_counter()
+            fn()
+            times.append(1000.0 * (time.perf_counter() - start))
+            continue
         start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
         start.record()
         fn()
@@ -50,6 +60,21 @@ def cuda_time(fn, repeats):
         times.append(start.elapsed_time(end))
     times.sort()
     return times[len(times) // 2]
+
+
+def synchronize():
+    if DEVICE == "cuda":
+        torch.cuda.synchronize()
+
+
+def peak_gib():
+    return torch.cuda.max_memory_allocated() / GIB if DEVICE == "cuda" else float("nan")
+
+
+def reset_memory():
+    if DEVICE == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats()
 
 
 class Step:
@@ -69,8 +94,7 @@ class Step:
         # as in distancenet.train: weights from the loader's CPU distances, then both moved to the GPU
         weights = class_balance_weights(distances.double(), reference=self.reference).to(frames.device)
         distances = distances.to(frames.device, non_blocking=True)
-        autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if self.amp == "bf16" else contextlib.nullcontext())
-        with autocast:
+        with autocast(self.amp):
             logits = self.model(frames, naive=self.naive)
         loss = self.model.loss(logits.float(), distances, weights=weights)
         (loss * (frames.shape[0] / EFFECTIVE_BATCH)).backward()
@@ -82,6 +106,10 @@ class Step:
         self.optimizer.zero_grad(set_to_none=False)  # keep the grads allocated: the next micro-step reuses them
 
 
+def autocast(amp):
+    return torch.autocast(DEVICE, dtype=torch.bfloat16) if amp == "bf16" else contextlib.nullcontext()
+
+
 def random_windows(count, micro, height, width, device):
     """`count` rotating micro-batches of random uint8 windows (never zeros: they run faster than real data)."""
     return [(torch.randint(0, 256, (micro, 10, 3, height, width), dtype=torch.uint8, device=device),
@@ -90,15 +118,14 @@ def random_windows(count, micro, height, width, device):
 
 def measure(model, amp, naive, micro, repeats, optimizer_kind="fused"):
     """windows/s and peak memory of the training step at this micro-batch."""
-    torch.cuda.empty_cache()
-    torch.cuda.reset_peak_memory_stats()
+    reset_memory()
     step = Step(model, amp, naive, optimizer_kind)
     height, width = model.input_size
-    batches = random_windows(2, micro, height, width, "cuda")
+    batches = random_windows(2, micro, height, width, DEVICE)
     for i in range(2):  # warm-up: cuDNN autotuning, allocator, Triton autotune
         step.micro(*batches[i % 2])
     step.optimizer_step()
-    torch.cuda.synchronize()
+    synchronize()
     state = {"i": 0}
 
     def one_micro():
@@ -107,7 +134,7 @@ def measure(model, amp, naive, micro, repeats, optimizer_kind="fused"):
     micro_ms = cuda_time(one_micro, repeats)
     optimizer_ms = cuda_time(step.optimizer_step, 3)
     per_window_ms = micro_ms / micro + optimizer_ms / EFFECTIVE_BATCH
-    peak = torch.cuda.max_memory_allocated() / GIB
+    peak = peak_gib()
     del step, batches
     model.zero_grad(set_to_none=True)
     return {"micro_ms": micro_ms, "optimizer_ms": optimizer_ms, "windows_per_s": 1000.0 / per_window_ms,
@@ -118,10 +145,9 @@ def breakdown(model, amp, micro, repeats):
     """Where one micro-step's time goes, each part timed alone (ms per micro-batch)."""
     height, width = model.input_size
     encoder = model.encoder
-    frames = model.normalize(random_windows(1, micro, height, width, "cuda")[0][0])
-    autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if amp == "bf16" else contextlib.nullcontext())
+    frames = model.normalize(random_windows(1, micro, height, width, DEVICE)[0][0])
     parts = {}
-    with torch.no_grad(), autocast:
+    with torch.no_grad(), autocast(amp):
         flat = frames.flatten(0, 1)
         if encoder.channels_last:
             flat = flat.contiguous(memory_format=torch.channels_last)
@@ -130,10 +156,10 @@ def breakdown(model, amp, micro, repeats):
         trunk = encoder.conv3(encoder.conv2(encoder.conv1(flat))).unflatten(0, (micro, 10))
         first, second = trunk[:, :-1].flatten(0, 1).contiguous(), trunk[:, 1:].flatten(0, 1).contiguous()
         parts["correlation (9 pairs, no grad)"] = cuda_time(lambda: encoder.correlation(first, second), repeats)
-    features = torch.randn(micro, 9, model.rnn.lstm.input_size, device="cuda", requires_grad=True)
+    features = torch.randn(micro, 9, model.rnn.lstm.input_size, device=DEVICE, requires_grad=True)
 
     def lstm_step():
-        with autocast:
+        with autocast(amp):
             out = model.head(model.rnn(features))
         out.float().sum().backward()
     parts["LSTM + head (fwd+bwd)"] = cuda_time(lstm_step, repeats)
@@ -151,7 +177,7 @@ def optimizer_variants(model, repeats):
         rows[kind] = cuda_time(lambda: step.optimizer.step(), repeats)
         del step
         model.zero_grad(set_to_none=True)
-        torch.cuda.empty_cache()
+        reset_memory()
     return rows
 
 
@@ -165,7 +191,7 @@ def largest_micro_batch(model, amp, naive, cap_gib, candidates=(64, 32, 16, 8, 4
                 result = measure(model, amp, naive, micro, repeats=3)
                 if result["peak_gib"] <= cap_gib:
                     return micro, result
-            except torch.cuda.OutOfMemoryError:
+            except torch.OutOfMemoryError:
                 pass
             model.zero_grad(set_to_none=True)
             torch.cuda.empty_cache()
@@ -181,17 +207,28 @@ def main(argv=None):
     parser.add_argument("--cap-gib", type=float, default=12.0, help="memory cap of the Titan-class run")
     parser.add_argument("--csv", default=str(ROOT / "benchmarks" / "results" / "train.csv"))
     parser.add_argument("--quick", action="store_true", help="fewer configurations")
+    parser.add_argument("--device", default="cuda", choices=["cuda", "cpu"],
+                        help="cpu: a smoke run of every code path (use a small --preset; times are not the point)")
+    parser.add_argument("--preset", default="paper", help="model preset (distancenet.presets); paper is the benchmark")
     args = parser.parse_args(argv)
-    if not torch.cuda.is_available():
-        sys.exit("bench_train: needs a CUDA GPU (the paper preset at 768x256 is far too slow on a CPU)")
-    torch.backends.cudnn.benchmark = True
-    device_name = torch.cuda.get_device_name(0)
-    backends = [name for name in ("cuda", "triton") if distancenet_ops.available_backends()[name]["available"]]
-    with torch.device("cuda"):
-        model = distancenet.build_model("paper")
+    global DEVICE
+    DEVICE = args.device
+    if DEVICE == "cuda" and not torch.cuda.is_available():
+        sys.exit("bench_train: needs a CUDA GPU (the paper preset at 768x256 is far too slow on a CPU; "
+                 "--device cpu --preset tiny runs the code paths)")
+    if DEVICE == "cuda":
+        torch.backends.cudnn.benchmark = True
+        device_name = torch.cuda.get_device_name(0)
+        gpu_backends = [name for name in ("cuda", "triton")
+                        if distancenet_ops.available_backends()[name]["available"]]
+    else:
+        device_name, gpu_backends = f"CPU ({os.cpu_count()} cores)", ["cpu"]
+    backends = [name for name in gpu_backends if distancenet_ops.available_backends()[name]["available"]]
+    with torch.device(DEVICE):
+        model = distancenet.build_model(args.preset)
     flops = distancenet.model.count_flops(model)
     naive_flops = distancenet.model.count_flops(model, naive=True)
-    print(f"bench_train on {device_name}, torch {torch.__version__}: paper preset, "
+    print(f"bench_train on {device_name}, torch {torch.__version__}: {args.preset} preset, "
           f"{flops['parameters'] / 1e6:.1f} M parameters ({flops['trainable_parameters'] / 1e6:.1f} M trainable), "
           f"{(flops['forward_flops'] + flops['backward_flops']) / 1e9:.1f} GFLOP per window "
           f"(naive trunk {(naive_flops['forward_flops'] + naive_flops['backward_flops']) / 1e9:.1f})", flush=True)
@@ -213,7 +250,7 @@ def main(argv=None):
         model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
         try:
             result = measure(model, amp, naive, args.micro_batch, args.repeats)
-        except torch.cuda.OutOfMemoryError:
+        except torch.OutOfMemoryError:
             print(f"{label}: out of memory at micro-batch {args.micro_batch}")
             continue
         results[label] = result
@@ -249,8 +286,9 @@ def main(argv=None):
         for name, ms in list(parts.items()) + [("rest", rest)] + [(f"adam {k}", v) for k, v in opt.items()]:
             rows.append(dict(config=f"breakdown {best_label}", part=name, ms=ms, micro_batch=args.micro_batch))
 
-        print(f"\nunder a {args.cap_gib:g} GiB cap (torch.cuda.set_per_process_memory_fraction):")
-        for label in [best_fp32, best_label]:
+        if DEVICE == "cuda":
+            print(f"\nunder a {args.cap_gib:g} GiB cap (torch.cuda.set_per_process_memory_fraction):")
+        for label in [best_fp32, best_label] if DEVICE == "cuda" else []:
             if label is None:
                 continue
             _, backend, amp, naive, channels_last = next(c for c in configs if c[0] == label)

@@ -42,19 +42,24 @@ def rounding_bound(ref, dtype):
     return 2 * max_error(ref.to(dtype), ref) + torch.finfo(dtype).eps * ref.abs().max().item()
 
 
-@pytest.mark.parametrize("config", [FLOWNETC, (1, 4, 1, 1, 4), (1, 6, 1, 3, 2), (1, 3, 1, 1, 5)],
-                         ids=["flownetc", "pwc_d4", "s2_3_pad2", "pad_gt_d"])
-def test_tiled_path_matches_float64_at_feature_size(config):
-    """float32 runs the tiled FFMA kernels, float64 the generic ones: both must agree at C=256, 32x96."""
-    input1, input2 = make_inputs((2, 256, 32, 96), torch.float32, "cuda")
+def assert_float32_matches_float64(inputs, config):
+    """Output and both gradients of float32 inputs within 1e-5 (relative to the largest value) of float64's."""
+    input1, input2 = inputs
     out = corr(input1, input2, config)
     ref = corr(input1.double(), input2.double(), config)
-    # float32-accurate: a sum of 256 products, no TF32 anywhere
     assert max_error(out, ref) <= 1e-5 * ref.abs().max().item()
     grad = torch.randn_like(out)
     for got, want in zip(grads(input1, input2, config, grad), grads(input1.double(), input2.double(), config,
                                                                     grad.double())):
         assert max_error(got, want) <= 1e-5 * want.abs().max().item()
+
+
+@pytest.mark.parametrize("config", [FLOWNETC, (1, 4, 1, 1, 4), (1, 6, 1, 3, 2), (1, 3, 1, 1, 5)],
+                         ids=["flownetc", "pwc_d4", "s2_3_pad2", "pad_gt_d"])
+def test_tiled_path_matches_float64_at_feature_size(config):
+    """float32 runs the tiled FFMA kernels, float64 the generic ones: both must agree at C=256, 32x96."""
+    # float32-accurate: a sum of 256 products, no TF32 anywhere
+    assert_float32_matches_float64(make_inputs((2, 256, 32, 96), torch.float32, "cuda"), config)
 
 
 @pytest.mark.parametrize("layout", ["nchw", "nhwc"])
@@ -181,15 +186,7 @@ def test_float16_accumulates_in_float32():
 
 def test_many_blocks_large_batch():
     """Far more blocks than one grid launch covers in y/z: the kernels loop over blocks along x."""
-    input1, input2 = make_inputs((8192, 3, 6, 7), torch.float32, "cuda")
-    config = (1, 2, 1, 1, 2)
-    out = corr(input1, input2, config)
-    ref = corr(input1.double(), input2.double(), config)
-    assert max_error(out, ref) <= 1e-5 * ref.abs().max().item()
-    grad = torch.randn_like(out)
-    for got, want in zip(grads(input1, input2, config, grad), grads(input1.double(), input2.double(), config,
-                                                                    grad.double())):
-        assert max_error(got, want) <= 1e-5 * want.abs().max().item()
+    assert_float32_matches_float64(make_inputs((8192, 3, 6, 7), torch.float32, "cuda"), (1, 2, 1, 1, 2))
 
 
 @pytest.mark.slow

@@ -149,12 +149,7 @@ def _correlation_forward_kernel(
                         c_ok = (c0 + kk) < C
                         a = tl.load(a_ptrs, mask=c_ok[:, None] & ok1[None, :], other=0.0)
                         bt = tl.load(b_ptrs, mask=c_ok[None, :] & ok2[:, None], other=0.0)
-                        if PRECISION == "native":
-                            acc = tl.dot(bt, a, acc)
-                        elif PRECISION == "upcast":
-                            acc = tl.dot(bt.to(tl.float32), a.to(tl.float32), acc, input_precision="ieee")
-                        else:
-                            acc = tl.dot(bt, a, acc, input_precision=PRECISION)
+                        acc = _dot(bt, a, acc, PRECISION)
                         a_ptrs += BLOCK_K * s1c
                         b_ptrs += BLOCK_K * s2c
             # keep the band: o + R = m - h*i in [0, D), channel p_idx * D + (m - h*i)
@@ -163,6 +158,42 @@ def _correlation_forward_kernel(
             channel = (p_idx[:, None] * D + band).to(tl.int64)
             tl.store(out_base + channel * soc + x[None, :] * sow, (acc * scale).to(out_ptr.dtype.element_ty),
                      mask=keep)
+
+
+@triton.jit
+def _dot(a, b, acc, PRECISION: tl.constexpr):
+    """acc + a @ b with the input precision chosen by dot_precision."""
+    if PRECISION == "native":
+        acc = tl.dot(a, b, acc)
+    elif PRECISION == "upcast":
+        acc = tl.dot(a.to(tl.float32), b.to(tl.float32), acc, input_precision="ieee")
+    else:
+        acc = tl.dot(a, b, acc, input_precision=PRECISION)
+    return acc
+
+
+@triton.jit
+def _gradient_tile(H, C, S2: tl.constexpr, BLOCK_X: tl.constexpr, BLOCK_C: tl.constexpr):
+    """The gradient pixels of program (b * H + row, class + S2 * tile, C block): batch b, input row `row`, columns
+    X_i = class + S2 * (tile * BLOCK_X + i) (one residue class mod S2, the only columns one band meets) and a
+    block of channels."""
+    pid_row = tl.program_id(0)  # rows first: axis 0 has no 65535 limit, and neighbouring rows share f2 rows in L2
+    pid_x = tl.program_id(1)
+    pid_c = tl.program_id(2)
+    b = pid_row // H
+    row = pid_row % H
+    first_col = pid_x % S2 + S2 * ((pid_x // S2) * BLOCK_X)
+    i = tl.arange(0, BLOCK_X)
+    cols = first_col + S2 * i
+    cc = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
+    return b, row, first_col, i, cols, cc, cc < C
+
+
+@triton.jit
+def _store_gradient_tile(ptr, values, b, row, cols, cc, c_ok, W, sxb, sxc, sxh, sxw):
+    ptrs = (ptr + b.to(tl.int64) * sxb + cc.to(tl.int64)[:, None] * sxc + row.to(tl.int64) * sxh
+            + cols[None, :] * sxw)
+    tl.store(ptrs, values.to(ptr.dtype.element_ty), mask=c_ok[:, None] & (cols < W)[None, :])
 
 
 @triton.autotune(configs=_BACKWARD_CONFIGS, key=_TUNE_KEY)
@@ -177,16 +208,7 @@ def _correlation_grad1_kernel(
     # program (b * H + row, class + S2 * tile, C block): grad1[b, c, row, X_i], X_i = class + S2*(tile*BLOCK_X + i).
     # GEMM: f2 [BLOCK_C x (BLOCK_P * BLOCK_N)] times the grad_out band [(BLOCK_P * BLOCK_N) x BLOCK_X], K index r
     # = (p_idx - p0) * BLOCK_N + (m - n0); the p loop is innermost so that the pipeliner overlaps its loads.
-    pid_row = tl.program_id(0)  # rows first: axis 0 has no 65535 limit, and neighbouring rows share f2 rows in L2
-    pid_x = tl.program_id(1)
-    pid_c = tl.program_id(2)
-    b = pid_row // H
-    row = pid_row % H
-    first_col = pid_x % S2 + S2 * ((pid_x // S2) * BLOCK_X)
-    i = tl.arange(0, BLOCK_X)
-    cols = first_col + S2 * i
-    cc = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
-    c_ok = cc < C
+    b, row, first_col, i, cols, cc, c_ok = _gradient_tile(H, C, S2, BLOCK_X, BLOCK_C)
     r = tl.arange(0, BLOCK_P * BLOCK_N)
     SPAN = BLOCK_X - 1 + D
     f2_base = f2_ptr + b.to(tl.int64) * s2b + cc.to(tl.int64)[:, None] * s2c
@@ -216,15 +238,8 @@ def _correlation_grad1_kernel(
                     channel = (p_idx[:, None] * D + band).to(tl.int64)
                     g = tl.load(go_base + channel * sgc + y.to(tl.int64) * sgh + x[None, :] * sgw,
                                 mask=in_band & (p_idx < D)[:, None], other=0.0)
-                    if PRECISION == "native":
-                        acc = tl.dot(f2, g.to(f2.dtype), acc)
-                    elif PRECISION == "upcast":
-                        acc = tl.dot(f2.to(tl.float32), g.to(tl.float32), acc, input_precision="ieee")
-                    else:
-                        acc = tl.dot(f2, g.to(f2.dtype), acc, input_precision=PRECISION)
-    out_ptrs = (g1_ptr + b.to(tl.int64) * sxb + cc.to(tl.int64)[:, None] * sxc + row.to(tl.int64) * sxh
-                + cols[None, :] * sxw)
-    tl.store(out_ptrs, (acc * scale).to(g1_ptr.dtype.element_ty), mask=c_ok[:, None] & (cols < W)[None, :])
+                    acc = _dot(f2, g.to(f2.dtype), acc, PRECISION)
+    _store_gradient_tile(g1_ptr, acc * scale, b, row, cols, cc, c_ok, W, sxb, sxc, sxh, sxw)
 
 
 @triton.autotune(configs=_BACKWARD_CONFIGS, key=_TUNE_KEY)
@@ -239,16 +254,7 @@ def _correlation_grad2_kernel(
     # program (b * H + row, class + S2 * tile, C block): grad2[b, c, row, X_i]. It gathers, over every p, the
     # outputs whose f2 sample is this pixel: f1 row = row - p*s2, f1 column = X_i - o*s2 = first_col + s2*(m - R),
     # so that o + R = R - (m - i): the grad1 GEMM with f1 for f2 and the band read backwards in o.
-    pid_row = tl.program_id(0)  # rows first: axis 0 has no 65535 limit, and neighbouring rows share f2 rows in L2
-    pid_x = tl.program_id(1)
-    pid_c = tl.program_id(2)
-    b = pid_row // H
-    row = pid_row % H
-    first_col = pid_x % S2 + S2 * ((pid_x // S2) * BLOCK_X)
-    i = tl.arange(0, BLOCK_X)
-    cols = first_col + S2 * i
-    cc = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
-    c_ok = cc < C
+    b, row, first_col, i, cols, cc, c_ok = _gradient_tile(H, C, S2, BLOCK_X, BLOCK_C)
     r = tl.arange(0, BLOCK_P * BLOCK_N)
     SPAN = BLOCK_X - 1 + D
     f1_base = f1_ptr + b.to(tl.int64) * s1b + cc.to(tl.int64)[:, None] * s1c
@@ -277,15 +283,8 @@ def _correlation_grad2_kernel(
                     channel = (p_idx[:, None] * D + (2 * R - band)).to(tl.int64)
                     g = tl.load(go_base + channel * sgc + (y.to(tl.int64) * sgh + x * sgw)[:, None],
                                 mask=in_band & (y_ok & x_ok)[:, None], other=0.0)
-                    if PRECISION == "native":
-                        acc = tl.dot(f1, g.to(f1.dtype), acc)
-                    elif PRECISION == "upcast":
-                        acc = tl.dot(f1.to(tl.float32), g.to(tl.float32), acc, input_precision="ieee")
-                    else:
-                        acc = tl.dot(f1, g.to(f1.dtype), acc, input_precision=PRECISION)
-    out_ptrs = (g2_ptr + b.to(tl.int64) * sxb + cc.to(tl.int64)[:, None] * sxc + row.to(tl.int64) * sxh
-                + cols[None, :] * sxw)
-    tl.store(out_ptrs, (acc * scale).to(g2_ptr.dtype.element_ty), mask=c_ok[:, None] & (cols < W)[None, :])
+                    acc = _dot(f1, g.to(f1.dtype), acc, PRECISION)
+    _store_gradient_tile(g2_ptr, acc * scale, b, row, cols, cc, c_ok, W, sxb, sxc, sxh, sxw)
 
 
 def dot_precision(dtype: torch.dtype) -> str:

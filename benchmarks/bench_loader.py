@@ -33,7 +33,7 @@ from distancenet.data import WindowDataset, make_loader, open_cache, write_cache
 RESULTS = Path(__file__).resolve().parent / "results" / "loader.csv"
 FIELDS = ["date", "git_sha", "cpu", "cores", "torch", "workers", "batch_size", "sampler", "flip_prob", "window",
           "height", "width", "windows", "seconds", "windows_per_s", "gb_per_s", "cpu_seconds", "windows_per_cpu_s",
-          "load_avg"]
+          "load_avg", "to_device"]
 
 
 def cpu_model():
@@ -69,7 +69,7 @@ def synthesise_cache(out, sequences, frames, size, seed=0):
     return write_cache(out, arrays, poses)
 
 
-def measure(dataset, workers, batch_size, seed, contiguous, batches, warmup):
+def measure(dataset, workers, batch_size, seed, contiguous, batches, warmup, to_device=None):
     loader = make_loader(dataset, batch_size=batch_size, shuffle=True, workers=workers, seed=seed,
                          contiguous=contiguous, drop_last=True)
     if len(loader) < warmup + batches:
@@ -85,7 +85,12 @@ def measure(dataset, workers, batch_size, seed, contiguous, batches, warmup):
     cpu_start = time.process_time() + sum(process_cpu_seconds(pid) for pid in pids)
     start = time.perf_counter()
     for _ in range(batches):
-        windows += len(next(iterator)["distance"])
+        batch = next(iterator)
+        if to_device:  # as training does: from the pinned batch, asynchronously
+            batch["frames"].to(to_device, non_blocking=True)
+        windows += len(batch["distance"])
+    if to_device:
+        torch.cuda.synchronize(to_device)
     seconds = time.perf_counter() - start
     cpu_seconds = time.process_time() + sum(process_cpu_seconds(pid) for pid in pids) - cpu_start
     del iterator, loader  # stop the persistent workers before the next configuration
@@ -102,16 +107,19 @@ def process_cpu_seconds(pid):
 
 
 def append_rows(rows):
-    """Append to the CSV by rewriting it whole to a temporary file and renaming: never a half-written row."""
+    """Append to the CSV by rewriting it whole to a temporary file and renaming: never a half-written row. Rows
+    written before a column was added keep their values under the current header (the new column left empty)."""
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    old = RESULTS.read_text() if RESULTS.exists() else ""
+    old_rows = []
+    if RESULTS.exists():
+        with RESULTS.open(newline="") as handle:
+            old_rows = list(csv.DictReader(handle))
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=FIELDS)
-    if not old:
-        writer.writeheader()
-    writer.writerows(rows)
+    writer = csv.DictWriter(buffer, fieldnames=FIELDS, restval="")
+    writer.writeheader()
+    writer.writerows([{key: row.get(key, "") for key in FIELDS} for row in old_rows] + rows)
     tmp = RESULTS.with_name(f".{RESULTS.name}.tmp-{os.getpid()}")
-    tmp.write_text(old + buffer.getvalue())
+    tmp.write_text(buffer.getvalue())
     os.replace(tmp, RESULTS)
 
 
@@ -130,6 +138,8 @@ def main(argv=None):
     parser.add_argument("--batches", type=int, default=20, help="timed batches per configuration")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--to-device", metavar="DEVICE",
+                        help="also copy every batch to this device (e.g. cuda) from pinned memory, as training does")
     parser.add_argument("--no-csv", action="store_true", help="print only")
     args = parser.parse_args(argv)
 
@@ -151,18 +161,19 @@ def main(argv=None):
                       window=args.window, height=height, width=width)
         print(f"loader: {len(dataset)} windows of {args.window}x3x{height}x{width} uint8 "
               f"({window_bytes / 1e6:.1f} MB), batch {args.batch_size}, {common['sampler']} batches, flip_prob "
-              f"{args.flip_prob}, {cores} cores ({common['cpu']})")
+              f"{args.flip_prob}, {cores} cores ({common['cpu']})"
+              + (f", each batch copied to {args.to_device}" if args.to_device else ""))
         print(f"{'workers':>7} {'windows/s':>10} {'GB/s':>7} {'windows/cpu-s':>14} {'load avg':>9}")
         rows = []
         for workers in args.workers:
             windows, seconds, cpu_seconds = measure(dataset, workers, args.batch_size, args.seed, args.contiguous,
-                                                    args.batches, args.warmup)
+                                                    args.batches, args.warmup, args.to_device)
             rate = windows / seconds
             per_cpu = windows / cpu_seconds if cpu_seconds > 0 else float("nan")
             rows.append(dict(common, workers=workers, windows=windows, seconds=round(seconds, 4),
                              windows_per_s=round(rate, 1), gb_per_s=round(rate * window_bytes / 1e9, 3),
                              cpu_seconds=round(cpu_seconds, 3), windows_per_cpu_s=round(per_cpu, 1),
-                             load_avg=round(os.getloadavg()[0], 2)))
+                             load_avg=round(os.getloadavg()[0], 2), to_device=args.to_device or ""))
             print(f"{workers:>7} {rate:>10.1f} {rate * window_bytes / 1e9:>7.2f} {per_cpu:>14.1f} "
                   f"{os.getloadavg()[0]:>9.2f}")
     best = max(rows, key=lambda row: row["windows_per_cpu_s"] if row["workers"] else 0)
@@ -172,7 +183,9 @@ def main(argv=None):
           f"({16 * per_core * window_bytes / 1e9:.0f} GB/s of copies): {16 * per_core:.0f} windows/s")
     if not args.no_csv:
         append_rows(rows)
-        print(f"appended {len(rows)} rows to {RESULTS.relative_to(Path(__file__).resolve().parents[1])}")
+        root = Path(__file__).resolve().parents[1]
+        shown = RESULTS.relative_to(root) if RESULTS.is_relative_to(root) else RESULTS
+        print(f"appended {len(rows)} rows to {shown}")
 
 
 if __name__ == "__main__":

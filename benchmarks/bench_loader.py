@@ -28,7 +28,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "models"))  # run from a checkout without install
 
-from distancenet.data import WindowDataset, make_loader, open_cache, write_cache  # noqa: E402
+from distancenet.data import (DeviceWindowLoader, EpochShuffleSampler, WindowDataset, make_loader,  # noqa: E402
+                              open_cache, write_cache)
 
 RESULTS = Path(__file__).resolve().parent / "results" / "loader.csv"
 FIELDS = ["date", "git_sha", "cpu", "cores", "torch", "workers", "batch_size", "sampler", "flip_prob", "window",
@@ -67,6 +68,22 @@ def synthesise_cache(out, sequences, frames, size, seed=0):
         pose[:, 2, 3] = np.arange(frames, dtype=np.float64)
         poses[name] = pose
     return write_cache(out, arrays, poses)
+
+
+def measure_on_device(dataset, batch_size, seed, batches, warmup, device):
+    """windows/s of DeviceWindowLoader: random windows gathered from the frames held in `device` memory."""
+    loader = DeviceWindowLoader(dataset, batch_size, sampler=EpochShuffleSampler(len(dataset), seed), device=device,
+                                drop_last=True)
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda device: None)
+    iterator = iter(loader)
+    for _ in range(warmup):
+        next(iterator)
+    sync(device)
+    windows, start = 0, time.perf_counter()
+    for _ in range(batches):
+        windows += len(next(iterator)["distance"])
+    sync(device)
+    return windows, time.perf_counter() - start
 
 
 def measure(dataset, workers, batch_size, seed, contiguous, batches, warmup, to_device=None):
@@ -140,6 +157,8 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--to-device", metavar="DEVICE",
                         help="also copy every batch to this device (e.g. cuda) from pinned memory, as training does")
+    parser.add_argument("--on-device", metavar="DEVICE",
+                        help="also time DeviceWindowLoader (frames held in this GPU's memory, data_on_device)")
     parser.add_argument("--no-csv", action="store_true", help="print only")
     args = parser.parse_args(argv)
 
@@ -176,6 +195,12 @@ def main(argv=None):
                              load_avg=round(os.getloadavg()[0], 2), to_device=args.to_device or ""))
             print(f"{workers:>7} {rate:>10.1f} {rate * window_bytes / 1e9:>7.2f} {per_cpu:>14.1f} "
                   f"{os.getloadavg()[0]:>9.2f}")
+        if args.on_device:
+            windows, seconds = measure_on_device(dataset, args.batch_size, args.seed, args.batches, args.warmup,
+                                                 args.on_device)
+            rate = windows / seconds
+            print(f"frames held in {args.on_device} memory ({DeviceWindowLoader.frame_bytes(dataset) / 1e9:.1f} GB), "
+                  f"windows gathered there: {rate:.0f} windows/s ({rate * window_bytes / 1e9:.1f} GB/s of windows)")
     best = max(rows, key=lambda row: row["windows_per_cpu_s"] if row["workers"] else 0)
     per_core = best["windows_per_cpu_s"]
     print(f"per core: {per_core:.0f} windows per CPU second ({best['workers']} workers, main process included); "

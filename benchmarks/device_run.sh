@@ -54,7 +54,7 @@ if has train; then
   timeout "${TRAIN_TIMEOUT:-900}" python3 benchmarks/bench_train.py ${TRAIN_ARGS:-} --csv "$OUT/train.csv" 2>&1 \
     | tee "$OUT/bench_train.log"
   log "bench loader (this host's CPUs)"
-  timeout "${LOADER_TIMEOUT:-120}" python3 benchmarks/bench_loader.py ${LOADER_ARGS:---workers 4 8 16 --frames 300 --synthetic-sequences 4 --batches 40} --to-device cuda --no-csv 2>&1 \
+  timeout "${LOADER_TIMEOUT:-120}" python3 benchmarks/bench_loader.py ${LOADER_ARGS:---workers 4 8 16 --frames 300 --synthetic-sequences 4 --batches 40} --to-device cuda --on-device cuda --no-csv 2>&1 \
     | tee "$OUT/bench_loader.log" | tail -8
 fi
 if has ddp; then

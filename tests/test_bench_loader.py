@@ -15,8 +15,9 @@ def test_bench_loader_appends_rows_under_the_current_header(tmp_path, monkeypatc
     results.write_text(",".join(old_fields) + "\n" + ",".join("7" for _ in old_fields) + "\n")
     monkeypatch.setattr(bench_loader, "RESULTS", results)
     bench_loader.main(["--size", "96x32", "--frames", "30", "--workers", "0", "1", "--batch-size", "4",
-                       "--batches", "3", "--warmup", "1"])
-    assert "per core" in capsys.readouterr().out
+                       "--batches", "3", "--warmup", "1", "--on-device", "cpu"])
+    out = capsys.readouterr().out
+    assert "per core" in out and "windows gathered there" in out
     with results.open(newline="") as handle:
         rows = list(csv.DictReader(handle))
     assert list(rows[0]) == bench_loader.FIELDS

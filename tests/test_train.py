@@ -129,6 +129,15 @@ def test_accumulation_matches_one_big_micro_batch(tiny_cache, uninterrupted, tmp
         "training changed nothing: the comparison above would be vacuous"
 
 
+def test_frames_held_on_the_device_train_bitwise_like_the_dataloader(tiny_cache, uninterrupted, tmp_path):
+    """data_on_device=true (DeviceWindowLoader; the CPU stands in for the GPU) feeds the same batches, so the run
+    ends with the same weights as the uninterrupted DataLoader run."""
+    train(tiny_config(tiny_cache, data_on_device=True), tmp_path / "run")
+    assert_same_weights(final_weights(tmp_path / "run"), final_weights(uninterrupted))
+    with pytest.raises(ValueError, match="data_on_device"):
+        tiny_config(tiny_cache, data_on_device="yes")
+
+
 def test_refuses_a_directory_holding_a_run(tiny_cache, uninterrupted, tmp_path):
     config = tiny_config(tiny_cache)
     with pytest.raises(TrainingError, match="already holds a run.*--resume.*--overwrite"):

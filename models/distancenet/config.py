@@ -38,6 +38,9 @@ PAPER = {
     "channels_last": True,      # on CUDA only, where cuDNN's convolutions are faster in NHWC
     "device": "auto",
     "workers": 2,
+    "data_on_device": "auto",   # hold the training frames in GPU memory and gather windows there (no loader
+                                # processes, no per-step host copies): "auto" where they take at most half of the
+                                # free GPU memory (an 80 GB GPU: yes; a 12 GB one at 768x256: no), or true / false
     "seed": 0,
     "deterministic": False,
     "checkpoint_every": 0,      # also checkpoint every N optimizer steps (0: only at the end of each epoch)
@@ -138,6 +141,8 @@ def validate(config: dict) -> None:
     for key in ("effective_batch", "epochs", "window"):
         if not (isinstance(config[key], int) and config[key] > 0):
             raise ValueError(f"{key} must be a positive integer, got {config[key]!r}")
+    if config.get("data_on_device", "auto") not in ("auto", True, False):
+        raise ValueError(f"data_on_device must be \"auto\", true or false, got {config['data_on_device']!r}")
     if not 0.0 <= float(config["flip_prob"]) <= 1.0:
         raise ValueError(f"flip_prob must lie in [0, 1], got {config['flip_prob']!r}")
     # .get: runs saved before these keys existed trained with a constant learning rate

@@ -178,6 +178,22 @@ def _make_loader(dataset, batch_size, sampler, workers, seed):
                        drop_last=False)
 
 
+def _device_loader(dataset, sampler, config, device, info):
+    """A DeviceWindowLoader (training frames held in GPU memory) where data_on_device asks for one or, for
+    "auto", where the frames fit; else None (make_loader's worker processes feed the training)."""
+    from .data import DeviceWindowLoader, WindowDataset
+    on_device = config.get("data_on_device", "auto")
+    if on_device == "auto":
+        on_device = isinstance(dataset, WindowDataset) and DeviceWindowLoader.fits(dataset, device)
+    if not on_device:
+        return None
+    if not isinstance(dataset, WindowDataset):  # any device: on the CPU it is a test of the same batches
+        raise TrainingError(f"data_on_device: needs a cache-backed WindowDataset, got {type(dataset).__name__}")
+    _log(info, f"data on device: {DeviceWindowLoader.frame_bytes(dataset) / 2 ** 30:.1f} GiB of training frames held "
+               f"in {device} memory, windows gathered there")
+    return DeviceWindowLoader(dataset, 1, sampler=sampler, device=device)  # batch_size set once fitted
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Micro-batch fitting
 
@@ -381,8 +397,17 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
             scaler.scale(loss * scale).backward()
         return loss.detach()
 
+    # One loader for the whole run (its workers persist); each epoch refills the sampler with that epoch's order,
+    # less the micro-batches a resumed checkpoint had already consumed. Made before the micro-batch is fitted, so
+    # that frames held in GPU memory count against what fits.
+    epoch_indices = _ListSampler([])
+    device_loader = _device_loader(train_set, epoch_indices, config, device, info)
     if micro == "auto":
         micro = _auto_micro_batch(train_set, per_rank_batch, device, micro_step, optimizer, info)
+    if device_loader is not None:
+        device_loader.batch_size = micro
+    loader = (device_loader if device_loader is not None
+              else _make_loader(train_set, micro, epoch_indices, config["workers"], config["seed"]))
     accumulation = per_rank_batch // micro
     group_size = micro * accumulation
     windows_per_rank = len(sampler)
@@ -440,10 +465,6 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
     first_step = state is None
     deadline = time.monotonic() + config["time_limit_s"] if config["time_limit_s"] else None
     out_of_time = False
-    # One loader for the whole run (its workers persist); each epoch refills the sampler with that epoch's order,
-    # less the micro-batches a resumed checkpoint had already consumed.
-    epoch_indices = _ListSampler([])
-    loader = _make_loader(train_set, micro, epoch_indices, config["workers"], config["seed"])
     try:
         while epoch < config["epochs"]:
             sampler.set_epoch(epoch)

@@ -252,3 +252,76 @@ def make_loader(dataset, batch_size, shuffle, workers, seed, sampler=None, drop_
     # Epoch 0's seeds, without touching the dataset's epoch (a caller may have set it already).
     generator.manual_seed(loader.epoch_seed(0))
     return loader
+
+
+class DeviceWindowLoader:
+    """Window batches gathered on the GPU from a copy of the dataset's frames in GPU memory.
+
+    The frames of every sequence are uploaded once (uint8: 0.59 MB a 768x256 frame, 8.8 GB for the 14,864 frames
+    of paper-a's training sequences); a batch is then one index gather plus the flips, on the device: no worker
+    processes, no host copies, no PCIe transfer per step, so the loader cannot be what limits an H100's training
+    step. Batches equal make_loader's (the same windows, distances and flips for the same sampler and epoch), with
+    frames already on `device`. For GPUs whose memory holds the frames beside the training; `fits` says whether
+    it does. Call set_epoch(epoch) before every epoch, as with WindowLoader.
+    """
+
+    def __init__(self, dataset, batch_size, sampler=None, device="cuda", drop_last=False):
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"DeviceWindowLoader: batch_size must be a positive int, got {batch_size!r}")
+        self.dataset, self.batch_size, self.drop_last = dataset, batch_size, drop_last
+        self.sampler = sampler if sampler is not None else range(len(dataset))
+        self.device = torch.device(device)
+        cache = dataset.cache
+        counts = [cache.num_frames(sequence) for sequence in dataset.sequences]
+        width, height = cache.size
+        self.frames = torch.empty((sum(counts), 3, height, width), dtype=torch.uint8, device=self.device)
+        offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        for sequence, offset, count in zip(dataset.sequences, offsets, counts):
+            # one sequence at a time through the memory map: host memory never holds a second copy of the split
+            self.frames[offset:offset + count].copy_(torch.from_numpy(np.asarray(cache.frames(sequence))))
+        self._first_frame = torch.from_numpy(offsets[dataset._sequence_index] + dataset._starts).to(self.device)
+        self._steps = torch.arange(dataset.window, device=self.device)
+
+    @staticmethod
+    def frame_bytes(dataset) -> int:
+        width, height = dataset.cache.size
+        return sum(dataset.cache.num_frames(s) for s in dataset.sequences) * 3 * height * width
+
+    @classmethod
+    def fits(cls, dataset, device, fraction=0.5) -> bool:
+        """Whether the frames take at most `fraction` of the device's free memory (the rest is for training)."""
+        device = torch.device(device)
+        if device.type != "cuda":
+            return False
+        free, _ = torch.cuda.mem_get_info(device)
+        return cls.frame_bytes(dataset) <= fraction * free
+
+    def set_epoch(self, epoch):
+        self.dataset.set_epoch(epoch)
+        if hasattr(self.sampler, "set_epoch"):
+            self.sampler.set_epoch(epoch)
+
+    def __len__(self):
+        count = len(self.sampler)
+        return count // self.batch_size if self.drop_last else math.ceil(count / self.batch_size)
+
+    def __iter__(self):
+        indices = [int(index) for index in self.sampler]
+        for begin in range(0, len(indices), self.batch_size):
+            batch = indices[begin:begin + self.batch_size]
+            if len(batch) < self.batch_size and self.drop_last:
+                return
+            yield self._batch(batch)
+
+    def _batch(self, indices):
+        index = torch.tensor(indices, dtype=torch.int64)
+        frames = self.frames[self._first_frame[index.to(self.device)][:, None] + self._steps]  # (B, T, 3, H, W)
+        flips = [slot for slot, i in enumerate(indices) if self.dataset.flipped(i)]
+        if flips:
+            flips = torch.tensor(flips, device=self.device)
+            frames[flips] = frames[flips].flip(-1)
+        dataset = self.dataset
+        return {"frames": frames,
+                "distance": torch.from_numpy(dataset.distances[indices].astype(np.float32)),
+                "sequence": [dataset.sequences[dataset._sequence_index[i]] for i in indices],
+                "start": torch.from_numpy(dataset._starts[indices].astype(np.int64))}

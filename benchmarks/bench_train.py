@@ -43,7 +43,7 @@ GIB = 2 ** 30
 DEVICE = "cuda"  # set by main(); "cpu" runs the same code at a small preset as a smoke test (CI)
 
 
-def cuda_time(fn, repeats):
+def median_ms(fn, repeats):
     """Median milliseconds of fn() over `repeats` runs, timed with CUDA events (a wall clock on the CPU)."""
     times = []
     for _ in range(repeats):
@@ -131,8 +131,8 @@ def measure(model, amp, naive, micro, repeats, optimizer_kind="fused"):
     def one_micro():
         step.micro(*batches[state["i"] % 2])
         state["i"] += 1
-    micro_ms = cuda_time(one_micro, repeats)
-    optimizer_ms = cuda_time(step.optimizer_step, 3)
+    micro_ms = median_ms(one_micro, repeats)
+    optimizer_ms = median_ms(step.optimizer_step, 3)
     per_window_ms = micro_ms / micro + optimizer_ms / EFFECTIVE_BATCH
     peak = peak_gib()
     del step, batches
@@ -151,18 +151,18 @@ def breakdown(model, amp, micro, repeats):
         flat = frames.flatten(0, 1)
         if encoder.channels_last:
             flat = flat.contiguous(memory_format=torch.channels_last)
-        parts["trunk conv1-3 (10 frames, no grad)"] = cuda_time(
+        parts["trunk conv1-3 (10 frames, no grad)"] = median_ms(
             lambda: encoder.conv3(encoder.conv2(encoder.conv1(flat))), repeats)
         trunk = encoder.conv3(encoder.conv2(encoder.conv1(flat))).unflatten(0, (micro, 10))
         first, second = trunk[:, :-1].flatten(0, 1).contiguous(), trunk[:, 1:].flatten(0, 1).contiguous()
-        parts["correlation (9 pairs, no grad)"] = cuda_time(lambda: encoder.correlation(first, second), repeats)
+        parts["correlation (9 pairs, no grad)"] = median_ms(lambda: encoder.correlation(first, second), repeats)
     features = torch.randn(micro, 9, model.rnn.lstm.input_size, device=DEVICE, requires_grad=True)
 
     def lstm_step():
         with autocast(amp):
             out = model.head(model.rnn(features))
         out.float().sum().backward()
-    parts["LSTM + head (fwd+bwd)"] = cuda_time(lstm_step, repeats)
+    parts["LSTM + head (fwd+bwd)"] = median_ms(lstm_step, repeats)
     model.zero_grad(set_to_none=True)
     return parts
 
@@ -174,7 +174,7 @@ def optimizer_variants(model, repeats):
         for p in step.optimizer.param_groups[0]["params"]:
             p.grad = torch.randn_like(p) * 1e-3
         step.optimizer.step()  # creates the moment buffers
-        rows[kind] = cuda_time(lambda: step.optimizer.step(), repeats)
+        rows[kind] = median_ms(lambda: step.optimizer.step(), repeats)
         del step
         model.zero_grad(set_to_none=True)
         reset_memory()
@@ -219,11 +219,10 @@ def main(argv=None):
     if DEVICE == "cuda":
         torch.backends.cudnn.benchmark = True
         device_name = torch.cuda.get_device_name(0)
-        gpu_backends = [name for name in ("cuda", "triton")
-                        if distancenet_ops.available_backends()[name]["available"]]
     else:
-        device_name, gpu_backends = f"CPU ({os.cpu_count()} cores)", ["cpu"]
-    backends = [name for name in gpu_backends if distancenet_ops.available_backends()[name]["available"]]
+        device_name = f"CPU ({os.cpu_count()} cores)"
+    compiled = ("cuda", "triton") if DEVICE == "cuda" else ("cpu",)
+    backends = [name for name in compiled if distancenet_ops.available_backends()[name]["available"]]
     with torch.device(DEVICE):
         model = distancenet.build_model(args.preset)
     flops = distancenet.model.count_flops(model)

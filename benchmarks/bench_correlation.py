@@ -125,6 +125,9 @@ def backends_for(args):
     wanted += [v for v in filter(None, args.variants.split(",")) if split_variant(v)[0] in runnable]
     if not args.backends:
         return wanted
+    if PEER in wanted and PEER not in runnable:  # a failed peer build must not cost the run of ours
+        print(f"--backends: {PEER} is not importable; timing the others", file=sys.stderr)
+        wanted.remove(PEER)
     for name in wanted:
         if split_variant(name)[0] not in runnable:
             reason = status.get(name, {}).get("reason") or ("not importable" if name == PEER else "unknown backend")

@@ -543,7 +543,7 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   if (!nhwc_applies(input1, g)) return false;
   const int NT = mma_forward_nt(g);
   NhwcForwardTiling t;
-  if (!plan_forward_mma_nhwc(g, NT, input1.element_size(), t)) return false;
+  if (!plan_forward_mma_nhwc(g, NT, input1.element_size(), block_smem_limit(input1), t)) return false;
   // one transposing copy for NCHW inputs (a no-op for channels-last ones)
   const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);
   const auto f2 = input2.contiguous(at::MemoryFormat::ChannelsLast);
@@ -563,7 +563,7 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   if (!nhwc_applies(input1, g)) return false;
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;
-  if (!plan_backward_mma_nhwc(g, KS, input1.element_size(), t)) return false;
+  if (!plan_backward_mma_nhwc(g, KS, input1.element_size(), block_smem_limit(input1), t)) return false;
   const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);
   const auto f2 = input2.contiguous(at::MemoryFormat::ChannelsLast);
   if (!nhwc_chunks_fit(f1, f2, g)) return false;

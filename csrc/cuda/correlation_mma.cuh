@@ -268,6 +268,13 @@ bool device_has_mma(const at::Tensor& t) {
   return prop->major >= 8;
 }
 
+// The most dynamic shared memory one block of this device may opt into: 227 KB on sm_90, 163 KB on sm_80/87,
+// 99 KB on sm_86/89/120. A tiling above it cannot launch (cudaFuncSetAttribute fails), so the planners refuse it
+// and the call falls back to the other kernels.
+size_t block_smem_limit(const at::Tensor& t) {
+  return at::cuda::getDeviceProperties(t.device().index())->sharedMemPerBlockOptin;
+}
+
 // ---- backward ---------------------------------------------------------------------------------------------------
 // Both gradients are, per input row Y and vertical displacement p, a band matrix times the other input's row:
 //   grad1[Xu, c] += sum_w G[u, w] * f2[c, Y + p*s2, Xw],  G[u, w] = g[(p, o = w - R - u), Y - e, Xu - e]
@@ -733,7 +740,7 @@ bool nhwc_chunks_fit(const at::Tensor& f1, const at::Tensor& f2, const Geometry&
          reinterpret_cast<uintptr_t>(f2.const_data_ptr()) % 16 == 0;
 }
 
-bool plan_forward_mma_nhwc(const Geometry& g, int NT, size_t element_size, NhwcForwardTiling& t) {
+bool plan_forward_mma_nhwc(const Geometry& g, int NT, size_t element_size, size_t smem_limit, NhwcForwardTiling& t) {
   if (NT == 0 || g.s2 > 8) return false;
   const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
@@ -744,7 +751,7 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, size_t element_size, NhwcF
   t.stage_bytes = size_t(g.s2) * (kMmaNY * t.u1 + (kMmaNY + kMmaNP - 1) * t.u2) * kNhwcPitch;
   const size_t band = size_t(kMmaNY) * kMmaNP * g.D * t.cols * element_size;
   t.smem = std::max(kNhwcStages * t.stage_bytes, band);
-  if (t.smem > 200 * 1024) return false;
+  if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.Wo, t.cols);
   t.n_ptiles = ceil_div(g.D, kMmaNP);
   t.n_ytiles = ceil_div(class_h, kMmaNY);
@@ -966,7 +973,8 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
 #endif
 }
 
-bool plan_backward_mma_nhwc(const Geometry& g, int KS, size_t element_size, NhwcBackwardTiling& t) {
+bool plan_backward_mma_nhwc(const Geometry& g, int KS, size_t element_size, size_t smem_limit,
+                            NhwcBackwardTiling& t) {
   if (KS == 0 || g.s2 > 8) return false;
   const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
@@ -984,7 +992,7 @@ bool plan_backward_mma_nhwc(const Geometry& g, int KS, size_t element_size, Nhwc
   const size_t out_bytes = size_t(kNhwcBwdNY) * kNhwcBwdCB * t.cols * element_size;
   if (out_bytes > t.a_offset) return false;  // the epilogue tile must fit over the B buffers, not the bands
   t.smem = t.a_offset + t.a_bytes;
-  if (t.smem > 200 * 1024) return false;
+  if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.W, t.cols);
   t.n_ctiles = ceil_div(g.C, kNhwcBwdCB);
   t.n_ytiles = ceil_div(class_h, kNhwcBwdNY);

@@ -85,9 +85,10 @@ NHWC_CASES = {
     "s2_1": ((1, 24, 11, 61), (1, 4, 1, 1, 4)),
     "s2_3": ((1, 16, 13, 50), (1, 6, 1, 3, 2)),
     "pad_gt_d": ((1, 8, 7, 20), (1, 2, 1, 1, 5)),    # zero rows and columns staged by zero-filling copies
-    # s2 = 8: the forward's two stages need ~240 KB of shared memory, beyond any GPU's per-block opt-in (227 KB on
-    # sm_90): the planner must refuse it (cudaFuncSetAttribute would fail) and the NCHW kernels take the call
-    "s2_8_beyond_smem": ((1, 16, 20, 70), (1, 16, 1, 8, 16)),
+    # s2 = 8, R = 5: the forward's two stages need 240 KB of shared memory (2 x 8 classes x (2 x 16 + 4 x 40)
+    # pixels x 80 B), beyond any GPU's per-block opt-in (227 KB on sm_90): the planner must refuse the tiling
+    # (cudaFuncSetAttribute would fail) and the NCHW kernels take the call
+    "s2_8_beyond_smem": ((1, 16, 12, 90), (1, 40, 1, 8, 40)),
 }
 
 

@@ -110,13 +110,7 @@ def _correlation_forward_kernel(
         BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
     # program (b * Ho + y, class + G * tile): output columns x_i = class + G * (tile * BLOCK_X + i). Its GEMM is
     # (BLOCK_P * BLOCK_N) x BLOCK_X: row r is displacement p_idx = p0 + r // BLOCK_N and window column m.
-    pid_row = tl.program_id(0)  # rows first: axis 0 has no 65535 limit, and neighbouring rows share f2 rows in L2
-    pid_x = tl.program_id(1)
-    b = pid_row // Ho
-    y = pid_row % Ho
-    first_x = pid_x % G + G * ((pid_x // G) * BLOCK_X)
-    i = tl.arange(0, BLOCK_X)
-    x = first_x + G * i
+    b, y, _, i, x = _column_tile(Ho, G, BLOCK_X)
     x_ok = x < Wo
     r = tl.arange(0, BLOCK_P * BLOCK_N)
     kk = tl.arange(0, BLOCK_K).to(tl.int64)
@@ -173,19 +167,24 @@ def _dot(a, b, acc, PRECISION: tl.constexpr):
 
 
 @triton.jit
-def _gradient_tile(H, C, S2: tl.constexpr, BLOCK_X: tl.constexpr, BLOCK_C: tl.constexpr):
-    """The gradient pixels of program (b * H + row, class + S2 * tile, C block): batch b, input row `row`, columns
-    X_i = class + S2 * (tile * BLOCK_X + i) (one residue class mod S2, the only columns one band meets) and a
-    block of channels."""
+def _column_tile(rows, G: tl.constexpr, BLOCK_X: tl.constexpr):
+    """Program (b * rows + row, class + G * tile)'s batch, row and columns class + G * (tile * BLOCK_X + i): one
+    residue class mod G, the only columns that one band meets."""
     pid_row = tl.program_id(0)  # rows first: axis 0 has no 65535 limit, and neighbouring rows share f2 rows in L2
     pid_x = tl.program_id(1)
-    pid_c = tl.program_id(2)
-    b = pid_row // H
-    row = pid_row % H
-    first_col = pid_x % S2 + S2 * ((pid_x // S2) * BLOCK_X)
+    b = pid_row // rows
+    row = pid_row % rows
+    first = pid_x % G + G * ((pid_x // G) * BLOCK_X)
     i = tl.arange(0, BLOCK_X)
-    cols = first_col + S2 * i
-    cc = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
+    return b, row, first, i, first + G * i
+
+
+@triton.jit
+def _gradient_tile(H, C, S2: tl.constexpr, BLOCK_X: tl.constexpr, BLOCK_C: tl.constexpr):
+    """The gradient pixels of program (b * H + row, class + S2 * tile, C block): batch b, input row `row`, its
+    columns X_i (_column_tile) and a block of channels."""
+    b, row, first_col, i, cols = _column_tile(H, S2, BLOCK_X)
+    cc = tl.program_id(2) * BLOCK_C + tl.arange(0, BLOCK_C)
     return b, row, first_col, i, cols, cc, cc < C
 
 

@@ -110,7 +110,7 @@ def _correlation_forward_kernel(
         BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
     # program (b * Ho + y, class + G * tile): output columns x_i = class + G * (tile * BLOCK_X + i). Its GEMM is
     # (BLOCK_P * BLOCK_N) x BLOCK_X: row r is displacement p_idx = p0 + r // BLOCK_N and window column m.
-    b, y, _, i, x = _column_tile(Ho, G, BLOCK_X)
+    b, y, first_x, i, x = _column_tile(Ho, G, BLOCK_X)
     x_ok = x < Wo
     r = tl.arange(0, BLOCK_P * BLOCK_N)
     kk = tl.arange(0, BLOCK_K).to(tl.int64)

@@ -28,6 +28,7 @@
 // x86-64 baseline (explicit target attributes, chosen at run time with __builtin_cpu_supports), so the binary
 // runs on any x86-64 CPU. DISTANCENET_OPS_CPU_ISA=avx2|baseline forces a lower one (for tests and comparisons).
 #include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
@@ -137,6 +138,39 @@ index_t padded_channels(index_t channels, at::ScalarType type) {
   return ceil_div(channels, per_line) * per_line;
 }
 
+// rows[b, y, left + x, c] = input[b, c, y, x] converted to T: the NCHW -> NHWC transpose in 16 x 16 tiles through
+// a buffer, so that both the reads (along x) and the writes (along c) are runs. ATen's strided copy does the same
+// transpose element by element and took a fifth of the forward's time (and more than the kernel on small shapes).
+template <class S, class T>
+void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_t left, index_t cp) {
+  constexpr index_t kTile = 16;
+  const index_t batch = input.size(0), channels = input.size(1), height = input.size(2), width = input.size(3);
+  const index_t sb = input.stride(0), sc = input.stride(1), sh = input.stride(2), sw = input.stride(3);
+  const S* src = input.const_data_ptr<S>();
+  at::parallel_for(0, batch * height, 1, [&](index_t begin, index_t end) {
+    T tile[kTile][kTile];
+    for (index_t task = begin; task < end; ++task) {
+      const index_t b = task / height, y = task % height;
+      const S* plane = src + b * sb + y * sh;
+      T* out = rows + task * row_stride + left * cp;
+      for (index_t c0 = 0; c0 < channels; c0 += kTile) {
+        const index_t nc = std::min(kTile, channels - c0);
+        for (index_t x0 = 0; x0 < width; x0 += kTile) {
+          const index_t nx = std::min(kTile, width - x0);
+          for (index_t c = 0; c < nc; ++c) {
+            const S* run = plane + (c0 + c) * sc + x0 * sw;
+            for (index_t x = 0; x < nx; ++x) tile[c][x] = static_cast<T>(run[x * sw]);
+          }
+          for (index_t x = 0; x < nx; ++x) {
+            T* pixel = out + (x0 + x) * cp + c0;
+            for (index_t c = 0; c < nc; ++c) pixel[c] = tile[c][x];
+          }
+        }
+      }
+    }
+  });
+}
+
 // Columns [lo, hi] of the image must be readable (zero outside [0, W)).
 at::Tensor pack_rows(const at::Tensor& input, at::ScalarType type, index_t lo, index_t hi, index_t cp) {
   const index_t channels = input.size(1), width = input.size(3);
@@ -147,7 +181,15 @@ at::Tensor pack_rows(const at::Tensor& input, at::ScalarType type, index_t lo, i
   if (right > 0) rows.narrow(2, left + width, right).zero_();
   at::Tensor image = rows.narrow(2, left, width);
   if (cp > channels) image.narrow(3, channels, cp - channels).zero_();
-  image.narrow(3, 0, channels).copy_(input.permute({0, 2, 3, 1}));  // converts the dtype, any strides
+  if (input.stride(1) == 1 && channels > 1) {  // channels-last already: runs along c on both sides
+    image.narrow(3, 0, channels).copy_(input.permute({0, 2, 3, 1}));
+  } else if (type == at::kDouble) {
+    transpose_rows<double, double>(input, rows.data_ptr<double>(), rows.stride(1), left, cp);
+  } else {
+    AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(), "correlation_pack_rows", [&] {
+      transpose_rows<scalar_t, float>(input, rows.data_ptr<float>(), rows.stride(1), left, cp);
+    });
+  }
   return rows;
 }
 

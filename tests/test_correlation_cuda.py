@@ -1,7 +1,8 @@
 """CUDA-only behaviour of the `cuda` backend (csrc/cuda/correlation.cu) that the generic suite does not reach:
-index arithmetic past 2**31 elements, batches of many thousand blocks, the tiled k=1/s1=1 path at DistanceNet's
-feature size against the generic float64 path, 16-bit range and tolerance, strided grad_output, determinism and
-CUDA-graph capture of the backward. Everything here is skipped without a GPU.
+index arithmetic past 2**31 elements, batches of many thousand blocks, the channels-last tensor-core kernels and
+the NCHW FFMA ones (DISTANCENET_OPS_CUDA_LAYOUT=nchw) against float64 for every dtype and input layout, 16-bit
+range and tolerance, strided grad_output, determinism and CUDA-graph capture of the backward. Everything here is
+skipped without a GPU.
 """
 
 import pytest
@@ -56,8 +57,10 @@ def assert_float32_matches_float64(inputs, config):
 
 @pytest.mark.parametrize("config", [FLOWNETC, (1, 4, 1, 1, 4), (1, 6, 1, 3, 2), (1, 3, 1, 1, 5)],
                          ids=["flownetc", "pwc_d4", "s2_3_pad2", "pad_gt_d"])
-def test_tiled_path_matches_float64_at_feature_size(config):
-    """float32 runs the tiled FFMA kernels, float64 the generic ones: both must agree at C=256, 32x96."""
+def test_tiled_path_matches_float64_at_feature_size(monkeypatch, config):
+    """With DISTANCENET_OPS_CUDA_LAYOUT=nchw (what sm_75 runs) float32 takes the tiled FFMA kernels, float64 the
+    generic ones: both must agree at C=256, 32x96."""
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_LAYOUT", "nchw")
     # float32-accurate: a sum of 256 products, no TF32 anywhere
     assert_float32_matches_float64(make_inputs((2, 256, 32, 96), torch.float32, "cuda"), config)
 
@@ -96,8 +99,9 @@ NHWC_CASES = {
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype, layout, case):
-    """The channels-last tensor-core forward and backward (DISTANCENET_OPS_CUDA_LAYOUT=nhwc, cp.async staging)
-    against float64 and against the NCHW kernels (the default), for every input layout."""
+    """The channels-last tensor-core forward and backward (the default on sm_80+, cp.async staging) against
+    float64, and the NCHW FFMA kernels (DISTANCENET_OPS_CUDA_LAYOUT=nchw, what sm_75 runs) too, for every input
+    layout."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", layout)
 
@@ -150,31 +154,6 @@ def test_16bit_layouts_within_twice_torchs_own_error(dtype, layout):
     out = corr(input1, input2, FLOWNETC)
     assert out.dtype == dtype and out.is_contiguous()
     assert max_error(out, ref) <= tolerance_bound(dtype, input1, input2, FLOWNETC, ref)
-
-
-@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])
-@pytest.mark.parametrize("shape,config", [
-    ((2, 256, 32, 96), FLOWNETC),          # 5 n-tiles per m-tile, one x-tile
-    ((2, 40, 9, 150), (1, 4, 1, 2, 4)),    # 3 n-tiles, two x-tiles, C not a multiple of 32
-    ((1, 24, 11, 61), (1, 4, 1, 1, 4)),    # s2 = 1
-    ((1, 16, 13, 50), (1, 6, 1, 3, 2)),    # s2 = 3, P < d
-    ((1, 8, 7, 20), (1, 2, 1, 1, 5)),      # P > d: zero rows and columns staged
-], ids=["flownetc", "xtiles", "s2_1", "s2_3", "pad_gt_d"])
-def test_16bit_tensor_core_path(dtype, shape, config):
-    """sm_80+: the mma.sync kernels against float64, within twice the error of rounding the exact result to 16 bit
-    (fp32 accumulation, one rounding); on older GPUs the same test covers the FFMA path."""
-    input1, input2 = make_inputs(shape, dtype, "cuda")
-    ref = corr(input1.double(), input2.double(), config)
-    out = corr(input1, input2, config)
-    assert out.dtype == dtype and torch.isfinite(out).all()
-    assert max_error(out, ref) <= rounding_bound(ref, dtype)
-    # backward: the mma band GEMMs (sm_80+) of both gradients against float64, same kind of bound
-    grad = torch.randn(out.shape, device="cuda").to(dtype)
-    got = grads(input1, input2, config, grad)
-    want = grads(input1.double(), input2.double(), config, grad.double())
-    for g, r in zip(got, want):
-        assert g.dtype == dtype and g.is_contiguous() and torch.isfinite(g).all()
-        assert max_error(g, r) <= rounding_bound(r, dtype)
 
 
 def test_float16_accumulates_in_float32():

@@ -25,6 +25,6 @@ def test_lists_every_backend_with_a_reason_when_unavailable():
 
 def test_reports_the_settings_that_choose_kernels():
     assert "defaults (no DISTANCENET_OPS_* variable set)" in run_info()
-    assert "DISTANCENET_OPS_CUDA_LAYOUT=nhwc" in run_info(DISTANCENET_OPS_CUDA_LAYOUT="nhwc")
+    assert "DISTANCENET_OPS_CUDA_LAYOUT=nchw" in run_info(DISTANCENET_OPS_CUDA_LAYOUT="nchw")
     settings = json.loads(run_info("--json", DISTANCENET_OPS_TRITON_AUTOTUNE="0"))["settings"]
     assert settings["DISTANCENET_OPS_TRITON_AUTOTUNE"] == "0" and settings["DISTANCENET_OPS_CUDA_LAYOUT"] is None

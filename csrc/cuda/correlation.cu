@@ -1,17 +1,15 @@
 // CUDA kernels of distancenet_ops::correlation and ::correlation_backward (schema in csrc/correlation.cpp).
 //
 // Paths, chosen on the host:
-//  * (DISTANCENET_OPS_CUDA_LAYOUT=nhwc, see nhwc_enabled) forward, k = 1, s1 = 1, float16 / bfloat16 / float32 on
-//    sm_80+, R <= 12, C a multiple of 16 bytes: tensor-core
-//    band GEMMs on channels-last inputs (one transposing copy for NCHW ones), cp.async staging, mma.sync m16n8k16
-//    for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32
-//    matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc).
-//    The backward likewise (correlation_backward_mma_nhwc, R <= 16): grad_out channels-last too.
-//  * k = 1, s1 = 1, float16 / bfloat16 on sm_80+, R <= 12: tensor-core band GEMMs on NCHW inputs (mma.sync
-//    m16n8k16, fp32 accumulators, one rounding) where the channels-last ones do not run, in correlation_mma.cuh,
-//    whose comments state the tiling.
-//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float32 / float16 / bfloat16: shared-memory tiled
-//    band kernels on plain FFMA with float32 accumulation (float32-accurate, no TF32): what the paths above leave.
+//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 12
+//    (backward R <= 16), C a multiple of 16 bytes, the tiling within the block's shared memory: tensor-core band
+//    GEMMs on channels-last tensors (one transposing copy for NCHW ones), cp.async staging, mma.sync m16n8k16 for
+//    16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32
+//    matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose
+//    comments state the tiling.
+//  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
+//    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
+//    accumulation (float32-accurate, no TF32).
 //  * everything else (any odd k, any s1, float64): simple gather kernels, one thread per output element.
 // Every gradient element is summed by exactly one thread in a fixed order (gather, no atomics), so the backward
 // is deterministic. All global offsets are int64; blocks walk a grid-stride loop, so no grid-dimension limit.
@@ -499,7 +497,7 @@ bool plan_backward(const Geometry& g, int TO, BackwardTiling& t) {
   return true;
 }
 
-// ---- tensor-core path (16-bit, sm_80+) -------------------------------------------------------------------------
+// ---- tensor-core path (channels-last, sm_80+) -------------------------------------------------------------------
 #include "correlation_mma.cuh"
 
 // ---- host ----------------------------------------------------------------------------------------------------
@@ -523,13 +521,12 @@ void launch_backward_k1(const at::Tensor& grad, const at::Tensor& f1, const at::
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// DISTANCENET_OPS_CUDA_LAYOUT=nhwc runs forward and backward on the channels-last tensor-core kernels; unset (or
-// nchw), the NCHW kernels (16-bit mma.sync, float32 FFMA) run. Opt-in until the channels-last kernels have passed
-// the test suite on a GPU (they compile for every architecture, but no GPU run has checked them yet). Read on every
-// call, so one process can time both.
+// DISTANCENET_OPS_CUDA_LAYOUT=nchw keeps every call on the NCHW kernels (FFMA band or generic), for comparisons
+// and to reproduce what sm_75 runs; unset (or nhwc), the channels-last tensor-core kernels take the calls they
+// apply to. Read on every call, so one process can time both.
 bool nhwc_enabled() {
   const char* value = std::getenv("DISTANCENET_OPS_CUDA_LAYOUT");
-  return value != nullptr && std::strcmp(value, "nhwc") == 0;
+  return value == nullptr || std::strcmp(value, "nchw") != 0;
 }
 
 // Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit).
@@ -594,17 +591,6 @@ at::Tensor correlation_cuda(const at::Tensor& input1, const at::Tensor& input2, 
   const auto f1 = input1.contiguous();
   const auto f2 = input2.contiguous();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda", [&] {
-    if constexpr (std::is_same_v<scalar_t, at::Half> || std::is_same_v<scalar_t, at::BFloat16>) {
-      if (g.k == 1 && g.s1 == 1 && device_has_mma(f1)) {
-        const int NT = mma_forward_nt(g);
-        MmaForwardTiling t;
-        if (plan_forward_mma(g, NT, t)) {
-          if (NT == 3) launch_forward_mma<3, scalar_t>(f1, f2, out, g, t, stream);
-          else launch_forward_mma<5, scalar_t>(f1, f2, out, g, t, stream);
-          return;
-        }
-      }
-    }
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (g.k == 1 && g.s1 == 1) {
         const int TO = pick_to(g.D);
@@ -651,17 +637,6 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cuda(const at::Tensor& g
   const auto f1 = input1.contiguous();
   const auto f2 = input2.contiguous();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda", [&] {
-    if constexpr (std::is_same_v<scalar_t, at::Half> || std::is_same_v<scalar_t, at::BFloat16>) {
-      if (g.k == 1 && g.s1 == 1 && device_has_mma(f1)) {
-        const int KS = mma_backward_ks(g);
-        MmaBackwardTiling t;
-        if (plan_backward_mma(g, KS, t)) {
-          if (KS == 2) launch_backward_mma<2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-          else launch_backward_mma<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-          return;
-        }
-      }
-    }
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (g.k == 1 && g.s1 == 1) {
         const int TO = pick_to(g.D);

@@ -1,35 +1,33 @@
-// Tensor-core (mma.sync m16n8k16, sm_80+) kernels of correlation for float16 / bfloat16, k = 1, s1 = 1.
-// Included by correlation.cu inside its anonymous namespace (needs Geometry and ceil_div from there).
+// Tensor-core kernels of correlation on channels-last tensors, k = 1, s1 = 1, sm_80+: mma.sync m16n8k16 for
+// float16 / bfloat16, 3xTF32 m16n8k8 for float32. Included by correlation.cu inside its anonymous namespace (needs
+// Geometry and ceil_div from there).
 //
 // Forward, for one image b, NY output rows of one row class (y = yb + s2*j) and NP vertical displacements
-// (p = p0 + pl): S[x, x'] = sum_c f1[c, y+e, x+e] * f2[c, y+e+p*s2, x'+e] is a GEMM whose result is needed only on
+// (p = p0 + pl): S[x, x'] = sum_c f1[y+e, x+e, c] * f2[y+e+p*s2, x'+e, c] is a GEMM whose result is needed only on
 // the band x' = x + o*s2, |o| <= R. Grouping columns by residue class q = x mod s2 ("class units" u, x = x0+q+s2*u)
 // turns the band into u' - u in [-R, R], so a 16-unit m-tile meets only 16 + 2R f2 units: NT n-tiles of 8
 // (NT = 5 at FlowNetC, 52 % of the products useful instead of 15 % for the full row GEMM).
 //  * block: 32 * s2 * MT threads, warp (q, mt) owns m-tile mt of class q for all NY x NP (y, p) pairs, so each A
-//    fragment (f1) is loaded once per 16 channels for NP pairs and each B fragment (f2 row m) serves the pairs
+//    fragment (f1) is loaded once per k-step for NP pairs and each B fragment (f2 row m) serves the pairs
 //    (j, m - j): NY + NP - 1 staged f2 rows for NY * NP pairs.
-//  * channels stream through shared memory CC at a time, staged as [channel][class][unit] (16-bit, raw bits) so a
-//    k-major 8 x 8 ldmatrix.trans tile is one 16-byte row per channel; channel pitches are odd multiples of 16 bytes,
-//    so the 8 rows of one ldmatrix phase fall on distinct bank groups.
-//  * accumulators stay in fp32 registers over all C; the band then goes through shared memory (rounded once to
-//    16 bit) and leaves as contiguous runs along x of one (p, o) output channel.
+//  * accumulators stay in fp32 registers over all C; the band then goes through shared memory (rounded once) and
+//    leaves as contiguous runs along x of one (p, o) output channel.
 // Bound: L2 -> SM traffic of the staged rows (~1 staged f2 row per (y, p) pair: ~1.2 GB at FlowNetC, batch 36)
 // and ldmatrix issue; the HBM traffic (inputs once, output once) is ~150 MB.
+//
+// Backward: both gradients are, per input row Y and vertical displacement p, a band matrix times the other input's
+// row:
+//   grad1[Xu, c] += sum_w G[u, w] * f2[Y + p*s2, Xw, c],  G[u, w] = g[(p, o = w - R - u), Y - e, Xu - e]
+//   grad2[Xu, c] += sum_w G[u, w] * f1[Y - p*s2, Xw, c],  G[u, w] = g[(p, o = u - w + R), Y - e - p*s2, Xw - e]
+// with Xu = X0 + q + s2*u (the written columns) and Xw = X0 + q + s2*(w - R) (the other input's window), so
+// with kk = w - 16*mt and i = u - 16*mt, kk - i lies in [0, 2R]: a 16 x K band (K = 16*KS >= 16 + 2R) per m-tile,
+// zeros elsewhere. Rows of the other input outside the image are skipped (block-uniform). Every element is summed
+// by one thread in a fixed order: deterministic.
+// (The first tensor-core kernels read NCHW and gathered 2-byte elements with per-element index arithmetic into
+// shared memory; on an H100 they were latency-bound, slower than FFMA in the bf16 forward. These replaced them.)
 
-constexpr int kMmaNY = 2;   // output rows of one class per block
-constexpr int kMmaNP = 3;   // vertical displacements per block
-constexpr int kMmaCC = 32;  // channels per shared-memory stage (two k-steps of 16)
-
-struct MmaForwardTiling {
-  int mt;              // m-tiles of 16 class units per class
-  int u1, u2;          // staged class units per class: f1 16*mt, f2 window 16*(mt-1) + 8*NT
-  int pitch1, pitch2;  // channel pitches of the staged rows (16-bit elements)
-  int cols;            // output columns per block, s2 * 16 * mt
-  int threads;
-  int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
-  size_t smem;
-};
+constexpr int kMmaNY = 2;  // output rows of one class per block
+constexpr int kMmaNP = 3;  // vertical displacements per block
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
@@ -39,15 +37,6 @@ __device__ __forceinline__ void ldmatrix_x4_trans(uint32_t (&r)[4], const uint16
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
   asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
                : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
-               : "r"(smem_address(p))
-               : "memory");
-#endif
-}
-
-__device__ __forceinline__ void ldmatrix_x2_trans(uint32_t (&r)[2], const uint16_t* p) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  asm volatile("ldmatrix.sync.aligned.m8n8.x2.trans.shared.b16 {%0, %1}, [%2];\n"
-               : "=r"(r[0]), "=r"(r[1])
                : "r"(smem_address(p))
                : "memory");
 #endif
@@ -80,148 +69,6 @@ __device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4],
 #endif
 }
 
-template <typename scalar_t>
-__device__ __forceinline__ uint16_t round_to_bits(float v) { return static_cast<scalar_t>(v).x; }
-
-// Odd multiple of 8 elements (16 bytes): consecutive channels' rows start in different 16-byte bank groups.
-int mma_pitch(int n) {
-  const int p = (n + 7) / 8 * 8;
-  return (p / 8) % 2 == 1 ? p : p + 8;
-}
-
-template <typename scalar_t, int NT>
-__global__ void __launch_bounds__(kMaxThreads)
-correlation_forward_mma(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2, scalar_t* __restrict__ out,
-                        Geometry g, MmaForwardTiling t) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  constexpr int NY = kMmaNY, NP = kMmaNP, CC = kMmaCC, ROWS2 = NY + NP - 1;
-  extern __shared__ __align__(16) unsigned char smem_bytes[];
-  uint16_t* f1s = reinterpret_cast<uint16_t*>(smem_bytes);  // [NY][CC][pitch1], class q unit u at q*u1 + u
-  uint16_t* f2s = f1s + NY * CC * t.pitch1;                   // [ROWS2][CC][pitch2], window unit w <-> u = w - R
-  uint16_t* os = f1s;                                         // epilogue: [NY][NP][D][cols], after the last stage
-  const uint16_t* f1h = reinterpret_cast<const uint16_t*>(f1);
-  const uint16_t* f2h = reinterpret_cast<const uint16_t*>(f2);
-  uint16_t* outh = reinterpret_cast<uint16_t*>(out);
-  const int s2 = g.s2, e = g.d - g.P;
-  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
-  const int q = warp % s2, mt = warp / s2;
-  const int row1 = s2 * t.u1, row2 = s2 * t.u2;  // staged columns per channel, in global order
-  const int64_t plane = g.H * g.W, DD = int64_t(g.D) * g.D;
-  const float scale = 1.f / float(g.C);
-  const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
-  // ldmatrix lane roles: lanes 8i..8i+7 give the 8 row addresses of matrix i.
-  const int lane_row = lane & 7, lane_m8 = ((lane >> 3) & 1) * 8, lane_m16 = (lane >> 4) * 8;
-
-  for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
-    int64_t r2 = bid;
-    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
-    const int pt = int(r2 % t.n_ptiles); r2 /= t.n_ptiles;
-    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
-    const int qy = int(r2 % s2);
-    const int64_t b = r2 / s2;
-    const int x0 = xt * t.cols;
-    const int p0 = -g.R + pt * NP;
-    const int yb = qy + s2 * yt * NY;
-    const uint16_t* f1b = f1h + b * g.C * plane;
-    const uint16_t* f2b = f2h + b * g.C * plane;
-
-    float acc[NY][NP][NT][4];
-#pragma unroll
-    for (int j = 0; j < NY; ++j)
-#pragma unroll
-      for (int pl = 0; pl < NP; ++pl)
-#pragma unroll
-        for (int n = 0; n < NT; ++n)
-#pragma unroll
-          for (int r = 0; r < 4; ++r) acc[j][pl][n][r] = 0.f;
-
-    for (int c0 = 0; c0 < g.C; c0 += CC) {
-      __syncthreads();  // the previous stage (or the previous block's epilogue) is consumed
-      // Consecutive threads take consecutive global columns (coalesced) and scatter them to their class rows.
-      for (int v = threadIdx.x; v < NY * CC * row1; v += blockDim.x) {
-        const int col = v % row1, cl = (v / row1) % CC, j = v / (row1 * CC);
-        const int64_t c = c0 + cl, y1 = yb + int64_t(s2) * j + e, x1 = int64_t(x0) + e + col;
-        uint16_t val = 0;  // +0.0 in both 16-bit formats
-        if (c < g.C && y1 >= 0 && y1 < g.H && x1 >= 0 && x1 < g.W) val = f1b[c * plane + y1 * g.W + x1];
-        f1s[(j * CC + cl) * t.pitch1 + (col % s2) * t.u1 + col / s2] = val;
-      }
-      for (int v = threadIdx.x; v < ROWS2 * CC * row2; v += blockDim.x) {
-        const int col = v % row2, cl = (v / row2) % CC, m = v / (row2 * CC);
-        const int64_t c = c0 + cl, y2 = yb + e + int64_t(s2) * (p0 + m);
-        const int64_t x2 = int64_t(x0) + e - int64_t(s2) * g.R + col;
-        uint16_t val = 0;
-        if (c < g.C && y2 >= 0 && y2 < g.H && x2 >= 0 && x2 < g.W) val = f2b[c * plane + y2 * g.W + x2];
-        f2s[(m * CC + cl) * t.pitch2 + (col % s2) * t.u2 + col / s2] = val;
-      }
-      __syncthreads();
-#pragma unroll
-      for (int ks = 0; ks < CC / 16; ++ks) {
-        // A (16 units x 16 channels): matrices (units 0-7 | 8-15) x (channels 0-7 | 8-15), transposed on load.
-        uint32_t a[NY][4];
-#pragma unroll
-        for (int j = 0; j < NY; ++j)
-          ldmatrix_x4_trans(a[j], f1s + (j * CC + ks * 16 + lane_m16 + lane_row) * t.pitch1 + q * t.u1 + 16 * mt +
-                                      lane_m8);
-#pragma unroll
-        for (int m = 0; m < ROWS2; ++m) {
-          // B (16 channels x 8 units) of n-tiles n, n+1: matrices (channels 0-7 | 8-15) x (tile n | n+1).
-          const uint16_t* bp = f2s + (m * CC + ks * 16 + lane_m8 + lane_row) * t.pitch2 + q * t.u2 + 16 * mt + lane_m16;
-#pragma unroll
-          for (int n = 0; n < NT; n += 2) {
-            uint32_t bq[4];
-            if (n + 1 < NT) {
-              ldmatrix_x4_trans(bq, bp + 8 * n);
-            } else {
-              uint32_t b2[2];
-              ldmatrix_x2_trans(b2, bp + 8 * n);  // lanes 0-15's addresses: tile n only
-              bq[0] = b2[0];
-              bq[1] = b2[1];
-              bq[2] = bq[3] = 0;
-            }
-#pragma unroll
-            for (int j = 0; j < NY; ++j) {
-              const int pl = m - j;  // f2 row m pairs output row j with displacement p0 + m - j
-              if (pl < 0 || pl >= NP) continue;
-              mma_16816<scalar_t>(acc[j][pl][n], a[j], bq[0], bq[1]);
-              if (n + 1 < NT) mma_16816<scalar_t>(acc[j][pl][n + 1], a[j], bq[2], bq[3]);
-            }
-          }
-        }
-      }
-    }
-
-    // Band to shared memory. Fragment element r of lane (gq = lane/4, tq = lane%4): unit row 16*mt + gq + 8*(r/2),
-    // window unit 16*mt + 8*n + 2*tq + r%2, so o + R = 8*n + 2*tq + r%2 - gq - 8*(r/2).
-    __syncthreads();
-    const int gq = lane >> 2, tq = lane & 3;
-#pragma unroll
-    for (int j = 0; j < NY; ++j)
-#pragma unroll
-      for (int pl = 0; pl < NP; ++pl)
-#pragma unroll
-        for (int n = 0; n < NT; ++n)
-#pragma unroll
-          for (int r = 0; r < 4; ++r) {
-            const int oi = 8 * n + 2 * tq + (r & 1) - gq - 8 * (r >> 1);
-            if (oi < 0 || oi >= g.D) continue;
-            const int col = q + s2 * (16 * mt + gq + 8 * (r >> 1));
-            os[((j * NP + pl) * g.D + oi) * t.cols + col] = round_to_bits<scalar_t>(acc[j][pl][n][r] * scale);
-          }
-    __syncthreads();
-    for (int v = threadIdx.x; v < NY * NP * g.D * t.cols; v += blockDim.x) {
-      const int col = v % t.cols, oi = (v / t.cols) % g.D, pl = (v / (t.cols * g.D)) % NP;
-      const int j = v / (t.cols * g.D * NP);
-      const int p = p0 + pl;
-      const int64_t y = yb + int64_t(s2) * j, x = int64_t(x0) + col;
-      if (p > g.R || y >= g.Ho || x >= g.Wo) continue;
-      outh[((b * DD + int64_t(p + g.R) * g.D + oi) * g.Ho + y) * g.Wo + x] = os[v];
-    }
-  }
-#elif defined(__CUDA_ARCH__)
-  __trap();  // built only for pre-sm_80 code yet run on an sm_80+ GPU (JIT from old PTX): fail loudly, not silently
-#endif
-}
-
 // n-tiles a 16-unit m-tile's band needs, rounded up to an instantiated count; 0 when the band is too wide.
 int mma_forward_nt(const Geometry& g) {
   const int need = int(ceil_div(16 + 2 * int64_t(g.R), 8));
@@ -230,39 +77,7 @@ int mma_forward_nt(const Geometry& g) {
   return 0;
 }
 
-bool plan_forward_mma(const Geometry& g, int NT, MmaForwardTiling& t) {
-  if (NT == 0 || g.s2 > 8) return false;
-  const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
-  t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
-  t.u1 = 16 * t.mt;
-  t.u2 = 16 * (t.mt - 1) + 8 * NT;
-  t.pitch1 = mma_pitch(g.s2 * t.u1);
-  t.pitch2 = mma_pitch(g.s2 * t.u2);
-  t.cols = g.s2 * t.u1;
-  t.threads = 32 * g.s2 * t.mt;
-  const size_t stage = size_t(kMmaCC) * (kMmaNY * t.pitch1 + (kMmaNY + kMmaNP - 1) * t.pitch2);
-  const size_t band = size_t(kMmaNY) * kMmaNP * g.D * t.cols;
-  t.smem = std::max(stage, band) * sizeof(uint16_t);
-  if (t.smem > 96 * 1024) return false;
-  t.n_xtiles = ceil_div(g.Wo, t.cols);
-  t.n_ptiles = ceil_div(g.D, kMmaNP);
-  t.n_ytiles = ceil_div(class_h, kMmaNY);
-  t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
-  return true;
-}
-
-template <int NT, typename scalar_t>
-void launch_forward_mma(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
-                        const MmaForwardTiling& t, cudaStream_t stream) {
-  // Above 48 KiB of dynamic shared memory needs the opt-in; a function attribute, not a stream operation.
-  C10_CUDA_CHECK(cudaFuncSetAttribute(correlation_forward_mma<scalar_t, NT>,
-                                      cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-  correlation_forward_mma<scalar_t, NT><<<grid_for(t.blocks), t.threads, t.smem, stream>>>(
-      f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), g, t);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-}
-
-// sm_80+ and a 16-bit dtype: the caller's condition for the tensor-core path.
+// sm_80+: ldmatrix, cp.async and the m16n8k16 / m16n8k8 mma shapes these kernels use.
 bool device_has_mma(const at::Tensor& t) {
   const cudaDeviceProp* prop = at::cuda::getDeviceProperties(t.device().index());
   return prop->major >= 8;
@@ -275,201 +90,19 @@ size_t block_smem_limit(const at::Tensor& t) {
   return at::cuda::getDeviceProperties(t.device().index())->sharedMemPerBlockOptin;
 }
 
-// ---- backward ---------------------------------------------------------------------------------------------------
-// Both gradients are, per input row Y and vertical displacement p, a band matrix times the other input's row:
-//   grad1[Xu, c] += sum_w G[u, w] * f2[c, Y + p*s2, Xw],  G[u, w] = g[(p, o = w - R - u), Y - e, Xu - e]
-//   grad2[Xu, c] += sum_w G[u, w] * f1[c, Y - p*s2, Xw],  G[u, w] = g[(p, o = u - w + R), Y - e - p*s2, Xw - e]
-// with Xu = X0 + q + s2*u (the written columns) and Xw = X0 + q + s2*(w - R) (the other input's window), so
-// with kk = w - 16*mt and i = u - 16*mt, kk - i lies in [0, 2R]: a 16 x K band (K = 16*KS >= 16 + 2R) per m-tile,
-// zeros elsewhere.
-//  * block: NY input rows of one class (Y = yb + s2*j), CB channels, 32 * s2 * MT threads; warp (q, mt) owns
-//    the 16 x CB gradient tiles of m-tile mt, class q, for its NY rows in fp32 registers.
-//  * it walks the other input's rows m (row yb + s2*(m - R)); each staged row window (CB channels, [c][q][w]:
-//    k-contiguous, so B fragments come from plain ldmatrix) serves the NY pairs (j, p) that meet it, each with its
-//    own band A built in shared memory from one row of g ([i][kk], row-major ldmatrix). Rows outside the image
-//    are skipped (block-uniform). Every element is summed by one thread in a fixed order: deterministic.
-// Bound: L2 -> SM traffic (the other input's rows once per NY rows and channel tile, g once per channel tile:
-// ~1 GB per gradient at FlowNetC, batch 36) and the mma work (band fill 2R+1 of K: 44 %).
-
-constexpr int kMmaBwdNY = 2;   // input rows of one class per block
-constexpr int kMmaBwdCB = 64;  // channels per block (8 n-tiles)
-
-struct MmaBackwardTiling {
-  int mt, u2, pitch2, pitch_a, cols, threads;
-  int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
-  size_t smem, b_bytes;  // the A bands start at b_bytes
-};
-
-template <typename scalar_t, int KS, bool kGrad2>
-__global__ void __launch_bounds__(kMaxThreads)
-correlation_backward_mma(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
-                         scalar_t* __restrict__ out, Geometry g, MmaBackwardTiling t) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  constexpr int NY = kMmaBwdNY, CB = kMmaBwdCB;
-  extern __shared__ __align__(16) unsigned char smem_bytes[];
-  uint16_t* fs = reinterpret_cast<uint16_t*>(smem_bytes);               // [CB][pitch2]: class q unit w at q*u2 + w
-  uint16_t* as = reinterpret_cast<uint16_t*>(smem_bytes + t.b_bytes);   // [NY][s2*mt][16][pitch_a]
-  uint16_t* os = fs;                                                     // epilogue: [NY][CB][cols]
-  const uint16_t* gh = reinterpret_cast<const uint16_t*>(grad);
-  const uint16_t* oh = reinterpret_cast<const uint16_t*>(other);
-  uint16_t* outh = reinterpret_cast<uint16_t*>(out);
-  const int s2 = g.s2, e = g.d - g.P;
-  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
-  const int q = warp % s2, mt = warp / s2;
-  const int row2 = s2 * t.u2, a_tiles = s2 * t.mt;
-  const int a_elems = NY * a_tiles * 16 * t.pitch_a;
-  const int64_t plane = g.H * g.W, oplane = g.Ho * g.Wo;
-  const float scale = 1.f / float(g.C);
-  const int64_t total = g.B * s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
-  const int lane_row = lane & 7, lane_m8 = ((lane >> 3) & 1) * 8, lane_m16 = (lane >> 4) * 8;
-
-  for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
-    int64_t r2 = bid;
-    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
-    const int ct = int(r2 % t.n_ctiles); r2 /= t.n_ctiles;
-    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
-    const int qy = int(r2 % s2);
-    const int64_t b = r2 / s2;
-    const int X0 = xt * t.cols, c0 = ct * CB, yb = qy + s2 * yt * NY;
-    const uint16_t* ob = oh + b * g.C * plane;
-    const uint16_t* gb = gh + b * int64_t(g.D) * g.D * oplane;
-
-    __syncthreads();  // the previous block's epilogue is consumed
-    for (int v = threadIdx.x; v < a_elems; v += blockDim.x) as[v] = 0;  // off-band entries stay zero
-
-    float acc[NY][CB / 8][4];
-#pragma unroll
-    for (int j = 0; j < NY; ++j)
-#pragma unroll
-      for (int n = 0; n < CB / 8; ++n)
-#pragma unroll
-        for (int r = 0; r < 4; ++r) acc[j][n][r] = 0.f;
-
-    for (int m = 0; m < NY + 2 * g.R; ++m) {
-      const int64_t y_other = yb + int64_t(s2) * (m - g.R);
-      if (y_other < 0 || y_other >= g.H) continue;  // block-uniform: the barriers stay matched
-      __syncthreads();  // the previous row's stage is consumed
-      for (int v = threadIdx.x; v < CB * row2; v += blockDim.x) {
-        const int col = v % row2, cl = v / row2;
-        const int64_t c = c0 + cl, xw = int64_t(X0) - int64_t(s2) * g.R + col;
-        uint16_t val = 0;
-        if (c < g.C && xw >= 0 && xw < g.W) val = ob[c * plane + y_other * g.W + xw];
-        fs[cl * t.pitch2 + (col % s2) * t.u2 + col / s2] = val;
-      }
-      // The band of pair (j, p): row i = u - 16*mt, kk = w - 16*mt = i + oi (grad1) or i - oi + 2R (grad2).
-      for (int v = threadIdx.x; v < NY * g.D * t.cols; v += blockDim.x) {
-        const int col = v % t.cols, oi = (v / t.cols) % g.D, j = v / (t.cols * g.D);
-        const int p = kGrad2 ? j + g.R - m : m - g.R - j;
-        const int u = col / s2, qq = col % s2, i = u % 16, mm = u / 16;
-        const int kk = kGrad2 ? i - oi + 2 * g.R : i + oi;
-        const int64_t Y = yb + int64_t(s2) * j;
-        const int64_t yg = (kGrad2 ? Y - int64_t(p) * s2 : Y) - e;
-        const int64_t xg = int64_t(X0) + col + (kGrad2 ? int64_t(s2) * (g.R - oi) : 0) - e;
-        uint16_t val = 0;
-        if (p >= -g.R && p <= g.R && Y < g.H && yg >= 0 && yg < g.Ho && xg >= 0 && xg < g.Wo)
-          val = gb[(int64_t(p + g.R) * g.D + oi) * oplane + yg * g.Wo + xg];
-        as[((j * a_tiles + mm * s2 + qq) * 16 + i) * t.pitch_a + kk] = val;
-      }
-      __syncthreads();
-#pragma unroll
-      for (int ks = 0; ks < KS; ++ks) {
-        // A (16 rows x 16 k): matrices (rows 0-7 | 8-15) x (k 0-7 | 8-15); B (16 k x 8 channels) of n-tiles n, n+1:
-        // matrices (k 0-7 | 8-15) x (tile n | n+1), stored channel-major so no transpose.
-        uint32_t a[NY][4];
-#pragma unroll
-        for (int j = 0; j < NY; ++j)
-          ldmatrix_x4(a[j], as + ((j * a_tiles + mt * s2 + q) * 16 + lane_m8 + lane_row) * t.pitch_a + ks * 16 +
-                                lane_m16);
-        const uint16_t* bp = fs + (lane_m16 + lane_row) * t.pitch2 + q * t.u2 + 16 * mt + ks * 16 + lane_m8;
-#pragma unroll
-        for (int n = 0; n < CB / 8; n += 2) {
-          uint32_t bq[4];
-          ldmatrix_x4(bq, bp + 8 * n * t.pitch2);
-#pragma unroll
-          for (int j = 0; j < NY; ++j) {
-            mma_16816<scalar_t>(acc[j][n], a[j], bq[0], bq[1]);
-            mma_16816<scalar_t>(acc[j][n + 1], a[j], bq[2], bq[3]);
-          }
-        }
-      }
-    }
-
-    // Tiles to shared memory (rounded once), then contiguous runs along x of one channel row.
-    // Fragment element r of lane (gq, tq): row i = gq + 8*(r/2), channel 8*n + 2*tq + r%2.
-    __syncthreads();
-    const int gq = lane >> 2, tq = lane & 3;
-#pragma unroll
-    for (int j = 0; j < NY; ++j)
-#pragma unroll
-      for (int n = 0; n < CB / 8; ++n)
-#pragma unroll
-        for (int r = 0; r < 4; ++r) {
-          const int col = q + s2 * (16 * mt + gq + 8 * (r >> 1));
-          os[(j * CB + 8 * n + 2 * tq + (r & 1)) * t.cols + col] = round_to_bits<scalar_t>(acc[j][n][r] * scale);
-        }
-    __syncthreads();
-    for (int v = threadIdx.x; v < NY * CB * t.cols; v += blockDim.x) {
-      const int col = v % t.cols, cl = (v / t.cols) % CB, j = v / (t.cols * CB);
-      const int64_t c = c0 + cl, Y = yb + int64_t(s2) * j, X = int64_t(X0) + col;
-      if (c >= g.C || Y >= g.H || X >= g.W) continue;
-      outh[(b * g.C + c) * plane + Y * g.W + X] = os[v];
-    }
-  }
-#elif defined(__CUDA_ARCH__)
-  __trap();  // see correlation_forward_mma
-#endif
-}
-
 // k-steps of 16 a band of 16 + 2R window units needs; 0 when too wide for the instantiated ones.
 int mma_backward_ks(const Geometry& g) {
   const int64_t need = ceil_div(16 + 2 * int64_t(g.R), 16);
   return need <= 2 ? 2 : need <= 3 ? 3 : 0;
 }
 
-bool plan_backward_mma(const Geometry& g, int KS, MmaBackwardTiling& t) {
-  if (KS == 0 || g.s2 > 8) return false;
-  const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
-  t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
-  t.u2 = 16 * (t.mt - 1) + 16 * KS;
-  t.pitch2 = mma_pitch(g.s2 * t.u2);
-  t.pitch_a = mma_pitch(16 * KS);
-  t.cols = g.s2 * 16 * t.mt;
-  t.threads = 32 * g.s2 * t.mt;
-  t.b_bytes = size_t(kMmaBwdCB) * t.pitch2 * sizeof(uint16_t);
-  const size_t a_bytes = size_t(kMmaBwdNY) * g.s2 * t.mt * 16 * t.pitch_a * sizeof(uint16_t);
-  const size_t out_bytes = size_t(kMmaBwdNY) * kMmaBwdCB * t.cols * sizeof(uint16_t);
-  // the epilogue tile may overlay the A bands: every block zeroes them again before its first row
-  t.smem = std::max(t.b_bytes + a_bytes, out_bytes);
-  if (t.smem > 96 * 1024) return false;
-  t.n_xtiles = ceil_div(g.W, t.cols);
-  t.n_ctiles = ceil_div(g.C, kMmaBwdCB);
-  t.n_ytiles = ceil_div(class_h, kMmaBwdNY);
-  t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
-  return true;
-}
-
-template <int KS, typename scalar_t>
-void launch_backward_mma(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2, at::Tensor& grad1,
-                         at::Tensor& grad2, const Geometry& g, const MmaBackwardTiling& t, cudaStream_t stream) {
-  C10_CUDA_CHECK(cudaFuncSetAttribute(correlation_backward_mma<scalar_t, KS, false>,
-                                      cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-  C10_CUDA_CHECK(cudaFuncSetAttribute(correlation_backward_mma<scalar_t, KS, true>,
-                                      cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-  correlation_backward_mma<scalar_t, KS, false><<<grid_for(t.blocks), t.threads, t.smem, stream>>>(
-      grad.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(), grad1.mutable_data_ptr<scalar_t>(), g, t);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-  correlation_backward_mma<scalar_t, KS, true><<<grid_for(t.blocks), t.threads, t.smem, stream>>>(
-      grad.const_data_ptr<scalar_t>(), f1.const_data_ptr<scalar_t>(), grad2.mutable_data_ptr<scalar_t>(), g, t);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-}
-
 // ---- forward on channels-last inputs: cp.async staging, 16-bit mma or float32 as 3xTF32 ------------------------
-// The same tiling as correlation_forward_mma (block: NY rows of one class, NP displacements, warp (q, mt) owns an
-// m-tile), but the inputs are NHWC, so the channels of one pixel are contiguous: a stage is 64 bytes of channels
+// The forward tiling of the header (block: NY rows of one class, NP displacements, warp (q, mt) owns an m-tile) on
+// NHWC inputs, so the channels of one pixel are contiguous: a stage is 64 bytes of channels
 // (32 of a 16-bit type, 16 floats) of every staged pixel, copied as four 16-byte cp.async chunks straight into
 // [row][class][unit][80-byte pitch] (k-contiguous rows: plain ldmatrix, the 8 rows of one phase on distinct bank
-// groups), two stages in flight. The NCHW kernel above gathers 2-byte elements with per-element index arithmetic;
-// here every thread moves 16 bytes per instruction, and the next stage's copy overlaps this stage's mma work.
+// groups), two stages in flight: every thread moves 16 bytes per instruction, and the next stage's copy overlaps
+// this stage's mma work.
 // In bytes the ldmatrix pattern is the same for both element sizes: A = 16 units x 32 bytes (k16 of 16-bit or k8
 // of tf32), B = 8 units x 32 bytes per n-tile. float32 runs three TF32 products per multiply-add (hi*lo + lo*hi +
 // hi*hi with hi = tf32(x), lo = tf32(x - hi)), which keeps float32-level error; one TF32 product (kSinglePass) only
@@ -729,7 +362,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     }
   }
 #elif defined(__CUDA_ARCH__)
-  __trap();  // see correlation_forward_mma
+  __trap();  // built only for pre-sm_80 code yet run on an sm_80+ GPU (JIT from old PTX): fail loudly, not silently
 #endif
 }
 
@@ -778,7 +411,7 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
 }
 
 // ---- backward on channels-last tensors --------------------------------------------------------------------------
-// The tiling of correlation_backward_mma (block: NY rows of one class and CB channels of the gradient; warp (q, mt)
+// The backward of the header (block: NY input rows of one class and CB channels of the gradient; warp (q, mt)
 // owns the 16 x CB tiles of m-tile mt for its NY rows; the other input's rows m are walked, each serving the NY
 // (row, p) pairs that meet it, with a band A per pair built in shared memory), on NHWC inputs and grad_out:
 //  * the other input's row window is copied by 16-byte cp.async chunks into [class][window unit][CB channels],
@@ -969,7 +602,7 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
     }
   }
 #elif defined(__CUDA_ARCH__)
-  __trap();  // see correlation_forward_mma
+  __trap();  // see correlation_forward_mma_nhwc
 #endif
 }
 

@@ -83,15 +83,17 @@ else:
         # Test runs on a GPU compile each new configuration once instead of once per candidate block shape.
         _FORWARD_CONFIGS, _BACKWARD_CONFIGS = _FORWARD_CONFIGS[:1], _BACKWARD_CONFIGS[:1]
 # How the kernels see their tensors (the kernels take any strides; this picks what the wrappers hand them):
-#   "given" (default, the layout timed on the GPU so far): the tensors as they come.
-#   "nhwc": the inputs and grad_output in channels-last layout, so that each tile column a kernel loads is one
-#       contiguous run of channels (NCHW rows are read at stride s2, wasting half of every sector, and the
+#   "nhwc" (default): the inputs and grad_output in channels-last layout, so that each tile column a kernel loads
+#       is one contiguous run of channels (NCHW rows are read at stride s2, wasting half of every sector, and the
 #       backward's band of grad_out gathers one element per channel plane); a conversion is one pass over a tensor.
+#       On an H100 at FlowNetC, batch 36, it beat "given" in every case: float32 forward 4.47 vs 5.78 ms, backward
+#       13.9 vs 18.2 ms; bfloat16 forward 2.40 vs 3.05 ms, backward 3.74 vs 7.82 ms (benchmarks/results/).
+#   "given": the tensors as they come.
 #   "nhwc-all": also the output and the gradients written channels-last, then converted to the caller's layout.
-# All three pass the test suite (the interpreter runs it for each); which is fastest is for the device benchmark
-# to say: DISTANCENET_OPS_TRITON_LAYOUT picks one, and benchmarks/bench_correlation.py --variants times them.
+# All three pass the test suite (the interpreter runs it for each); DISTANCENET_OPS_TRITON_LAYOUT picks one, and
+# benchmarks/bench_correlation.py --variants times them side by side.
 LAYOUTS = ("given", "nhwc", "nhwc-all")
-LAYOUT = os.environ.get("DISTANCENET_OPS_TRITON_LAYOUT", "given")
+LAYOUT = os.environ.get("DISTANCENET_OPS_TRITON_LAYOUT", "nhwc")
 if LAYOUT not in LAYOUTS:
     raise ValueError(f"DISTANCENET_OPS_TRITON_LAYOUT must be one of {LAYOUTS}, got {LAYOUT!r}")
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).

@@ -37,14 +37,14 @@ COLUMNS = ["op", "backend", "pass", "shape", "dtype", "median_ms", "gflops_achie
 FLOWNETC = dict(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
 PEER = "spatial_correlation_sampler"
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "float64": torch.float64}
-# The GPU unit each backend's kernels run on, which sets the arithmetic part of its floor: the cuda backend's NCHW
-# kernels use tensor cores (mma.sync) for 16-bit and FFMA for float32, its channels-last kernels (cuda[nhwc])
-# tensor cores for every dtype (float32 as 3xTF32); Triton's tl.dot is on tensor cores for every dtype (float32 as
-# 3xTF32); the torch backend is cuBLAS (TF32 only where allowed); the peer is FFMA throughout.
+# The GPU unit each backend's kernels run on, which sets the arithmetic part of its floor: the cuda backend's
+# channels-last kernels (the default on sm_80+) use tensor cores for every dtype (float32 as 3xTF32), its NCHW
+# kernels (cuda[nchw]) FFMA; Triton's tl.dot is on tensor cores for every dtype (float32 as 3xTF32); the torch
+# backend is cuBLAS (TF32 only where allowed); the peer is FFMA throughout.
 def gpu_unit(backend, dtype, pass_name):
     backend, variant = split_variant(backend)
     if backend == "cuda":
-        return "tensor" if variant == "nhwc" or dtype in (torch.bfloat16, torch.float16) else "ffma"
+        return "ffma" if variant == "nchw" else "tensor"
     return {"triton": "tensor", "torch": "cublas"}.get(backend, "ffma")
 
 
@@ -67,7 +67,8 @@ def parse_args(argv=None):
     parser.add_argument("--repeats", type=int, default=None, help="timed repetitions (default: cpu 15, cuda 100)")
     parser.add_argument("--variants", default="",
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT] (see "
-                        "distancenet_ops.triton.correlation.LAYOUTS), cuda[nhwc] (the channels-last kernels)")
+                        "distancenet_ops.triton.correlation.LAYOUTS, e.g. triton[given]), cuda[nchw] (the NCHW FFMA "
+                        "kernels)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -366,8 +367,9 @@ def device_name(device):
 
 def git_sha():
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
+        # "-dirty" when the tree has uncommitted changes: the row then names no commit exactly
+        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7"], cwd=ROOT,
+                              capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -411,8 +413,8 @@ def main(argv=None):
     warmup = 1 if args.quick else 3
     passes = ["forward", "forward+backward"] + (["backward"] if device != "cpu" else [])
     backends = backends_for(args)
-    if "torch" in backends:  # first, so that every other row can carry its speedup over it
-        backends = ["torch"] + [b for b in backends if b != "torch"]
+    # the baselines (torch, then the peer) first, so that every other row can carry its speedup over them
+    backends = sorted(backends, key=lambda name: {"torch": 0, PEER: 1}.get(name, 2))
     ceiling = ceilings(device)
     print(f"device: {device_name(device)}; torch {torch.__version__}; measured: "
           + ", ".join(f"{k} {v / 1e9:.0f} {'GB/s' if k == 'bandwidth' else 'GFLOP/s'}" for k, v in ceiling.items()))

@@ -142,6 +142,10 @@ def seed_everything(seed: int, deterministic: bool) -> None:
         torch.use_deterministic_algorithms(True)
         torch.backends.cudnn.benchmark = False
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    else:
+        # every step has the same shapes, so cuDNN's one-time search for the fastest convolutions pays off (and is
+        # what benchmarks/bench_train.py measures)
+        torch.backends.cudnn.benchmark = True
 
 
 def rng_state() -> dict:

@@ -78,6 +78,10 @@ else:
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 128}, num_warps=8, num_stages=2),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 128}, num_warps=4, num_stages=3),
+        # Candidates added after the first H100 timing of the nhwc layout (float32 backward 1.46x the cuda kernel):
+        # smaller channel tiles (more programs in flight) and a deeper pipeline; the autotuner keeps whichever wins.
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 32}, num_warps=4, num_stages=4),
+        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=4),
     ]
     if os.environ.get("DISTANCENET_OPS_TRITON_AUTOTUNE", "1") == "0":
         # Test runs on a GPU compile each new configuration once instead of once per candidate block shape.

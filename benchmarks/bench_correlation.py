@@ -68,7 +68,7 @@ def parse_args(argv=None):
     parser.add_argument("--variants", default="",
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT] (see "
                         "distancenet_ops.triton.correlation.LAYOUTS, e.g. triton[given]), cuda[nchw] (the NCHW FFMA "
-                        "kernels)")
+                        "kernels), cuda[fwd1x3] (the one-row forward tile)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -148,11 +148,15 @@ def use_variant(backend):
     if name == "triton":
         from distancenet_ops.triton import correlation as triton_correlation
         triton_correlation.LAYOUT = variant or DEFAULT_TRITON_LAYOUT
-    if name == "cuda":  # the extension reads this on every call
-        if variant:
+    if name == "cuda":  # the extension reads these on every call
+        os.environ.pop("DISTANCENET_OPS_CUDA_LAYOUT", None)
+        os.environ.pop("DISTANCENET_OPS_CUDA_FORWARD_TILE", None)
+        if variant in ("nchw", "nhwc"):
             os.environ["DISTANCENET_OPS_CUDA_LAYOUT"] = variant
-        else:
-            os.environ.pop("DISTANCENET_OPS_CUDA_LAYOUT", None)
+        elif variant == "fwd1x3":
+            os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = "1x3"
+        elif variant:
+            sys.exit(f"--variants: unknown cuda variant {variant!r} (nchw, nhwc or fwd1x3)")
 
 
 def make_forward(backend, shape):

@@ -128,6 +128,27 @@ def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype
         assert max_error(n, r) <= bound_for(r)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
+@pytest.mark.parametrize("case", list(NHWC_CASES))
+def test_one_row_forward_tile_matches_float64(monkeypatch, dtype, case):
+    """DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3 (one output row per block, two blocks per SM) gives the 2x3 tile's
+    results within the same bounds."""
+    shape, config = NHWC_CASES[case]
+    input1, input2 = make_inputs(shape, dtype, "cuda", "sliced")
+    ref = corr(input1.double(), input2.double(), config)
+    bound = 1e-5 * ref.abs().max().item() if dtype == torch.float32 else rounding_bound(ref, dtype)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "1x3")
+    out = corr(input1, input2, config)
+    assert out.dtype == dtype and out.is_contiguous() and max_error(out, ref) <= bound
+
+
+def test_forward_tile_knob_rejects_unknown_values(monkeypatch):
+    input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "3x1")
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_TILE must be 2x3 or 1x3"):
+        corr(input1, input2, FLOWNETC)
+
+
 def test_misaligned_channels_last_input_falls_back(monkeypatch):
     """cp.async needs 16-byte aligned pixels: a channels-last view 2 bytes into its storage takes another path,
     forward and backward."""

@@ -529,6 +529,16 @@ bool nhwc_enabled() {
   return value == nullptr || std::strcmp(value, "nchw") != 0;
 }
 
+// DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3: the channels-last forward with one output row per block instead of two
+// (see kMmaNY in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster. Read on every call.
+bool forward_tile_is_1x3() {
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_FORWARD_TILE");
+  if (value == nullptr || std::strcmp(value, "2x3") == 0) return false;
+  TORCH_CHECK(std::strcmp(value, "1x3") == 0, "DISTANCENET_OPS_CUDA_FORWARD_TILE must be 2x3 or 1x3, got '", value,
+              "'");
+  return true;
+}
+
 // Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit).
 bool nhwc_applies(const at::Tensor& input1, const Geometry& g) {
   return g.k == 1 && g.s1 == 1 && input1.scalar_type() != at::kDouble && device_has_mma(input1) && nhwc_enabled();
@@ -539,16 +549,25 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
                   cudaStream_t stream) {
   if (!nhwc_applies(input1, g)) return false;
   const int NT = mma_forward_nt(g);
+  const bool one_row = forward_tile_is_1x3();
   NhwcForwardTiling t;
-  if (!plan_forward_mma_nhwc(g, NT, input1.element_size(), block_smem_limit(input1), t)) return false;
+  if (!plan_forward_mma_nhwc(g, NT, one_row ? 1 : kMmaNY, kMmaNP, input1.element_size(), block_smem_limit(input1),
+                             t)) {
+    return false;
+  }
   // one transposing copy for NCHW inputs (a no-op for channels-last ones)
   const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);
   const auto f2 = input2.contiguous(at::MemoryFormat::ChannelsLast);
   if (!nhwc_chunks_fit(f1, f2, g)) return false;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
-      if (NT == 3) launch_forward_mma_nhwc<3, scalar_t>(f1, f2, out, g, t, stream);
-      else launch_forward_mma_nhwc<5, scalar_t>(f1, f2, out, g, t, stream);
+      if (t.ny == 1) {
+        if (NT == 3) launch_forward_mma_nhwc<3, 1, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
+        else launch_forward_mma_nhwc<5, 1, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
+      } else {
+        if (NT == 3) launch_forward_mma_nhwc<3, kMmaNY, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
+        else launch_forward_mma_nhwc<5, kMmaNY, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
+      }
     }
   });
   return true;

@@ -26,8 +26,12 @@
 // (The first tensor-core kernels read NCHW and gathered 2-byte elements with per-element index arithmetic into
 // shared memory; on an H100 they were latency-bound, slower than FFMA in the bf16 forward. These replaced them.)
 
-constexpr int kMmaNY = 2;  // output rows of one class per block
-constexpr int kMmaNP = 3;  // vertical displacements per block
+// Output rows of one class (NY) and vertical displacements (NP) per forward block: 2 x 3 by default. 1 x 3
+// (DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3) halves the accumulators (~60 fp32 registers a thread instead of 120) and
+// the stages (42 KB instead of 61 KB at FlowNetC), so two blocks fit per SM where 2 x 3 runs one (Nsight Compute on
+// the H100: 9.4 % occupancy, latency-bound, L2 11 % busy), at the price of 1.5x the staged f2 rows per pair.
+constexpr int kMmaNY = 2;
+constexpr int kMmaNP = 3;
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
@@ -112,6 +116,7 @@ constexpr int kNhwcPitch = 80;       // its row pitch in shared memory: 20 words
 constexpr int kNhwcStages = 2;
 
 struct NhwcForwardTiling {
+  int ny, np;  // NY x NP of the instantiation to launch
   int mt, u1, u2, cols, threads;
   int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
   size_t stage_bytes, smem;
@@ -207,13 +212,14 @@ struct NhwcMma {
   }
 };
 
-template <typename scalar_t, int NT, bool kSinglePass>
-__global__ void __launch_bounds__(kMaxThreads)
+// (1 x NP asks the compiler for two resident blocks of kMaxThreads: at most 128 registers a thread)
+template <typename scalar_t, int NT, bool kSinglePass, int NY, int NP>
+__global__ void __launch_bounds__(kMaxThreads, NY == 1 ? 2 : 1)
 correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
                              scalar_t* __restrict__ out, Geometry g, NhwcForwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
   using Mma = NhwcMma<scalar_t, kSinglePass>;
-  constexpr int NY = kMmaNY, NP = kMmaNP, ROWS2 = NY + NP - 1;
+  constexpr int ROWS2 = NY + NP - 1;
   constexpr int EPC = 16 / sizeof(scalar_t);           // elements per 16-byte chunk
   constexpr int CC = kNhwcStageBytes / sizeof(scalar_t);  // channels per stage
   extern __shared__ __align__(16) unsigned char smem_bytes[];
@@ -373,21 +379,24 @@ bool nhwc_chunks_fit(const at::Tensor& f1, const at::Tensor& f2, const Geometry&
          reinterpret_cast<uintptr_t>(f2.const_data_ptr()) % 16 == 0;
 }
 
-bool plan_forward_mma_nhwc(const Geometry& g, int NT, size_t element_size, size_t smem_limit, NhwcForwardTiling& t) {
+bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, size_t element_size, size_t smem_limit,
+                           NhwcForwardTiling& t) {
   if (NT == 0 || g.s2 > 8) return false;
+  t.ny = NY;
+  t.np = NP;
   const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
   t.u1 = 16 * t.mt;
   t.u2 = 16 * (t.mt - 1) + 8 * NT;
   t.cols = g.s2 * t.u1;
   t.threads = 32 * g.s2 * t.mt;
-  t.stage_bytes = size_t(g.s2) * (kMmaNY * t.u1 + (kMmaNY + kMmaNP - 1) * t.u2) * kNhwcPitch;
-  const size_t band = size_t(kMmaNY) * kMmaNP * g.D * t.cols * element_size;
+  t.stage_bytes = size_t(g.s2) * (NY * t.u1 + (NY + NP - 1) * t.u2) * kNhwcPitch;
+  const size_t band = size_t(NY) * NP * g.D * t.cols * element_size;
   t.smem = std::max(kNhwcStages * t.stage_bytes, band);
   if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.Wo, t.cols);
-  t.n_ptiles = ceil_div(g.D, kMmaNP);
-  t.n_ytiles = ceil_div(class_h, kMmaNY);
+  t.n_ptiles = ceil_div(g.D, NP);
+  t.n_ytiles = ceil_div(class_h, NY);
   t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
   return true;
 }
@@ -398,12 +407,12 @@ bool tf32_allowed() {
   return at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST;
 }
 
-template <int NT, typename scalar_t>
+template <int NT, int NY, int NP, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
-  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false>;
+  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false, NY, NP>;
   if constexpr (std::is_same_v<scalar_t, float>)
-    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true>;
+    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true, NY, NP>;
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
                                                            out.mutable_data_ptr<scalar_t>(), g, t);

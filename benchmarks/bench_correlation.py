@@ -44,7 +44,7 @@ DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch
 def gpu_unit(backend, dtype, pass_name):
     backend, variant = split_variant(backend)
     if backend == "cuda":
-        return "ffma" if variant == "nchw" else "tensor"
+        return "ffma" if "nchw" in (variant or "").split("+") else "tensor"
     return {"triton": "tensor", "torch": "cublas"}.get(backend, "ffma")
 
 
@@ -68,7 +68,7 @@ def parse_args(argv=None):
     parser.add_argument("--variants", default="",
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT] (see "
                         "distancenet_ops.triton.correlation.LAYOUTS, e.g. triton[given]), cuda[nchw] (the NCHW FFMA "
-                        "kernels), cuda[fwd1x3] (the one-row forward tile)")
+                        "kernels), cuda[fwd1x3+bwd32] (the one-row forward tile, the 32-channel backward tile)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -151,12 +151,16 @@ def use_variant(backend):
     if name == "cuda":  # the extension reads these on every call
         os.environ.pop("DISTANCENET_OPS_CUDA_LAYOUT", None)
         os.environ.pop("DISTANCENET_OPS_CUDA_FORWARD_TILE", None)
-        if variant in ("nchw", "nhwc"):
-            os.environ["DISTANCENET_OPS_CUDA_LAYOUT"] = variant
-        elif variant == "fwd1x3":
-            os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = "1x3"
-        elif variant:
-            sys.exit(f"--variants: unknown cuda variant {variant!r} (nchw, nhwc or fwd1x3)")
+        os.environ.pop("DISTANCENET_OPS_CUDA_BACKWARD_CB", None)
+        for part in filter(None, (variant or "").split("+")):  # e.g. cuda[fwd1x3+bwd32]
+            if part in ("nchw", "nhwc"):
+                os.environ["DISTANCENET_OPS_CUDA_LAYOUT"] = part
+            elif part == "fwd1x3":
+                os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = "1x3"
+            elif part == "bwd32":
+                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "32"
+            else:
+                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, bwd32, joined by +)")
 
 
 def make_forward(backend, shape):

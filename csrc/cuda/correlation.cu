@@ -539,6 +539,15 @@ bool forward_tile_is_1x3() {
   return true;
 }
 
+// DISTANCENET_OPS_CUDA_BACKWARD_CB=32: the channels-last backward with 32 gradient channels per block instead of 64
+// (see kNhwcBwdCB in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster. Read on every call.
+int backward_channels_per_block() {
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_BACKWARD_CB");
+  if (value == nullptr || std::strcmp(value, "64") == 0) return kNhwcBwdCB;
+  TORCH_CHECK(std::strcmp(value, "32") == 0, "DISTANCENET_OPS_CUDA_BACKWARD_CB must be 64 or 32, got '", value, "'");
+  return 32;
+}
+
 // Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit).
 bool nhwc_applies(const at::Tensor& input1, const Geometry& g) {
   return g.k == 1 && g.s1 == 1 && input1.scalar_type() != at::kDouble && device_has_mma(input1) && nhwc_enabled();
@@ -579,7 +588,10 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   if (!nhwc_applies(input1, g)) return false;
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;
-  if (!plan_backward_mma_nhwc(g, KS, input1.element_size(), block_smem_limit(input1), t)) return false;
+  if (!plan_backward_mma_nhwc(g, KS, backward_channels_per_block(), input1.element_size(), block_smem_limit(input1),
+                              t)) {
+    return false;
+  }
   const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);
   const auto f2 = input2.contiguous(at::MemoryFormat::ChannelsLast);
   if (!nhwc_chunks_fit(f1, f2, g)) return false;
@@ -587,8 +599,13 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   const auto grad = grad_output.contiguous(at::MemoryFormat::ChannelsLast);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
-      if (KS == 2) launch_backward_mma_nhwc<2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-      else launch_backward_mma_nhwc<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+      if (t.cb == 32) {
+        if (KS == 2) launch_backward_mma_nhwc<2, 32, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+        else launch_backward_mma_nhwc<3, 32, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+      } else {
+        if (KS == 2) launch_backward_mma_nhwc<2, kNhwcBwdCB, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+        else launch_backward_mma_nhwc<3, kNhwcBwdCB, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+      }
     }
   });
   return true;

@@ -431,10 +431,15 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
 //  * float32 runs 3xTF32 (TF32 alone only on opt-in), 16-bit mma.sync m16n8k16; fp32 accumulators, one rounding.
 // Every gradient element is summed by one thread in a fixed order: deterministic.
 constexpr int kNhwcBwdNY = 2;
+// Gradient channels per block: 64 by default. 32 (DISTANCENET_OPS_CUDA_BACKWARD_CB=32) halves the accumulators and
+// the B buffers (float32 at FlowNetC: 91 KB of shared memory instead of 132 KB), so two blocks fit per SM where the
+// 64-channel float32 tile runs one (on the H100 the bf16 backward, two blocks per SM, ran at twice its IPC), at the
+// price of filling each row's bands for twice as many channel tiles.
 constexpr int kNhwcBwdCB = 64;
 constexpr int kBandBatch = 8;  // grad_out loads in flight per thread while the bands are filled
 
 struct NhwcBackwardTiling {
+  int cb;                                       // CB of the instantiation to launch
   int mt, u2, cols, threads, window;            // window: staged columns of the other input, s2 * u2
   int pitch_b, pitch_a;                         // bytes
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
@@ -445,14 +450,16 @@ __device__ __forceinline__ void ldmatrix_x4_trans_bytes(uint32_t (&r)[4], const 
   ldmatrix_x4_trans(r, reinterpret_cast<const uint16_t*>(p));
 }
 
-template <typename scalar_t, int KS, bool kGrad2, bool kSinglePass>
-__global__ void __launch_bounds__(kMaxThreads)
+// (32 channels ask the compiler for two resident blocks of kMaxThreads: at most 128 registers a thread)
+template <typename scalar_t, int KS, bool kGrad2, bool kSinglePass, int CB>
+__global__ void __launch_bounds__(kMaxThreads, CB == 32 ? 2 : 1)
 correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
                               scalar_t* __restrict__ out, Geometry g, NhwcBackwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
   using Mma = NhwcMma<scalar_t, kSinglePass>;
   constexpr bool kFloat = std::is_same_v<scalar_t, float>;
-  constexpr int NY = kNhwcBwdNY, CB = kNhwcBwdCB, EPC = 16 / sizeof(scalar_t);
+  constexpr int NY = kNhwcBwdNY, EPC = 16 / sizeof(scalar_t);
+  static_assert(CB % 16 == 0, "B fragments are loaded two n-tiles of 8 channels at a time");
   constexpr int KSUB = kFloat ? 2 : 1;  // mma k-steps per 16 window units (k8 for tf32, k16 for 16-bit)
   extern __shared__ __align__(16) unsigned char smem_bytes[];
   unsigned char* as = smem_bytes + t.a_offset;                   // [NY][s2*mt][16][pitch_a]
@@ -615,9 +622,10 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
 #endif
 }
 
-bool plan_backward_mma_nhwc(const Geometry& g, int KS, size_t element_size, size_t smem_limit,
+bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, size_t element_size, size_t smem_limit,
                             NhwcBackwardTiling& t) {
   if (KS == 0 || g.s2 > 8) return false;
+  t.cb = CB;
   const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
   t.u2 = 16 * (t.mt - 1) + 16 * KS;
@@ -626,32 +634,32 @@ bool plan_backward_mma_nhwc(const Geometry& g, int KS, size_t element_size, size
   t.threads = 32 * g.s2 * t.mt;
   // B rows: CB channels + 16 bytes (16-bit: ldmatrix phases on distinct bank groups) or + 32 bytes (float32:
   // 8 words mod 32, so the 32 lanes' (k, n) words fall on distinct banks); A rows: 16*KS units + 16 bytes.
-  t.pitch_b = int(kNhwcBwdCB * element_size + (element_size == 4 ? 32 : 16));
+  t.pitch_b = int(CB * element_size + (element_size == 4 ? 32 : 16));
   t.pitch_a = int(16 * KS * element_size + 16);
   t.b_bytes = size_t(g.s2) * t.u2 * t.pitch_b;
   t.a_offset = 2 * t.b_bytes;
   t.a_bytes = size_t(kNhwcBwdNY) * g.s2 * t.mt * 16 * t.pitch_a;
-  const size_t out_bytes = size_t(kNhwcBwdNY) * kNhwcBwdCB * t.cols * element_size;
+  const size_t out_bytes = size_t(kNhwcBwdNY) * CB * t.cols * element_size;
   if (out_bytes > t.a_offset) return false;  // the epilogue tile must fit over the B buffers, not the bands
   t.smem = t.a_offset + t.a_bytes;
   if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.W, t.cols);
-  t.n_ctiles = ceil_div(g.C, kNhwcBwdCB);
+  t.n_ctiles = ceil_div(g.C, CB);
   t.n_ytiles = ceil_div(class_h, kNhwcBwdNY);
   t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
   return true;
 }
 
-template <int KS, typename scalar_t>
+template <int KS, int CB, typename scalar_t>
 void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                               at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, const NhwcBackwardTiling& t,
                               cudaStream_t stream) {
-  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, false>;
-  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, false>;
+  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, false, CB>;
+  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, false, CB>;
   if constexpr (std::is_same_v<scalar_t, float>) {
     if (tf32_allowed()) {
-      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, true>;
-      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, true>;
+      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, true, CB>;
+      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, true, CB>;
     }
   }
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));

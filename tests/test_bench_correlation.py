@@ -1,0 +1,48 @@
+"""benchmarks/bench_correlation.py: the kernel variants named on its command line reach the extension's knobs, and
+a CPU run writes its rows with the speedups over the baselines filled in."""
+
+import csv
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_correlation  # noqa: E402
+
+CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE", "DISTANCENET_OPS_CUDA_BACKWARD_CB")
+
+
+@pytest.mark.parametrize("backend,expected", [
+    ("cuda", {}),
+    ("cuda[nchw]", {"DISTANCENET_OPS_CUDA_LAYOUT": "nchw"}),
+    ("cuda[fwd1x3+bwd32]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3", "DISTANCENET_OPS_CUDA_BACKWARD_CB": "32"}),
+])
+def test_cuda_variants_set_exactly_their_knobs(monkeypatch, backend, expected):
+    for name in CUDA_KNOBS:
+        monkeypatch.setenv(name, "left over from the previous variant")
+    bench_correlation.use_variant(backend)
+    assert {name: os.environ[name] for name in CUDA_KNOBS if name in os.environ} == expected
+
+
+def test_unknown_cuda_variant_is_refused():
+    with pytest.raises(SystemExit, match="unknown cuda variant 'fwd2x2'"):
+        bench_correlation.use_variant("cuda[fwd2x2]")
+
+
+def test_floor_unit_follows_the_variant():
+    import torch
+    assert bench_correlation.gpu_unit("cuda", torch.float32, "forward") == "tensor"
+    assert bench_correlation.gpu_unit("cuda[nchw+bwd32]", torch.float32, "forward") == "ffma"
+
+
+def test_cpu_run_writes_rows_with_speedups(tmp_path, capsys):
+    results = tmp_path / "correlation.csv"
+    bench_correlation.main(["--device", "cpu", "--quick", "--batches", "1", "--backends", "cpu,torch",
+                            "--csv", str(results)])
+    with results.open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert {row["backend"] for row in rows} == {"torch", "cpu"}
+    assert all(row["speedup_vs_torch"] for row in rows)
+    assert "MISMATCH" not in capsys.readouterr().out

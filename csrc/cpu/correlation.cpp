@@ -141,7 +141,10 @@ index_t padded_channels(index_t channels, at::ScalarType type) {
 // rows[b, y, left + x, c] = input[b, c, y, x] converted to T: the NCHW -> NHWC transpose in 16 x 16 tiles through
 // a buffer, so that both the reads (along x) and the writes (along c) are runs. ATen's strided copy does the same
 // transpose element by element and took a fifth of the forward's time (and more than the kernel on small shapes).
+// (no-tree-loop-distribute-patterns: GCC would turn each 16-element run copy into a memmove call, which costs more
+// than the copy; a profile showed a tenth of a forward's time in memmove at C=64)
 template <class S, class T>
+__attribute__((optimize("no-tree-loop-distribute-patterns")))
 void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_t left, index_t cp) {
   constexpr index_t kTile = 16;
   const index_t batch = input.size(0), channels = input.size(1), height = input.size(2), width = input.size(3);

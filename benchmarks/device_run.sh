@@ -47,7 +47,7 @@ if has tests; then
   log "tests (GPU cases; CI runs the CPU ones)"
   # one Triton block shape per configuration keeps the compile time of the many test configurations short
   DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${TEST_TIMEOUT:-900}" python3 -m pytest -q -p no:cacheprovider \
-    -n "${TEST_WORKERS:-4}" -k "${TEST_K:-cuda or gpu or triton}" ${TEST_FILES:-tests/test_correlation*.py} 2>&1 | tee "$OUT/tests.log" | tail -30
+    -n "${TEST_WORKERS:-4}" -k "${TEST_K:-cuda or gpu or triton}" ${TEST_FILES:-tests/test_correlation*.py tests/test_dataset.py} 2>&1 | tee "$OUT/tests.log" | tail -30
 fi
 if has train; then
   log "bench train"

@@ -165,18 +165,19 @@ def test_batched_fetch_equals_item_by_item(cache):
     torch.testing.assert_close(stacked["frames"], batch["frames"], rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
 @pytest.mark.parametrize("drop_last", [False, True])
-def test_device_loader_equals_the_dataloader(cache, drop_last):
-    """Frames gathered from the device copy (here the CPU stands in for the GPU): the same windows, flips,
-    distances, sequences and starts as make_loader's batches for the same sampler and epoch."""
+def test_device_loader_equals_the_dataloader(cache, drop_last, device):
+    """Frames gathered from the device copy (the CPU stands in for the GPU where there is none): the same windows,
+    flips, distances, sequences and starts as make_loader's batches for the same sampler and epoch."""
     dataset = WindowDataset(cache, ["00", "05"], flip_prob=0.5, seed=3)
     sampler = ContiguousBatchSampler(len(dataset), 1, True, seed=1)  # any sampler of window indices
     order = [i for batch in sampler for i in batch]
     reference = make_loader(dataset, 5, False, 0, seed=0, sampler=order, drop_last=drop_last)
-    device_loader = DeviceWindowLoader(dataset, 5, sampler=order, device="cpu", drop_last=drop_last)
-    assert device_loader.frames.shape == (40 + 30, 3, H, W)
+    device_loader = DeviceWindowLoader(dataset, 5, sampler=order, device=device, drop_last=drop_last)
+    assert device_loader.frames.shape == (40 + 30, 3, H, W) and device_loader.frames.device.type == device
     assert DeviceWindowLoader.frame_bytes(dataset) == 70 * 3 * H * W
-    assert not DeviceWindowLoader.fits(dataset, "cpu")
+    assert DeviceWindowLoader.fits(dataset, device) == (device == "cuda")  # a few KB fit any GPU; never the CPU
     for epoch in (0, 4):
         reference.set_epoch(epoch)
         want = list(reference)
@@ -184,7 +185,8 @@ def test_device_loader_equals_the_dataloader(cache, drop_last):
         got = list(device_loader)
         assert len(got) == len(want) == len(device_loader)
         for a, b in zip(got, want):
-            assert torch.equal(a["frames"], b["frames"]) and torch.equal(a["distance"], b["distance"])
+            assert a["frames"].device.type == device
+            assert torch.equal(a["frames"].cpu(), b["frames"]) and torch.equal(a["distance"], b["distance"])
             assert a["sequence"] == b["sequence"] and torch.equal(a["start"], b["start"])
             assert a["distance"].dtype == b["distance"].dtype and a["start"].dtype == b["start"].dtype
     flipped = [i for i in order if dataset.flipped(i)]

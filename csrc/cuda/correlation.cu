@@ -529,23 +529,23 @@ bool nhwc_enabled() {
   return value == nullptr || std::strcmp(value, "nchw") != 0;
 }
 
-// DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3: the channels-last forward with one output row per block instead of two
-// (see kMmaNY in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster. Read on every call.
-bool forward_tile_is_1x3() {
-  const char* value = std::getenv("DISTANCENET_OPS_CUDA_FORWARD_TILE");
-  if (value == nullptr || std::strcmp(value, "2x3") == 0) return false;
-  TORCH_CHECK(std::strcmp(value, "1x3") == 0, "DISTANCENET_OPS_CUDA_FORWARD_TILE must be 2x3 or 1x3, got '", value,
-              "'");
+// Whether the two-valued environment knob `name` selects `other`: false when unset or `default_value`; any other
+// value is an error naming both. Read on every call, so one process can time both settings.
+bool knob_selects(const char* name, const char* default_value, const char* other) {
+  const char* value = std::getenv(name);
+  if (value == nullptr || std::strcmp(value, default_value) == 0) return false;
+  TORCH_CHECK(std::strcmp(value, other) == 0, name, " must be ", default_value, " or ", other, ", got '", value, "'");
   return true;
 }
 
+// DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3: the channels-last forward with one output row per block instead of two
+// (see kMmaNY in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster.
+bool forward_tile_is_1x3() { return knob_selects("DISTANCENET_OPS_CUDA_FORWARD_TILE", "2x3", "1x3"); }
+
 // DISTANCENET_OPS_CUDA_BACKWARD_CB=32: the channels-last backward with 32 gradient channels per block instead of 64
-// (see kNhwcBwdCB in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster. Read on every call.
+// (see kNhwcBwdCB in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster.
 int backward_channels_per_block() {
-  const char* value = std::getenv("DISTANCENET_OPS_CUDA_BACKWARD_CB");
-  if (value == nullptr || std::strcmp(value, "64") == 0) return kNhwcBwdCB;
-  TORCH_CHECK(std::strcmp(value, "32") == 0, "DISTANCENET_OPS_CUDA_BACKWARD_CB must be 64 or 32, got '", value, "'");
-  return 32;
+  return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_CB", "64", "32") ? 32 : kNhwcBwdCB;
 }
 
 // Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit).

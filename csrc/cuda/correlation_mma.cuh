@@ -116,7 +116,7 @@ constexpr int kNhwcPitch = 80;       // its row pitch in shared memory: 20 words
 constexpr int kNhwcStages = 2;
 
 struct NhwcForwardTiling {
-  int ny, np;  // NY x NP of the instantiation to launch
+  int ny;  // NY of the instantiation to launch
   int mt, u1, u2, cols, threads;
   int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
   size_t stage_bytes, smem;
@@ -383,7 +383,6 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, size_t ele
                            NhwcForwardTiling& t) {
   if (NT == 0 || g.s2 > 8) return false;
   t.ny = NY;
-  t.np = NP;
   const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
   t.u1 = 16 * t.mt;

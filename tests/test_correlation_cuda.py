@@ -43,6 +43,12 @@ def rounding_bound(ref, dtype):
     return 2 * max_error(ref.to(dtype), ref) + torch.finfo(dtype).eps * ref.abs().max().item()
 
 
+def dtype_bound(ref, dtype):
+    """The error allowed against float64: float32-level (1e-5 of the largest value) for float32, the 16-bit rounding
+    bound otherwise."""
+    return 1e-5 * ref.abs().max().item() if dtype == torch.float32 else rounding_bound(ref, dtype)
+
+
 def assert_float32_matches_float64(inputs, config):
     """Output and both gradients of float32 inputs within 1e-5 (relative to the largest value) of float64's."""
     input1, input2 = inputs
@@ -105,11 +111,6 @@ def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", layout)
 
-    def bound_for(ref):
-        if dtype == torch.float32:
-            return 1e-5 * ref.abs().max().item()
-        return rounding_bound(ref, dtype)
-
     ref = corr(input1.double(), input2.double(), config)
     grad = torch.randn(ref.shape, device="cuda").to(dtype)
     refs = grads(input1.double(), input2.double(), config, grad.double())
@@ -120,12 +121,12 @@ def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype
     nchw = corr(input1, input2, config)
     nchw_grads = grads(input1, input2, config, grad)
     assert out.dtype == dtype and out.is_contiguous() and torch.isfinite(out).all()
-    assert max_error(out, ref) <= bound_for(ref)
-    assert max_error(nchw, ref) <= bound_for(ref)
+    assert max_error(out, ref) <= dtype_bound(ref, dtype)
+    assert max_error(nchw, ref) <= dtype_bound(ref, dtype)
     for g, n, r in zip(got, nchw_grads, refs):
         assert g.dtype == dtype and g.is_contiguous() and torch.isfinite(g).all()
-        assert max_error(g, r) <= bound_for(r)
-        assert max_error(n, r) <= bound_for(r)
+        assert max_error(g, r) <= dtype_bound(r, dtype)
+        assert max_error(n, r) <= dtype_bound(r, dtype)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
@@ -136,10 +137,9 @@ def test_one_row_forward_tile_matches_float64(monkeypatch, dtype, case):
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", "sliced")
     ref = corr(input1.double(), input2.double(), config)
-    bound = 1e-5 * ref.abs().max().item() if dtype == torch.float32 else rounding_bound(ref, dtype)
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "1x3")
     out = corr(input1, input2, config)
-    assert out.dtype == dtype and out.is_contiguous() and max_error(out, ref) <= bound
+    assert out.dtype == dtype and out.is_contiguous() and max_error(out, ref) <= dtype_bound(ref, dtype)
 
 
 def test_forward_tile_knob_rejects_unknown_values(monkeypatch):
@@ -160,8 +160,7 @@ def test_32_channel_backward_tile_matches_float64(monkeypatch, dtype, case):
     refs = grads(input1.double(), input2.double(), config, grad.double())
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "32")
     for got, ref in zip(grads(input1, input2, config, grad), refs):
-        bound = 1e-5 * ref.abs().max().item() if dtype == torch.float32 else rounding_bound(ref, dtype)
-        assert got.dtype == dtype and got.is_contiguous() and max_error(got, ref) <= bound
+        assert got.dtype == dtype and got.is_contiguous() and max_error(got, ref) <= dtype_bound(ref, dtype)
 
 
 def test_backward_tile_knob_rejects_unknown_values(monkeypatch):

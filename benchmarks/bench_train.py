@@ -90,14 +90,19 @@ class Step:
         self.reference = torch.rand(4096, dtype=torch.float64) * 14.0
 
     def micro(self, frames_uint8, distances):
-        frames = self.model.normalize(frames_uint8)
+        """One micro-step from uint8 frames, or from cached prefix features when given a FeatureBank's gather."""
+        if callable(frames_uint8):
+            inputs = {"prefix_features": frames_uint8()}
+        else:
+            inputs = {"frames": self.model.normalize(frames_uint8)}
+        device = next(iter(inputs.values())).device
         # as in distancenet.train: weights from the loader's CPU distances, then both moved to the GPU
-        weights = class_balance_weights(distances.double(), reference=self.reference).to(frames.device)
-        distances = distances.to(frames.device, non_blocking=True)
+        weights = class_balance_weights(distances.double(), reference=self.reference).to(device)
+        distances = distances.to(device, non_blocking=True)
         with autocast(self.amp):
-            logits = self.model(frames, naive=self.naive)
+            logits = self.model(naive=self.naive, **inputs)
         loss = self.model.loss(logits.float(), distances, weights=weights)
-        (loss * (frames.shape[0] / EFFECTIVE_BATCH)).backward()
+        (loss * (len(distances) / EFFECTIVE_BATCH)).backward()
         return loss
 
     def optimizer_step(self):
@@ -116,12 +121,57 @@ def random_windows(count, micro, height, width, device):
              torch.rand(micro) * 14.0) for _ in range(count)]
 
 
-def measure(model, amp, naive, micro, repeats, optimizer_kind="fused"):
-    """windows/s and peak memory of the training step at this micro-batch."""
+class FeatureBank:
+    """Stands in for distancenet.feature_cache.FrozenFeatureCache in the timing: `pairs` random pairs' features
+    of the frozen prefix, stored as the cache stores them (the encoder's layout, the prefix's dtype), and a
+    gather of a micro-batch's 9 pairs per window from random positions and flips, as its gather() does."""
+
+    def __init__(self, model, amp, micro, pairs=1024):
+        height, width = model.input_size
+        with torch.no_grad(), autocast(amp):
+            sample = model.encoder.pair_features(model.normalize(random_windows(1, 1, height, width, DEVICE)[0][0][:, :2]),
+                                                 last=model.encoder.cacheable_layer())
+        channels, h, w = sample.shape[1:]
+        shape = (2, pairs, h, w, channels) if model.encoder.channels_last else (2, pairs, channels, h, w)
+        self.features = torch.randn(shape, device=DEVICE).to(sample.dtype)
+        self.channels_last, self.micro, self.pairs = model.encoder.channels_last, micro, pairs
+
+    def gather(self):
+        first = torch.randint(0, self.pairs - 9, (self.micro, 1), device=DEVICE)
+        pairs = (first + torch.arange(9, device=DEVICE)).flatten()
+        flips = torch.randint(0, 2, (self.micro, 1), device=DEVICE).expand(-1, 9).flatten()
+        out = self.features[flips, pairs]
+        return out.permute(0, 3, 1, 2) if self.channels_last else out
+
+
+def cache_build_pairs_per_s(model, amp, repeats, chunk=32):
+    """Pairs per second through the frozen prefix as FrozenFeatureCache builds it: chunk + 1 consecutive frames of
+    one sequence at a time, both flips, no grad."""
+    height, width = model.input_size
+    frames = torch.randint(0, 256, (chunk + 1, 3, height, width), dtype=torch.uint8, device=DEVICE)
+    last = model.encoder.cacheable_layer()
+
+    def build():
+        with torch.no_grad(), autocast(amp):
+            block = model.normalize(frames)
+            for images in (block, block.flip(-1)):
+                model.encoder.pair_features(images[None], last=last)
+    build()
+    return 2 * chunk / (median_ms(build, repeats) / 1000.0)
+
+
+def measure(model, amp, naive, micro, repeats, optimizer_kind="fused", cached=False):
+    """windows/s and peak memory of the training step at this micro-batch (cached: from cached prefix features,
+    as distancenet.train with feature_cache on; the peak then leaves out the cache itself)."""
     reset_memory()
     step = Step(model, amp, naive, optimizer_kind)
     height, width = model.input_size
-    batches = random_windows(2, micro, height, width, DEVICE)
+    if cached:
+        bank = FeatureBank(model, amp, micro)
+        batches = [(bank.gather, torch.rand(micro) * 14.0) for _ in range(2)]
+        bank_gib = bank.features.nbytes / GIB
+    else:
+        batches = random_windows(2, micro, height, width, DEVICE)
     for i in range(2):  # warm-up: cuDNN autotuning, allocator, Triton autotune
         step.micro(*batches[i % 2])
     step.optimizer_step()
@@ -134,7 +184,7 @@ def measure(model, amp, naive, micro, repeats, optimizer_kind="fused"):
     micro_ms = median_ms(one_micro, repeats)
     optimizer_ms = median_ms(step.optimizer_step, 3)
     per_window_ms = micro_ms / micro + optimizer_ms / EFFECTIVE_BATCH
-    peak = peak_gib()
+    peak = peak_gib() - (bank_gib if cached else 0.0)
     del step, batches
     model.zero_grad(set_to_none=True)
     return {"micro_ms": micro_ms, "optimizer_ms": optimizer_ms, "windows_per_s": 1000.0 / per_window_ms,
@@ -210,6 +260,8 @@ def main(argv=None):
     parser.add_argument("--device", default="cuda", choices=["cuda", "cpu"],
                         help="cpu: a smoke run of every code path (use a small --preset; times are not the point)")
     parser.add_argument("--preset", default="paper", help="model preset (distancenet.presets); paper is the benchmark")
+    parser.add_argument("--freeze-prefix", action="store_true",
+                        help="freeze conv1..conv3_1 as the paper preset does (for presets that train them, e.g. tiny)")
     args = parser.parse_args(argv)
     global DEVICE
     DEVICE = args.device
@@ -224,7 +276,8 @@ def main(argv=None):
     compiled = ("cuda", "triton") if DEVICE == "cuda" else ("cpu",)
     backends = [name for name in compiled if distancenet_ops.available_backends()[name]["available"]]
     with torch.device(DEVICE):
-        model = distancenet.build_model(args.preset)
+        overrides = {"frozen": distancenet.PRESETS["paper"]["frozen"]} if args.freeze_prefix else {}
+        model = distancenet.build_model(args.preset, **overrides)
     flops = distancenet.model.count_flops(model)
     naive_flops = distancenet.model.count_flops(model, naive=True)
     print(f"bench_train on {device_name}, torch {torch.__version__}: {args.preset} preset, "
@@ -241,6 +294,11 @@ def main(argv=None):
     configs.append(("shared trunk, torch corr, bf16 NHWC", "torch", "bf16", False, True))
     if args.quick:
         configs = configs[:1] + [c for c in configs[1:] if c[1] == (backends or ["torch"])[0]]
+    # From cached frozen features (feature_cache in distancenet.train): what an epoch costs once the cache is built.
+    cached_labels = {f"{label}, cached prefix" for label, *_ in configs[1:] if "NHWC" in label
+                     and label.startswith("ours") and model.encoder.cacheable_layer() is not None}
+    configs += [(f"{label}, cached prefix", *rest) for label, *rest in configs[1:] if f"{label}, cached prefix"
+                in cached_labels]
 
     rows, results = [], {}
     for label, backend, amp, naive, channels_last in configs:
@@ -248,21 +306,24 @@ def main(argv=None):
         model.encoder.channels_last = channels_last
         model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
         try:
-            result = measure(model, amp, naive, args.micro_batch, args.repeats)
+            result = measure(model, amp, naive, args.micro_batch, args.repeats, cached=label in cached_labels)
         except torch.OutOfMemoryError:
             print(f"{label}: out of memory at micro-batch {args.micro_batch}")
             continue
         results[label] = result
+        if label in cached_labels:
+            result["build_pairs_per_s"] = cache_build_pairs_per_s(model, amp, args.repeats)
         rows.append(dict(config=label, backend=backend, amp=amp, naive_trunk=naive, channels_last=channels_last,
                          micro_batch=args.micro_batch, **result))
         print(f"{label:<38} micro-step {result['micro_ms']:8.1f} ms  opt {result['optimizer_ms']:6.1f} ms  "
               f"{result['windows_per_s']:7.1f} windows/s  peak {result['peak_gib']:5.1f} GiB", flush=True)
 
     baseline = results.get("baseline", {}).get("windows_per_s")
-    best_label = max((l for l in results if l != "baseline"), key=lambda l: results[l]["windows_per_s"],
-                     default=None)
+    # the step of every window (the cached rows are reported apart, below)
+    best_label = max((l for l in results if l != "baseline" and l not in cached_labels),
+                     key=lambda l: results[l]["windows_per_s"], default=None)
     best = next(c for c in configs if c[0] == best_label) if best_label else None
-    fp32_labels = [l for l in results if "fp32" in l]
+    fp32_labels = [l for l in results if "fp32" in l and l not in cached_labels]
     best_fp32 = max(fp32_labels, key=lambda l: results[l]["windows_per_s"], default=None)
 
     if best is not None:
@@ -316,13 +377,22 @@ def main(argv=None):
               f"{epoch_windows / rate:.1f} s, 200 epochs {200 * epoch_windows / rate / 3600:.2f} h on {device_name}; "
               f"achieved {rate * window_flops / 1e12:.0f} TFLOP/s. Titan Xp estimate (12 TFLOP/s fp32, 40% "
               f"utilisation): {200 * epoch_windows * window_flops / (12e12 * 0.4) / 3600:.1f} h for 200 epochs")
+    paper_a_pairs = 14864 - 11  # paper-a's training frames less one per sequence
+    for label in sorted(cached_labels & set(results)):
+        result = results[label]
+        build_s = 2 * paper_a_pairs / result["build_pairs_per_s"]
+        epoch_s = epoch_windows / result["windows_per_s"]
+        print(f"{label}: {result['windows_per_s']:.0f} windows/s ({result['windows_per_s'] / baseline:.2f}x "
+              f"baseline) -> one paper-a epoch {epoch_s:.1f} s; the cache (both flips) built once in {build_s:.1f} s "
+              f"({result['build_pairs_per_s']:.0f} pairs/s): 200 epochs {(build_s + 200 * epoch_s) / 3600:.2f} h"
+              if baseline else f"{label}: {result['windows_per_s']:.1f} windows/s")
 
     stamp = dict(device=device_name, torch=torch.__version__, cuda=torch.version.cuda, git_sha=git_sha(),
                  date=datetime.datetime.now().isoformat(timespec="seconds"))
     path = Path(args.csv)
     path.parent.mkdir(parents=True, exist_ok=True)
     fields = ["config", "backend", "amp", "naive_trunk", "channels_last", "micro_batch", "micro_ms", "optimizer_ms",
-              "windows_per_s", "peak_gib", "part", "ms"] + list(stamp)
+              "windows_per_s", "peak_gib", "build_pairs_per_s", "part", "ms"] + list(stamp)
     new = not path.exists()
     with path.open("a", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=fields)

@@ -41,6 +41,10 @@ PAPER = {
     "data_on_device": "auto",   # hold the training frames in GPU memory and gather windows there (no loader
                                 # processes, no per-step host copies): "auto" where they take at most half of the
                                 # free GPU memory (an 80 GB GPU: yes; a 12 GB one at 768x256: no), or true / false
+    "feature_cache": "auto",    # compute the frozen prefix (conv1..conv3_1 in the paper) once per pair of frames
+                                # and train from those features (distancenet.feature_cache): "auto" on a GPU whose
+                                # memory holds them in half its free space (paper-a at 768x256 in bf16: 23.4 GB
+                                # with flips), true (host memory where the GPU's is short) or false
     "seed": 0,
     "deterministic": False,
     "checkpoint_every": 0,      # also checkpoint every N optimizer steps (0: only at the end of each epoch)
@@ -143,6 +147,8 @@ def validate(config: dict) -> None:
             raise ValueError(f"{key} must be a positive integer, got {config[key]!r}")
     if config.get("data_on_device", "auto") not in ("auto", True, False):
         raise ValueError(f"data_on_device must be \"auto\", true or false, got {config['data_on_device']!r}")
+    if config.get("feature_cache", "auto") not in ("auto", True, False):
+        raise ValueError(f"feature_cache must be \"auto\", true or false, got {config['feature_cache']!r}")
     if not 0.0 <= float(config["flip_prob"]) <= 1.0:
         raise ValueError(f"flip_prob must lie in [0, 1], got {config['flip_prob']!r}")
     # .get: runs saved before these keys existed trained with a constant learning rate

@@ -148,16 +148,32 @@ class FlowNetEncoder(nn.Module):
                 x = getattr(self, name)(x)
         return x
 
+    def cacheable_layer(self):
+        """The last layer of the frozen prefix if its output is a function of one pair of frames, so that it can be
+        computed once per pair and reused (FrozenFeatureCache); None when nothing pairwise is frozen (FlowNetC:
+        conv1..conv3_1 frozen at least, as in the paper; FlowNetS: any frozen prefix)."""
+        prefix = self.frozen_prefix()
+        first_pairwise = self.layer_order.index("conv3_1") if self.variant == "flownetc" else 0
+        return self.layer_order[prefix - 1] if prefix > first_pairwise else None
+
     def forward(self, frames: torch.Tensor, naive: bool = False) -> torch.Tensor:
         batch, steps = frames.shape[:2]
-        pairs = steps - 1
+        return self.pair_features(frames, naive).unflatten(0, (batch, steps - 1))
+
+    def pair_features(self, frames: torch.Tensor, naive: bool = False, last=None) -> torch.Tensor:
+        """frames (N, T, 3, H, W) -> the output of layer `last` (default: the last layer) for the N(T-1) pairs,
+        (N(T-1), C, h, w); pair t of window n at n(T-1) + t. FlowNetC's `last` is conv3_1 or a later layer."""
+        last = self.layer_order[-1] if last is None else last
+        batch, steps = frames.shape[:2]
         prefix = self.frozen_prefix()
         memory_format = torch.channels_last if self.channels_last else torch.contiguous_format
         if self.variant == "flownets":
             # FlowNetS: the pair stacked into 6 channels; nothing can be shared between pairs.
             stacked = torch.cat([frames[:, :-1], frames[:, 1:]], dim=2).flatten(0, 1)
-            out = self._run(self.layer_order, stacked.contiguous(memory_format=memory_format), prefix)
-            return out.unflatten(0, (batch, pairs))
+            return self._run(self._layers_through(self.layer_order[0], last),
+                             stacked.contiguous(memory_format=memory_format), prefix)
+        if self.layer_order.index(last) < self.layer_order.index("conv3_1"):
+            raise ValueError(f"FlowNetEncoder.pair_features: FlowNetC's pairs start at conv3_1, got last={last!r}")
 
         if naive:
             # Plain transcription: the trunk runs on both images of every pair (2(T-1) images per window).
@@ -184,5 +200,15 @@ class FlowNetEncoder(nn.Module):
             cost_volume = cost_volume.contiguous(memory_format=memory_format)
         with self._grad_context(prefix, "conv_redir"):
             x = torch.cat([redirected, cost_volume], dim=1)
-        x = self._run(self.layer_order[self.layer_order.index("conv3_1"):], x, prefix)
-        return x.unflatten(0, (batch, pairs))
+        return self._run(self._layers_through("conv3_1", last), x, prefix)
+
+    def layers_after(self, features: torch.Tensor, last: str, batch: int) -> torch.Tensor:
+        """Continue from pair_features(..., last=last) (N(T-1), C, h, w) through the remaining layers ->
+        (N, T-1, C6, h6, w6), as forward() would."""
+        memory_format = torch.channels_last if self.channels_last else torch.contiguous_format
+        names = self.layer_order[self.layer_order.index(last) + 1:]
+        out = self._run(names, features.contiguous(memory_format=memory_format), self.frozen_prefix())
+        return out.unflatten(0, (batch, out.shape[0] // batch))
+
+    def _layers_through(self, first: str, last: str):
+        return self.layer_order[self.layer_order.index(first):self.layer_order.index(last) + 1]

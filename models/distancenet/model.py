@@ -70,11 +70,27 @@ class DistanceNet(nn.Module):
                              "them or build the model with input_size=[H, W]")
 
     # -- model -----------------------------------------------------------------------------------------------------
-    def forward(self, frames: torch.Tensor, naive: bool = False) -> torch.Tensor:
+    def forward(self, frames=None, naive: bool = False, prefix_features=None) -> torch.Tensor:
         """naive=True computes conv1..conv3 separately for both images of every pair (the plain transcription);
-        the default computes them once per frame. Both give the same result."""
-        self._check_frames(frames)
-        features = self.encoder(frames, naive=naive)            # (N, T-1, C, h, w)
+        the default computes them once per frame. Both give the same result.
+
+        prefix_features instead of frames: the frozen prefix's output for the N(T-1) pairs (N(T-1), C, h, w), pair
+        t of window n at n(T-1) + t, as FrozenFeatureCache.gather returns it; the rest of the model runs on it."""
+        if (frames is None) == (prefix_features is None):
+            raise ValueError("DistanceNet: pass either frames or prefix_features")
+        if prefix_features is not None:
+            last = self.encoder.cacheable_layer()
+            pairs = self.num_frames - 1
+            if last is None:
+                raise ValueError(f"DistanceNet ({self.preset}): prefix_features need a frozen prefix through conv3_1; "
+                                 f"frozen: {self.config['frozen']}")
+            if prefix_features.dim() != 4 or prefix_features.shape[0] % pairs:
+                raise ValueError(f"DistanceNet: prefix_features must be (N*{pairs}, C, h, w), the output of {last} "
+                                 f"for every pair, got shape {tuple(prefix_features.shape)}")
+            features = self.encoder.layers_after(prefix_features, last, prefix_features.shape[0] // pairs)
+        else:
+            self._check_frames(frames)
+            features = self.encoder(frames, naive=naive)            # (N, T-1, C, h, w)
         summary = self.rnn(pool_features(features, self.config["pool"]))
         return self.head(summary)
 

@@ -198,6 +198,35 @@ def _device_loader(dataset, sampler, config, device, info):
     return DeviceWindowLoader(dataset, 1, sampler=sampler, device=device)  # batch_size set once fitted
 
 
+def _feature_loader(core, dataset, sampler, config, device, info):
+    """A FeatureLoader over a FrozenFeatureCache of the training pairs where feature_cache asks for one or, for
+    "auto", where the model's frozen prefix is pairwise and the features fit in GPU memory; else None."""
+    from .data import WindowDataset
+    from .feature_cache import FeatureLoader, FrozenFeatureCache
+    wanted = config.get("feature_cache", "auto")
+    if wanted is False:
+        return None
+    cacheable = core.encoder.cacheable_layer() is not None and isinstance(dataset, WindowDataset)
+    if not cacheable:
+        if wanted is True:
+            raise TrainingError(f"feature_cache: needs a frozen prefix through conv3_1 (frozen: "
+                                f"{core.config['frozen']}) and a cache-backed WindowDataset")
+        return None
+    dtype = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[config["amp"]]
+    size = FrozenFeatureCache.nbytes(core, dataset, dtype or torch.float32)
+    fits = device.type == "cuda" and size <= 0.5 * torch.cuda.mem_get_info(device)[0]
+    if wanted == "auto" and not fits:
+        return None
+    storage = device if fits or device.type != "cuda" else torch.device("cpu")
+    started = time.perf_counter()
+    cache = FrozenFeatureCache(core, dataset, device, storage=storage, autocast_dtype=dtype,
+                               progress=info.is_main and config["progress"])
+    _log(info, f"feature cache: {core.encoder.cacheable_layer()} of {cache.num_pairs} pairs x {len(cache.flips)} "
+               f"flips ({size / 2 ** 30:.1f} GiB in {storage}) computed in {time.perf_counter() - started:.1f} s; "
+               "training runs the layers after it")
+    return FeatureLoader(cache, 1, sampler=sampler)  # batch_size set once fitted
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Micro-batch fitting
 
@@ -391,14 +420,19 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
     sampler = DistributedSampler(train_set, num_replicas=info.world_size, rank=info.rank, shuffle=True,
                                  seed=config["seed"], drop_last=False)
 
-    def micro_step(frames_uint8, distances, scale, sync):
-        frames = core.normalize(frames_uint8.to(device, non_blocking=True))
+    def micro_step(batch, scale, sync):
+        """Forward and backward of one micro-batch: a batch of frames, or of cached prefix features."""
+        if "features" in batch:
+            inputs = {"prefix_features": batch["features"].to(device, non_blocking=True)}
+        else:
+            inputs = {"frames": core.normalize(batch["frames"].to(device, non_blocking=True))}
+        distances = batch["distance"]
         weights = class_weights(distances).to(device) if class_weights is not None else None
         distances = distances.to(device, non_blocking=True).float()
         no_sync = ddp.no_sync() if info.enabled and not sync else contextlib.nullcontext()
         with no_sync:
             with _autocast(device, config["amp"]):
-                logits = ddp(frames)
+                logits = ddp(**inputs)
             loss = core.loss(logits.float(), distances, weights=weights)
             scaler.scale(loss * scale).backward()
         return loss.detach()
@@ -407,9 +441,14 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
     # less the micro-batches a resumed checkpoint had already consumed. Made before the micro-batch is fitted, so
     # that frames held in GPU memory count against what fits.
     epoch_indices = _ListSampler([])
-    device_loader = _device_loader(train_set, epoch_indices, config, device, info)
+    if state is not None:
+        core.load_state_dict(state["model"])  # before the feature cache, which computes with the frozen weights
+    # Cached frozen features replace the frames altogether (training never sees them then).
+    device_loader = _feature_loader(core, train_set, epoch_indices, config, device, info)
+    if device_loader is None:
+        device_loader = _device_loader(train_set, epoch_indices, config, device, info)
     if micro == "auto":
-        micro = _auto_micro_batch(train_set, per_rank_batch, device, micro_step, optimizer, info)
+        micro = _auto_micro_batch(train_set, per_rank_batch, device, micro_step, optimizer, info, device_loader)
     if device_loader is not None:
         device_loader.batch_size = micro
     loader = (device_loader if device_loader is not None
@@ -422,7 +461,6 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
     scheduler = lr_scheduler(optimizer, config, config["epochs"] * steps_per_epoch)
     epoch, position, step, best_rmse, rows = 0, 0, 0, math.inf, []
     if state is not None:
-        core.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scaler.load_state_dict(state["scaler"])
         if scheduler is not None:
@@ -489,8 +527,7 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
                 n = len(batch["distance"])
                 last_in_group = begin + n >= group_end
                 try:
-                    loss = micro_step(batch["frames"], batch["distance"], n / (group_end - group_start),
-                                      sync=last_in_group)
+                    loss = micro_step(batch, n / (group_end - group_start), sync=last_in_group)
                 except torch.cuda.OutOfMemoryError:
                     if not first_step:
                         raise
@@ -583,21 +620,26 @@ def _validate(core, val_set, config, device, info) -> dict:
     return distance_metrics(true, est)
 
 
-def _auto_micro_batch(train_set, per_rank_batch, device, micro_step, optimizer, info):
-    """On CUDA: the largest micro-batch whose forward and backward fit, tried on real windows; elsewhere: 8 or the
-    largest divisor below it (a CPU has no memory wall to find, and small batches keep the cores busy)."""
+def _auto_micro_batch(train_set, per_rank_batch, device, micro_step, optimizer, info, loader=None):
+    """On CUDA: the largest micro-batch whose forward and backward fit, tried on real windows (through `loader`'s
+    batches where it has them: cached features); elsewhere: 8 or the largest divisor below it (a CPU has no memory
+    wall to find, and small batches keep the cores busy)."""
     if device.type != "cuda":
         micro = micro_batch_candidates(per_rank_batch, 8)[0]
         _log(info, f"micro-batch auto: {micro} (not on a GPU)")
         return micro
 
     def try_step(size):
-        batch = [train_set[i] for i in range(min(size, len(train_set)))]
-        frames = torch.stack([item["frames"] for item in batch])
-        distances = torch.stack([torch.as_tensor(item["distance"]) for item in batch])
+        indices = list(range(min(size, len(train_set))))
+        if loader is not None:
+            batch = loader.batch(indices)
+        else:
+            items = [train_set[i] for i in indices]
+            batch = {"frames": torch.stack([item["frames"] for item in items]),
+                     "distance": torch.stack([torch.as_tensor(item["distance"]) for item in items])}
         try:
             # no_sync: a trial must not start a collective that another rank, out of memory, never joins
-            micro_step(frames, distances, 0.0, sync=False)
+            micro_step(batch, 0.0, sync=False)
             torch.cuda.synchronize(device)
         finally:
             optimizer.zero_grad(set_to_none=True)

@@ -311,9 +311,9 @@ class DeviceWindowLoader:
             batch = indices[begin:begin + self.batch_size]
             if len(batch) < self.batch_size and self.drop_last:
                 return
-            yield self._batch(batch)
+            yield self.batch(batch)
 
-    def _batch(self, indices):
+    def batch(self, indices):
         index = torch.tensor(indices, dtype=torch.int64)
         frames = self.frames[self._first_frame[index.to(self.device)][:, None] + self._steps]  # (B, T, 3, H, W)
         flips = [slot for slot, i in enumerate(indices) if self.dataset.flipped(i)]

@@ -174,6 +174,19 @@ def test_channels_last_gives_the_same_result():
         torch.testing.assert_close(nhwc(frames), model(frames), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_frozen_prefix_gives_the_result_of_the_trainable_one(channels_last):
+    """A frozen conv1..conv3_1 takes the one-pass LeakyReLU + concatenation into conv3_1's input; the same weights
+    trainable take the autograd path: both give the same logits."""
+    trainable = build_model("tiny", frozen=[], channels_last=channels_last, norm="group").eval()
+    frozen = build_model(**{**trainable.config, "frozen": PAPER_FROZEN}).eval()
+    frozen.load_state_dict(trainable.state_dict())
+    frames = _frames(trainable)
+    expected = trainable(frames)
+    assert expected.requires_grad
+    torch.testing.assert_close(frozen(frames), expected, rtol=1e-5, atol=1e-6)
+
+
 def test_paper_preset_architecture(paper_meta):
     model = paper_meta
     assert model.input_size == (256, 768) and model.num_frames == 10

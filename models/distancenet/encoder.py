@@ -182,24 +182,41 @@ class FlowNetEncoder(nn.Module):
         else:
             # Shared trunk: each of the T frames once, then pair t = (frame t, frame t+1).
             trunk = self._run(TRUNK, frames.flatten(0, 1).contiguous(memory_format=memory_format), prefix)
-            trunk = trunk.unflatten(0, (batch, steps))
-            first, second = trunk[:, :-1].flatten(0, 1), trunk[:, 1:].flatten(0, 1)
+            if self.channels_last:
+                # Gather the pairs' images in NHWC, which the conv_redir and the correlation kernels read as is; the
+                # NCHW reshape would copy into contiguous NCHW and the kernels copy that back to NHWC.
+                trunk = trunk.permute(0, 2, 3, 1).unflatten(0, (batch, steps))
+                first = trunk[:, :-1].flatten(0, 1).permute(0, 3, 1, 2)
+                second = trunk[:, 1:].flatten(0, 1).permute(0, 3, 1, 2)
+            else:
+                trunk = trunk.unflatten(0, (batch, steps))
+                first, second = trunk[:, :-1].flatten(0, 1), trunk[:, 1:].flatten(0, 1)
 
         with self._grad_context(prefix, "conv_redir"):
             redirected = self.conv_redir(first)
         with self._grad_context(prefix, "conv3"):
-            # The correlation kernels want contiguous NCHW; its output (the cost volume) is contiguous anyway.
+            # Every correlation backend takes any strides (the CUDA kernels read NHWC, the others NCHW).
             if self.corr_normalize:
                 # Cosine correlation: unit-length feature vectors, so the cost volume says how well pixels match,
                 # not how much texture contrast they have (a cue to the scene rather than to the motion).
                 channels = first.shape[1]
                 first = nn.functional.normalize(first, dim=1) * channels ** 0.5
                 second = nn.functional.normalize(second, dim=1) * channels ** 0.5
-            cost_volume = nn.functional.leaky_relu(self.correlation(first.contiguous(), second.contiguous()),
-                                                   LEAKY_SLOPE)
-            cost_volume = cost_volume.contiguous(memory_format=memory_format)
-        with self._grad_context(prefix, "conv_redir"):
-            x = torch.cat([redirected, cost_volume], dim=1)
+            cost_volume = self.correlation(first, second)
+        if not torch.is_grad_enabled() or not (cost_volume.requires_grad or redirected.requires_grad):
+            # Frozen (the paper): the LeakyReLU, the layout change and the concatenation as one pass over the cost
+            # volume, written into conv3_1's input, instead of three.
+            x = torch.empty((cost_volume.shape[0], redirected.shape[1] + cost_volume.shape[1],
+                             *cost_volume.shape[2:]), dtype=cost_volume.dtype, device=cost_volume.device,
+                            memory_format=memory_format)
+            x[:, :redirected.shape[1]] = redirected
+            torch.ops.aten.leaky_relu.out(cost_volume, LEAKY_SLOPE, out=x[:, redirected.shape[1]:])
+        else:
+            with self._grad_context(prefix, "conv3"):
+                cost_volume = nn.functional.leaky_relu(cost_volume, LEAKY_SLOPE)
+                cost_volume = cost_volume.contiguous(memory_format=memory_format)
+            with self._grad_context(prefix, "conv_redir"):
+                x = torch.cat([redirected, cost_volume], dim=1)
         return self._run(self._layers_through("conv3_1", last), x, prefix)
 
     def layers_after(self, features: torch.Tensor, last: str, batch: int) -> torch.Tensor:

@@ -57,6 +57,22 @@ def test_gathered_features_equal_the_models_own(tiny_cache, channels_last):
     torch.testing.assert_close(batch["distance"], torch.as_tensor(dataset.distances[indices], dtype=torch.float32))
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("storage", ["cuda", "cpu"])
+def test_gpu_cache_in_gpu_or_host_memory(tiny_cache, storage):
+    model = frozen_model(channels_last=True).cuda()
+    dataset = WindowDataset(open_cache(tiny_cache), ["00", "01"], window=10, flip_prob=0.5, seed=3)
+    cache = FrozenFeatureCache(model, dataset, "cuda", storage=storage, autocast_dtype=torch.bfloat16)
+    assert cache.features.device.type == storage and cache.features.dtype == torch.bfloat16
+    indices = [0, 15, 16, len(dataset) - 1]
+    for flip in (False, True):
+        gathered = cache.gather(indices, [flip] * len(indices))
+        assert gathered.is_cuda
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            expected = torch.cat([expected_features(model, dataset, i, flip) for i in indices])
+        torch.testing.assert_close(gathered, expected, rtol=2e-2, atol=2e-2)
+
+
 def test_bad_uses_are_refused(tiny_cache):
     dataset = WindowDataset(open_cache(tiny_cache), ["00"], window=10)
     with pytest.raises(ValueError, match="frozen prefix"):

@@ -260,6 +260,7 @@ def main(argv=None):
     parser.add_argument("--device", default="cuda", choices=["cuda", "cpu"],
                         help="cpu: a smoke run of every code path (use a small --preset; times are not the point)")
     parser.add_argument("--preset", default="paper", help="model preset (distancenet.presets); paper is the benchmark")
+    parser.add_argument("--no-cap", action="store_true", help="skip the runs under the memory cap")
     parser.add_argument("--freeze-prefix", action="store_true",
                         help="freeze conv1..conv3_1 as the paper preset does (for presets that train them, e.g. tiny)")
     args = parser.parse_args(argv)
@@ -348,7 +349,7 @@ def main(argv=None):
 
         if DEVICE == "cuda":
             print(f"\nunder a {args.cap_gib:g} GiB cap (torch.cuda.set_per_process_memory_fraction):")
-        for label in [best_fp32, best_label] if DEVICE == "cuda" else []:
+        for label in [best_fp32, best_label] if DEVICE == "cuda" and not args.no_cap else []:
             if label is None:
                 continue
             _, backend, amp, naive, channels_last = next(c for c in configs if c[0] == label)

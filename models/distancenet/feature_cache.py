@@ -13,11 +13,11 @@ frames take 11.7 GB per flip state, 23.4 GB with flips: GPU memory on an 80 GB c
 """
 
 import contextlib
-import math
 
 import numpy as np
 import torch
 
+from .data.dataset import IndexBatchLoader
 from .encoder import conv_output_size
 
 
@@ -124,39 +124,17 @@ class FrozenFeatureCache:
         return out.permute(0, 3, 1, 2) if self.channels_last else out
 
 
-class FeatureLoader:
+class FeatureLoader(IndexBatchLoader):
     """Batches of cached features for the windows a sampler yields: dict(features (B(T-1), C, h, w) on the cache's
     device, distance (B,), sequence [B], start (B,)), the same windows and flips as make_loader's batches for the
     same sampler and epoch. Call set_epoch(epoch) before every epoch."""
 
     def __init__(self, cache: FrozenFeatureCache, batch_size, sampler=None, drop_last=False):
-        self.cache, self.dataset = cache, cache.dataset
-        self.batch_size, self.drop_last = batch_size, drop_last
-        self.sampler = sampler if sampler is not None else range(len(self.dataset))
-
-    def set_epoch(self, epoch):
-        self.dataset.set_epoch(epoch)
-        if hasattr(self.sampler, "set_epoch"):
-            self.sampler.set_epoch(epoch)
-
-    def __len__(self):
-        count = len(self.sampler)
-        return count // self.batch_size if self.drop_last else math.ceil(count / self.batch_size)
-
-    def __iter__(self):
-        indices = [int(index) for index in self.sampler]
-        for begin in range(0, len(indices), self.batch_size):
-            batch = indices[begin:begin + self.batch_size]
-            if len(batch) < self.batch_size and self.drop_last:
-                return
-            yield self.batch(batch)
+        super().__init__(cache.dataset, batch_size, sampler, drop_last)
+        self.cache = cache
 
     def batch(self, indices):
-        dataset = self.dataset
-        return {"features": self.cache.gather(indices),
-                "distance": torch.from_numpy(dataset.distances[indices].astype(np.float32)),
-                "sequence": [dataset.sequences[dataset._sequence_index[i]] for i in indices],
-                "start": torch.from_numpy(dataset._starts[indices].astype(np.int64))}
+        return {"features": self.cache.gather(indices), **self.window_fields(indices)}
 
 
 def _autocast(device, dtype):

@@ -254,7 +254,46 @@ def make_loader(dataset, batch_size, shuffle, workers, seed, sampler=None, drop_
     return loader
 
 
-class DeviceWindowLoader:
+class IndexBatchLoader:
+    """Batches of the windows a sampler yields (default: all, in order), each assembled by the subclass's
+    batch(indices); shared by DeviceWindowLoader and distancenet.feature_cache.FeatureLoader. Call set_epoch(epoch)
+    before every epoch, as with WindowLoader."""
+
+    def __init__(self, dataset, batch_size, sampler=None, drop_last=False):
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"{type(self).__name__}: batch_size must be a positive int, got {batch_size!r}")
+        self.dataset, self.batch_size, self.drop_last = dataset, batch_size, drop_last
+        self.sampler = sampler if sampler is not None else range(len(dataset))
+
+    def set_epoch(self, epoch):
+        self.dataset.set_epoch(epoch)
+        if hasattr(self.sampler, "set_epoch"):
+            self.sampler.set_epoch(epoch)
+
+    def __len__(self):
+        count = len(self.sampler)
+        return count // self.batch_size if self.drop_last else math.ceil(count / self.batch_size)
+
+    def __iter__(self):
+        indices = [int(index) for index in self.sampler]
+        for begin in range(0, len(indices), self.batch_size):
+            batch = indices[begin:begin + self.batch_size]
+            if len(batch) < self.batch_size and self.drop_last:
+                return
+            yield self.batch(batch)
+
+    def batch(self, indices):
+        raise NotImplementedError
+
+    def window_fields(self, indices) -> dict:
+        """The batch entries besides the inputs, as collate_windows gives them: distance, sequence, start."""
+        dataset = self.dataset
+        return {"distance": torch.from_numpy(dataset.distances[indices].astype(np.float32)),
+                "sequence": [dataset.sequences[dataset._sequence_index[i]] for i in indices],
+                "start": torch.from_numpy(dataset._starts[indices].astype(np.int64))}
+
+
+class DeviceWindowLoader(IndexBatchLoader):
     """Window batches gathered on the GPU from a copy of the dataset's frames in GPU memory.
 
     The frames of every sequence are uploaded once (uint8: 0.59 MB a 768x256 frame, 8.8 GB for the 14,864 frames
@@ -266,10 +305,7 @@ class DeviceWindowLoader:
     """
 
     def __init__(self, dataset, batch_size, sampler=None, device="cuda", drop_last=False):
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"DeviceWindowLoader: batch_size must be a positive int, got {batch_size!r}")
-        self.dataset, self.batch_size, self.drop_last = dataset, batch_size, drop_last
-        self.sampler = sampler if sampler is not None else range(len(dataset))
+        super().__init__(dataset, batch_size, sampler, drop_last)
         self.device = torch.device(device)
         cache = dataset.cache
         counts = [cache.num_frames(sequence) for sequence in dataset.sequences]
@@ -296,23 +332,6 @@ class DeviceWindowLoader:
         free, _ = torch.cuda.mem_get_info(device)
         return cls.frame_bytes(dataset) <= fraction * free
 
-    def set_epoch(self, epoch):
-        self.dataset.set_epoch(epoch)
-        if hasattr(self.sampler, "set_epoch"):
-            self.sampler.set_epoch(epoch)
-
-    def __len__(self):
-        count = len(self.sampler)
-        return count // self.batch_size if self.drop_last else math.ceil(count / self.batch_size)
-
-    def __iter__(self):
-        indices = [int(index) for index in self.sampler]
-        for begin in range(0, len(indices), self.batch_size):
-            batch = indices[begin:begin + self.batch_size]
-            if len(batch) < self.batch_size and self.drop_last:
-                return
-            yield self.batch(batch)
-
     def batch(self, indices):
         index = torch.tensor(indices, dtype=torch.int64)
         frames = self.frames[self._first_frame[index.to(self.device)][:, None] + self._steps]  # (B, T, 3, H, W)
@@ -320,8 +339,4 @@ class DeviceWindowLoader:
         if flips:
             flips = torch.tensor(flips, device=self.device)
             frames[flips] = frames[flips].flip(-1)
-        dataset = self.dataset
-        return {"frames": frames,
-                "distance": torch.from_numpy(dataset.distances[indices].astype(np.float32)),
-                "sequence": [dataset.sequences[dataset._sequence_index[i]] for i in indices],
-                "start": torch.from_numpy(dataset._starts[indices].astype(np.int64))}
+        return {"frames": frames, **self.window_fields(indices)}

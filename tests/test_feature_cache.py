@@ -12,6 +12,7 @@ from distancenet.train import InjectedFailure, train
 from test_train import TINY_MODEL, assert_same_weights, final_weights, make_tiny_cache, tiny_config
 
 FROZEN_PREFIX = ["conv1", "conv2", "conv3", "conv_redir", "conv3_1"]  # the paper's
+FROZEN_PREFIX_FLOWNETS = ["conv1", "conv2", "conv3", "conv3_1"]  # its FlowNetS ablation's (no conv_redir)
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +22,8 @@ def tiny_cache(tmp_path_factory):
 
 def frozen_model(**overrides):
     torch.manual_seed(0)
-    return distancenet.build_model("tiny", **{**TINY_MODEL, "frozen": FROZEN_PREFIX, **overrides}).eval()
+    frozen = FROZEN_PREFIX if overrides.get("encoder", "flownetc") == "flownetc" else FROZEN_PREFIX_FLOWNETS
+    return distancenet.build_model("tiny", **{**TINY_MODEL, "frozen": frozen, **overrides}).eval()
 
 
 def expected_features(model, dataset, index, flip):
@@ -32,9 +34,9 @@ def expected_features(model, dataset, index, flip):
         return model.encoder.pair_features(model.normalize(frames)[None], last="conv3_1")
 
 
-@pytest.mark.parametrize("channels_last", [False, True])
-def test_gathered_features_equal_the_models_own(tiny_cache, channels_last):
-    model = frozen_model(channels_last=channels_last)
+@pytest.mark.parametrize("encoder, channels_last", [("flownetc", False), ("flownetc", True), ("flownets", False)])
+def test_gathered_features_equal_the_models_own(tiny_cache, encoder, channels_last):
+    model = frozen_model(channels_last=channels_last, encoder=encoder)
     dataset = WindowDataset(open_cache(tiny_cache), ["00", "01"], window=10, flip_prob=0.5, seed=3)
     cache = FrozenFeatureCache(model, dataset, "cpu", chunk=5)  # chunks of 5 pairs: windows straddle chunks
     assert cache.flips == (False, True) and cache.num_pairs == 2 * 24

@@ -1,13 +1,15 @@
 """FrozenFeatureCache: the frozen prefix's features computed once per pair equal what the model computes per window,
 and training from them ends where training from frames does (and resumes exactly)."""
 
+import csv
+
 import pytest
 import torch
 
 import distancenet
 from distancenet.data import WindowDataset, open_cache
 from distancenet.feature_cache import FeatureLoader, FrozenFeatureCache
-from distancenet.train import InjectedFailure, train
+from distancenet.train import InjectedFailure, build_datasets, train
 
 from test_train import TINY_MODEL, assert_same_weights, final_weights, make_tiny_cache, tiny_config
 
@@ -104,9 +106,15 @@ def test_training_from_cached_features_matches_training_from_frames(tiny_cache, 
     monkeypatch.setattr(FeatureLoader, "batch", lambda self, indices: gathered.append(indices) or original(self, indices))
     from_cache = train(cached_config(tiny_cache, feature_cache=True), tmp_path / "cached")
     assert from_cache["step"] == from_frames["step"] == 4
-    assert sum(len(indices) for indices in gathered) == 2 * 16  # two epochs of the 16 training windows, all cached
     frames_weights, cached_weights = final_weights(tmp_path / "frames"), final_weights(tmp_path / "cached")
     assert_same_weights(frames_weights, cached_weights, exact=False)
+    # validation ran on cached features too (every validation window once per epoch) and measured the same
+    config = cached_config(tiny_cache, feature_cache=True)
+    val_windows = len(build_datasets(config)[1])
+    assert sum(len(indices) for indices in gathered) == 2 * (16 + val_windows)  # 2 epochs, all 16 training windows
+    rows = [list(csv.DictReader(open(tmp_path / run / "metrics.csv"))) for run in ("frames", "cached")]
+    assert [float(r["val_rmse"]) for r in rows[1]] == pytest.approx([float(r["val_rmse"]) for r in rows[0]],
+                                                                    rel=1e-5)
     start = frozen_model(norm="group").state_dict()
     trained = [k for k in cached_weights if not torch.equal(start[k], cached_weights[k])]
     assert trained and all(not k.startswith(tuple(f"encoder.{n}." for n in FROZEN_PREFIX)) for k in trained)

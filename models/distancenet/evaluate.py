@@ -15,27 +15,39 @@ from .metrics import distance_metrics, fit_scale, format_table, sequence_metrics
 
 
 @torch.no_grad()
-def predict(model, dataset, batch_size=32, device=None, amp="none", indices=None) -> dict:
+def predict(model, dataset, batch_size=32, device=None, amp="none", indices=None, features=None) -> dict:
     """Distances the model estimates for `dataset`'s windows (all, or those at `indices`).
 
-    Returns arrays `sequence`, `start`, `true`, `est` and, for ordinal models, `non_monotone`: the fraction of
-    windows whose thresholded outputs are not a run of ones followed by zeros (None for the regression preset).
+    features: a FrozenFeatureCache of `dataset` (built with this model's frozen weights) to run the model on
+    instead of the frames. Returns arrays `sequence`, `start`, `true`, `est` and, for ordinal models,
+    `non_monotone`: the fraction of windows whose thresholded outputs are not a run of ones followed by zeros (None
+    for the regression preset).
     """
     from torch.utils.data import DataLoader, Subset
 
     device = torch.device(device) if device is not None else next(model.parameters()).device
     was_training = model.training
     model.eval()
-    subset = Subset(dataset, list(indices)) if indices is not None else dataset
+    if features is not None:
+        from .feature_cache import FeatureLoader
+        if features.dataset is not dataset:
+            raise ValueError("predict: features must be a FrozenFeatureCache of this dataset")
+        batches = FeatureLoader(features, batch_size, sampler=list(indices) if indices is not None else None)
+    else:
+        subset = Subset(dataset, list(indices)) if indices is not None else dataset
+        # Its own generator: a DataLoader otherwise draws its workers' seed from the global RNG, and a validation
+        # pass would change the dropout masks of the training steps after it (and break exact resumption).
+        batches = DataLoader(subset, batch_size=batch_size, shuffle=False, generator=torch.Generator())
     sequences, starts, true, est = [], [], [], []
     non_monotone_sum, ordinal = 0.0, None
-    # Its own generator: a DataLoader otherwise draws its workers' seed from the global RNG, and a validation
-    # pass would change the dropout masks of the training steps after it (and break exact resumption).
-    for batch in DataLoader(subset, batch_size=batch_size, shuffle=False, generator=torch.Generator()):
-        frames = model.normalize(batch["frames"].to(device))
+    for batch in batches:
+        if features is not None:
+            inputs = {"prefix_features": batch["features"].to(device)}
+        else:
+            inputs = {"frames": model.normalize(batch["frames"].to(device))}
         with torch.autocast(device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16,
                             enabled=amp != "none"):
-            logits = model(frames)
+            logits = model(**inputs)
         logits = logits.float()
         est.append(model.decode(logits).float().cpu().numpy().reshape(-1))
         true.append(torch.as_tensor(batch["distance"]).float().cpu().numpy().reshape(-1))

@@ -227,6 +227,16 @@ def _feature_loader(core, dataset, sampler, config, device, info):
     return FeatureLoader(cache, 1, sampler=sampler)  # batch_size set once fitted
 
 
+def _validation_features(core, val_set, train_loader, config, device):
+    """With the training features cached, the validation windows' too (no flips), where they are kept alike."""
+    from .data import WindowDataset
+    from .feature_cache import FeatureLoader, FrozenFeatureCache
+    if not isinstance(train_loader, FeatureLoader) or not isinstance(val_set, WindowDataset) or len(val_set) == 0:
+        return None
+    dtype = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[config["amp"]]
+    return FrozenFeatureCache(core, val_set, device, storage=train_loader.cache.storage, autocast_dtype=dtype)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Micro-batch fitting
 
@@ -447,6 +457,7 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
     device_loader = _feature_loader(core, train_set, epoch_indices, config, device, info)
     if device_loader is None:
         device_loader = _device_loader(train_set, epoch_indices, config, device, info)
+    val_features = _validation_features(core, val_set, device_loader, config, device)
     if micro == "auto":
         micro = _auto_micro_batch(train_set, per_rank_batch, device, micro_step, optimizer, info, device_loader)
     if device_loader is not None:
@@ -567,7 +578,7 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
                     if out_of_time:
                         break
 
-            val = _validate(core, val_set, config, device, info)
+            val = _validate(core, val_set, config, device, info, val_features)
             if micro_index * micro >= windows_per_rank:
                 epoch, position = epoch + 1, 0
             else:  # stopped by the time limit mid-epoch: --resume continues from here
@@ -604,13 +615,14 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
             "accumulation": accumulation, "stopped_by_time_limit": out_of_time, "model": core}
 
 
-def _validate(core, val_set, config, device, info) -> dict:
-    """Validation metrics over the whole set: each rank predicts its share, rank 0's metrics use every window."""
+def _validate(core, val_set, config, device, info, features=None) -> dict:
+    """Validation metrics over the whole set: each rank predicts its share, rank 0's metrics use every window
+    (from cached frozen features where `features` holds them)."""
     if len(val_set) == 0:
         return {"rmse": math.nan, "acc": math.nan, "acc_dev": math.nan, "windows": 0}
     indices = list(range(info.rank, len(val_set), info.world_size))
     result = predict(core, val_set, batch_size=config["eval_batch"], device=device, amp=config["amp"],
-                     indices=indices)
+                     indices=indices, features=features)
     true, est = result["true"], result["est"]
     if info.enabled:
         gathered = [None] * info.world_size

@@ -91,10 +91,8 @@ class Step:
 
     def micro(self, frames_uint8, distances):
         """One micro-step from uint8 frames, or from cached prefix features when given a FeatureBank's gather."""
-        if callable(frames_uint8):
-            inputs = {"prefix_features": frames_uint8()}
-        else:
-            inputs = {"frames": self.model.normalize(frames_uint8)}
+        batch = {"features": frames_uint8()} if callable(frames_uint8) else {"frames": frames_uint8}
+        inputs = self.model.batch_inputs(batch)  # as distancenet.train maps a loader batch
         device = next(iter(inputs.values())).device
         # as in distancenet.train: weights from the loader's CPU distances, then both moved to the GPU
         weights = class_balance_weights(distances.double(), reference=self.reference).to(device)

@@ -101,12 +101,18 @@ class FlowNetEncoder(nn.Module):
             kernel, stride = specs[name]
             self.add_module(name, conv_block(in_channels[name], widths[name], kernel, stride, norm))
         self._init_weights()
-        height, width = input_size
-        for name in self.layer_order:
-            if name != "conv_redir":
-                kernel, stride = specs[name]
+        self.input_size = tuple(input_size)
+        self.output_shape = self.layer_output_shape(self.layer_order[-1])
+
+    def layer_output_shape(self, name: str):
+        """(channels, height, width) of layer `name`'s output at the encoder's input size (conv_redir runs beside
+        the correlation, at conv3's resolution)."""
+        height, width = self.input_size
+        for layer in self.layer_order[:self.layer_order.index(name) + 1]:
+            if layer != "conv_redir":
+                kernel, stride = self.specs[layer]
                 height, width = conv_output_size(height, kernel, stride), conv_output_size(width, kernel, stride)
-        self.output_shape = (widths[self.layer_order[-1]], height, width)
+        return getattr(self, name)[0].out_channels, height, width
 
     def _init_weights(self):
         # FlowNet's PyTorch ports initialise convs with Kaiming-normal for a LeakyReLU of slope 0.1, zero bias.
@@ -203,7 +209,7 @@ class FlowNetEncoder(nn.Module):
                 first = nn.functional.normalize(first, dim=1) * channels ** 0.5
                 second = nn.functional.normalize(second, dim=1) * channels ** 0.5
             cost_volume = self.correlation(first, second)
-        if not torch.is_grad_enabled() or not (cost_volume.requires_grad or redirected.requires_grad):
+        if not (cost_volume.requires_grad or redirected.requires_grad):
             # Frozen (the paper): the LeakyReLU, the layout change and the concatenation as one pass over the cost
             # volume, written into conv3_1's input, instead of three.
             x = torch.empty((cost_volume.shape[0], redirected.shape[1] + cost_volume.shape[1],

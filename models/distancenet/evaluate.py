@@ -41,13 +41,9 @@ def predict(model, dataset, batch_size=32, device=None, amp="none", indices=None
     sequences, starts, true, est = [], [], [], []
     non_monotone_sum, ordinal = 0.0, None
     for batch in batches:
-        if features is not None:
-            inputs = {"prefix_features": batch["features"].to(device)}
-        else:
-            inputs = {"frames": model.normalize(batch["frames"].to(device))}
         with torch.autocast(device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16,
                             enabled=amp != "none"):
-            logits = model(**inputs)
+            logits = model(**model.batch_inputs(batch))
         logits = logits.float()
         est.append(model.decode(logits).float().cpu().numpy().reshape(-1))
         true.append(torch.as_tensor(batch["distance"]).float().cpu().numpy().reshape(-1))

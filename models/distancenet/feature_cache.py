@@ -18,7 +18,6 @@ import numpy as np
 import torch
 
 from .data.dataset import IndexBatchLoader
-from .encoder import conv_output_size
 
 
 class FrozenFeatureCache:
@@ -89,19 +88,13 @@ class FrozenFeatureCache:
     @staticmethod
     def nbytes(model, dataset, dtype=torch.float32) -> int:
         """What the cache of `dataset` would take, from the model's shapes (without computing anything)."""
-        encoder = model.encoder
-        last = encoder.cacheable_layer()
+        last = model.encoder.cacheable_layer()
         if last is None:
             return 0
-        height, width = model.input_size
-        for name in encoder.layer_order[:encoder.layer_order.index(last) + 1]:
-            if name != "conv_redir":  # conv_redir runs beside the correlation, at conv3's resolution
-                kernel, stride = encoder.specs[name]
-                height, width = conv_output_size(height, kernel, stride), conv_output_size(width, kernel, stride)
-        channels = getattr(encoder, last)[0].out_channels
+        channels, height, width = model.encoder.layer_output_shape(last)
         pairs = sum(dataset.cache.num_frames(s) - 1 for s in dataset.sequences)
         flips = 2 if dataset.flip_prob > 0 else 1
-        return flips * pairs * channels * height * width * torch.empty((), dtype=dtype).element_size()
+        return flips * pairs * channels * height * width * dtype.itemsize
 
     def gather(self, indices, flipped=None) -> torch.Tensor:
         """The cached features of windows `indices` (dataset indices) -> (len * (T-1), C, h, w) on `device`, pair t

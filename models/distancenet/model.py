@@ -51,6 +51,13 @@ class DistanceNet(nn.Module):
         frames = frames_uint8.to(self._mean.device, non_blocking=True).to(torch.float32)
         return frames / 255.0 - self._mean
 
+    def batch_inputs(self, batch: dict) -> dict:
+        """forward()'s keyword arguments for a loader batch, on the model's device: its cached prefix features
+        (FeatureLoader), or its uint8 frames normalised (the frame loaders)."""
+        if "features" in batch:
+            return {"prefix_features": batch["features"].to(self._mean.device, non_blocking=True)}
+        return {"frames": self.normalize(batch["frames"])}
+
     def _check_frames(self, frames):
         expected = f"(N, {self.num_frames}, 3, {self.input_size[0]}, {self.input_size[1]})"
         if not isinstance(frames, torch.Tensor) or not frames.is_floating_point():

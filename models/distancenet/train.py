@@ -212,7 +212,7 @@ def _feature_loader(core, dataset, sampler, config, device, info):
             raise TrainingError(f"feature_cache: needs a frozen prefix through conv3_1 (frozen: "
                                 f"{core.config['frozen']}) and a cache-backed WindowDataset")
         return None
-    dtype = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[config["amp"]]
+    dtype = _amp_dtype(config["amp"])
     size = FrozenFeatureCache.nbytes(core, dataset, dtype or torch.float32)
     fits = device.type == "cuda" and size <= 0.5 * torch.cuda.mem_get_info(device)[0]
     if wanted == "auto" and not fits:
@@ -233,8 +233,8 @@ def _validation_features(core, val_set, train_loader, config, device):
     from .feature_cache import FeatureLoader, FrozenFeatureCache
     if not isinstance(train_loader, FeatureLoader) or not isinstance(val_set, WindowDataset) or len(val_set) == 0:
         return None
-    dtype = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[config["amp"]]
-    return FrozenFeatureCache(core, val_set, device, storage=train_loader.cache.storage, autocast_dtype=dtype)
+    return FrozenFeatureCache(core, val_set, device, storage=train_loader.cache.storage,
+                              autocast_dtype=_amp_dtype(config["amp"]))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -290,10 +290,14 @@ def _lstm_parameters(model: nn.Module):
             for p in module.parameters() if p.requires_grad]
 
 
+def _amp_dtype(amp: str):
+    """The autocast dtype of the config's amp mode (None: float32, no autocast)."""
+    return {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[amp]
+
+
 def _autocast(device: torch.device, amp: str):
-    if amp == "none":
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16)
+    dtype = _amp_dtype(amp)
+    return contextlib.nullcontext() if dtype is None else torch.autocast(device.type, dtype=dtype)
 
 
 def _log(info, message):
@@ -432,10 +436,7 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
 
     def micro_step(batch, scale, sync):
         """Forward and backward of one micro-batch: a batch of frames, or of cached prefix features."""
-        if "features" in batch:
-            inputs = {"prefix_features": batch["features"].to(device, non_blocking=True)}
-        else:
-            inputs = {"frames": core.normalize(batch["frames"].to(device, non_blocking=True))}
+        inputs = core.batch_inputs(batch)
         distances = batch["distance"]
         weights = class_weights(distances).to(device) if class_weights is not None else None
         distances = distances.to(device, non_blocking=True).float()

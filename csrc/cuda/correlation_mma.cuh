@@ -118,8 +118,9 @@ constexpr int kNhwcStages = 2;
 struct NhwcForwardTiling {
   int ny;  // NY of the instantiation to launch
   int mt, u1, u2, cols, threads;
+  int pixels1, pixels;  // staged pixels of f1 (NY rows), of f1 and f2 together (NY + NP - 1 f2 rows)
   int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
-  size_t stage_bytes, smem;
+  size_t stage_bytes, table_offset, smem;  // the pixel table follows the stages (and the epilogue's band)
 };
 
 __device__ __forceinline__ void cp_async_16(void* smem_dst, const void* src, bool valid) {
@@ -227,9 +228,8 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
   const int s2 = g.s2, e = g.d - g.P;
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
   const int q = warp % s2, mt = warp / s2, nwarps = blockDim.x / 32;
-  const int row1 = s2 * t.u1, row2 = s2 * t.u2;  // staged pixels per row, in global column order
-  const int f1_chunks = NY * row1 * 4, all_chunks = f1_chunks + ROWS2 * row2 * 4;
-  const size_t f2_offset = size_t(NY) * row1 * kNhwcPitch;  // f2 rows follow the f1 rows within a stage
+  const size_t f2_offset = size_t(t.pixels1) * kNhwcPitch;  // f2 rows follow the f1 rows within a stage
+  int* pixel_table = reinterpret_cast<int*>(smem_bytes + t.table_offset);
   const int64_t DD = int64_t(g.D) * g.D;
   const float scale = 1.f / float(g.C);
   const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
@@ -250,32 +250,40 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     const int p0 = -g.R + pt * NP;
     const int yb = qy + s2 * yt * NY;
 
-    // Stage s into buffer s % 2: chunk v = (pixel, 16-byte part); f1 pixels first, then the f2 rows.
+    // The staged pixels in shared-memory order: f1 rows (j, class, unit), then f2 rows (m, class, unit), so pixel
+    // `pix` lands at byte pix * kNhwcPitch of a stage. Their image offsets (y * W + x, -1 outside the image) are the
+    // same for every stage of this block: worked out once here, so that a stage's copy is a table lookup and one
+    // address add per 16-byte chunk (the per-chunk index arithmetic, runtime divisions included, was most of this
+    // kernel's instructions on the H100).
+    __syncthreads();  // the previous block's epilogue has left shared memory and its stages the table
+    for (int pix = threadIdx.x; pix < t.pixels; pix += blockDim.x) {
+      int64_t y, x;
+      if (pix < t.pixels1) {
+        const int row = pix / t.u1, unit = pix % t.u1;  // row = j * s2 + class
+        y = yb + int64_t(s2) * (row / s2) + e;
+        x = int64_t(x0) + e + row % s2 + int64_t(s2) * unit;
+      } else {
+        const int row = (pix - t.pixels1) / t.u2, unit = (pix - t.pixels1) % t.u2;  // row = m * s2 + class
+        y = yb + e + int64_t(s2) * (p0 + row / s2);
+        x = int64_t(x0) + e - int64_t(s2) * g.R + row % s2 + int64_t(s2) * unit;
+      }
+      pixel_table[pix] = (y >= 0 && y < g.H && x >= 0 && x < g.W) ? int(y * g.W + x) : -1;
+    }
+    __syncthreads();
+    const scalar_t* f1_image = f1 + b * g.H * g.W * g.C;
+    const scalar_t* f2_image = f2 + b * g.H * g.W * g.C;
+
+    // Stage s into buffer s % 2: 16-byte part `part` (fixed per thread: blockDim is a multiple of 4) of each pixel.
     auto issue = [&](int s) {
       unsigned char* buf = smem_bytes + size_t(s % kNhwcStages) * t.stage_bytes;
-      const int64_t c_first = int64_t(s) * CC;
-      for (int v = threadIdx.x; v < all_chunks; v += blockDim.x) {
-        const int part = v & 3;
-        const int64_t c = c_first + part * EPC;
-        int64_t y, x;
-        unsigned char* dst;
-        const scalar_t* base;
-        if (v < f1_chunks) {
-          const int pix = v >> 2, col = pix % row1, j = pix / row1;
-          y = yb + int64_t(s2) * j + e;
-          x = int64_t(x0) + e + col;
-          dst = buf + (size_t(j * s2 + col % s2) * t.u1 + col / s2) * kNhwcPitch;
-          base = f1;
-        } else {
-          const int pix = (v - f1_chunks) >> 2, col = pix % row2, m = pix / row2;
-          y = yb + e + int64_t(s2) * (p0 + m);
-          x = int64_t(x0) + e - int64_t(s2) * g.R + col;
-          dst = buf + f2_offset + (size_t(m * s2 + col % s2) * t.u2 + col / s2) * kNhwcPitch;
-          base = f2;
-        }
-        const bool valid = c < g.C && y >= 0 && y < g.H && x >= 0 && x < g.W;
-        const scalar_t* src = valid ? base + ((b * g.H + y) * g.W + x) * g.C + c : base;
-        cp_async_16(dst + part * 16, src, valid);
+      const int part = threadIdx.x & 3;
+      const int64_t c = int64_t(s) * CC + part * EPC;
+      const bool c_ok = c < g.C;
+      for (int pix = threadIdx.x >> 2; pix < t.pixels; pix += blockDim.x >> 2) {
+        const int at = pixel_table[pix];
+        const bool valid = c_ok && at >= 0;
+        const scalar_t* image = pix < t.pixels1 ? f1_image : f2_image;
+        cp_async_16(buf + size_t(pix) * kNhwcPitch + part * 16, valid ? image + int64_t(at) * g.C + c : image, valid);
       }
       cp_async_commit();
     };
@@ -290,7 +298,6 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
 #pragma unroll
           for (int r = 0; r < 4; ++r) acc[j][pl][n][r] = 0.f;
 
-    __syncthreads();  // the previous block's epilogue has left shared memory
     issue(0);
     for (int s = 0; s < n_stages; ++s) {
       if (s + 1 < n_stages) {
@@ -356,15 +363,18 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
             os[((j * NP + pl) * g.D + oi) * t.cols + col] = static_cast<scalar_t>(acc[j][pl][n][r] * scale);
           }
     __syncthreads();
-    for (int row = warp; row < NY * NP * g.D; row += nwarps) {
-      const int oi = row % g.D, pl = (row / g.D) % NP, j = row / (g.D * NP);
-      const int p = p0 + pl;
+    // (nested loops: the (j, p, o) of a row without divisions)
+    const int n_cols = int(std::min<int64_t>(t.cols, g.Wo - x0));
+    for (int j = 0; j < NY; ++j) {
       const int64_t y = yb + int64_t(s2) * j;
-      if (p > g.R || y >= g.Ho) continue;
-      scalar_t* dst = out + ((b * DD + int64_t(p + g.R) * g.D + oi) * g.Ho + y) * g.Wo + x0;
-      const scalar_t* src = os + int64_t(row) * t.cols;
-      const int n_cols = int(std::min<int64_t>(t.cols, g.Wo - x0));
-      for (int col = lane; col < n_cols; col += 32) dst[col] = src[col];
+      if (y >= g.Ho) break;
+      for (int pl = 0; pl < NP && p0 + pl <= g.R; ++pl) {
+        for (int oi = warp; oi < g.D; oi += nwarps) {
+          scalar_t* dst = out + ((b * DD + int64_t(p0 + pl + g.R) * g.D + oi) * g.Ho + y) * g.Wo + x0;
+          const scalar_t* src = os + int64_t((j * NP + pl) * g.D + oi) * t.cols;
+          for (int col = lane; col < n_cols; col += 32) dst[col] = src[col];
+        }
+      }
     }
   }
 #elif defined(__CUDA_ARCH__)
@@ -389,9 +399,14 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, size_t ele
   t.u2 = 16 * (t.mt - 1) + 8 * NT;
   t.cols = g.s2 * t.u1;
   t.threads = 32 * g.s2 * t.mt;
-  t.stage_bytes = size_t(g.s2) * (NY * t.u1 + (NY + NP - 1) * t.u2) * kNhwcPitch;
+  // the pixel table holds offsets y * W + x within one image as int
+  if (g.H * g.W > INT_MAX) return false;
+  t.pixels1 = g.s2 * NY * t.u1;
+  t.pixels = t.pixels1 + g.s2 * (NY + NP - 1) * t.u2;
+  t.stage_bytes = size_t(t.pixels) * kNhwcPitch;
   const size_t band = size_t(NY) * NP * g.D * t.cols * element_size;
-  t.smem = std::max(kNhwcStages * t.stage_bytes, band);
+  t.table_offset = std::max(kNhwcStages * t.stage_bytes, (band + 15) / 16 * 16);
+  t.smem = t.table_offset + sizeof(int) * size_t(t.pixels);
   if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.Wo, t.cols);
   t.n_ptiles = ceil_div(g.D, NP);
@@ -442,7 +457,8 @@ struct NhwcBackwardTiling {
   int mt, u2, cols, threads, window;            // window: staged columns of the other input, s2 * u2
   int pitch_b, pitch_a;                         // bytes
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
-  size_t b_bytes, a_offset, a_bytes, smem;      // two B buffers, then the A bands
+  size_t b_bytes, a_offset, a_bytes;            // two B buffers, then the A bands
+  size_t table_offset, smem;                    // then the window table
 };
 
 __device__ __forceinline__ void ldmatrix_x4_trans_bytes(uint32_t (&r)[4], const unsigned char* p) {
@@ -462,10 +478,11 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
   constexpr int KSUB = kFloat ? 2 : 1;  // mma k-steps per 16 window units (k8 for tf32, k16 for 16-bit)
   extern __shared__ __align__(16) unsigned char smem_bytes[];
   unsigned char* as = smem_bytes + t.a_offset;                   // [NY][s2*mt][16][pitch_a]
+  int* window_table = reinterpret_cast<int*>(smem_bytes + t.table_offset);  // [window]
   scalar_t* os = reinterpret_cast<scalar_t*>(smem_bytes);        // epilogue [NY][CB][cols], over the B buffers
   const int s2 = g.s2, e = g.d - g.P;
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
-  const int q = warp % s2, mt = warp / s2;
+  const int q = warp % s2, mt = warp / s2, nwarps = blockDim.x / 32;
   const int a_tiles = s2 * t.mt;
   const int64_t DD = int64_t(g.D) * g.D, plane = g.H * g.W;
   const float scale = 1.f / float(g.C);
@@ -474,8 +491,6 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
   const int a_row = (lane & 7) + 8 * ((lane >> 3) & 1), a_byte = 16 * (lane >> 4);
   // 16-bit B (ldmatrix.trans): rows = window units k, lanes 8-15 / 24-31 the second 8 k, lanes 16-31 n-tile n+1
   const int b_krow = (lane & 7) + 8 * ((lane >> 3) & 1), b_ntile = lane >> 4;
-  // band sources per pair: grad1 reads one output pixel per written column, grad2 the 2*s2*R-wider window
-  const int src_cols = kGrad2 ? t.cols + 2 * s2 * g.R : t.cols;
 
   for (int v = threadIdx.x; v < int(t.a_bytes / 4); v += blockDim.x)
     reinterpret_cast<uint32_t*>(as)[v] = 0u;  // off-band entries stay zero: the band's place is the same always
@@ -493,15 +508,24 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
     while (m_lo <= m_hi && yb + int64_t(s2) * (m_lo - g.R) < 0) ++m_lo;
     while (m_hi >= m_lo && yb + int64_t(s2) * (m_hi - g.R) >= g.H) --m_hi;
 
+    // The other input's window columns in shared-memory order (class, unit): their image columns, -1 outside the
+    // image; the same for every walked row, so a row's copy is a lookup and an address add per 16-byte chunk.
+    for (int w = threadIdx.x; w < t.window; w += blockDim.x) {
+      const int64_t xw = int64_t(X0) - int64_t(s2) * g.R + w / t.u2 + int64_t(s2) * (w % t.u2);
+      window_table[w] = (xw >= 0 && xw < g.W) ? int(xw) : -1;
+    }
+    __syncthreads();
+
+    constexpr int kParts = CB / EPC;  // 16-byte chunks per staged pixel
     auto issue = [&](int m, int buffer) {
       unsigned char* buf = smem_bytes + size_t(buffer) * t.b_bytes;
-      const int64_t y_other = yb + int64_t(s2) * (m - g.R);
-      for (int v = threadIdx.x; v < t.window * (CB / EPC); v += blockDim.x) {
-        const int part = v % (CB / EPC), col = v / (CB / EPC);
-        const int64_t xw = int64_t(X0) - int64_t(s2) * g.R + col, c = c0 + int64_t(part) * EPC;
-        const bool valid = c < g.C && xw >= 0 && xw < g.W;
-        const scalar_t* src = valid ? other + ((b * g.H + y_other) * g.W + xw) * g.C + c : other;
-        cp_async_16(buf + (size_t(col % s2) * t.u2 + col / s2) * t.pitch_b + part * 16, src, valid);
+      const scalar_t* row_other = other + (b * g.H + yb + int64_t(s2) * (m - g.R)) * g.W * g.C;
+      for (int v = threadIdx.x; v < t.window * kParts; v += blockDim.x) {
+        const int part = v % kParts, w = v / kParts;
+        const int64_t c = c0 + int64_t(part) * EPC;
+        const int xw = window_table[w];
+        const bool valid = c < g.C && xw >= 0;
+        cp_async_16(buf + size_t(w) * t.pitch_b + part * 16, valid ? row_other + int64_t(xw) * g.C + c : other, valid);
       }
       cp_async_commit();
     };
@@ -522,36 +546,45 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
       // The band of pair (j, p) for this row, zero where its output pixel or displacement does not exist.
       // grad1: A[i][kk = i + oi] = g[(p = m - R - j, oi), Y - e, X - e]
       // grad2: A[i][kk = i - oi + 2R] = g[(p = j + R - m, oi), Y - p*s2 - e, X + s2*(R - oi) - e], gathered by
-      //        source pixel (column sc of the window): then the D values of one pixel are consecutive in memory.
-      // Loads are batched kBandBatch per thread (all issued before the first store), so that many are in flight:
-      // a load-store loop would wait out one L2 round trip per element.
-      const int band_elems = NY * src_cols * g.D;
-      for (int v0 = threadIdx.x; v0 < band_elems; v0 += kBandBatch * blockDim.x) {
-        scalar_t vals[kBandBatch];
-        int slots[kBandBatch];  // byte offset of the element in the bands, -1 if it lands outside this tile
+      //        source pixel: column sc = class + s2*us - s2*R of the window relative to X0.
+      // A warp takes one source pixel at a time, its lanes the D displacements o (contiguous in channels-last
+      // grad_out: one coalesced run); the pixel's (j, class, unit) come from the loop nest, not from divisions.
+      // Loads are batched kBandBatch pixels per warp (all issued before the first store), so that many are in
+      // flight: a load-store loop would wait out one L2 round trip per element.
+      const int n_us = kGrad2 ? 16 * t.mt + 2 * g.R : 16 * t.mt;  // source units per class
+      for (int j = 0; j < NY; ++j) {
+        const int p = kGrad2 ? j + g.R - m : m - g.R - j;
+        const int64_t Y = yb + int64_t(s2) * j;
+        const int64_t yg = (kGrad2 ? Y - int64_t(p) * s2 : Y) - e;
+        const bool row_ok = p >= -g.R && p <= g.R && Y < g.H && yg >= 0 && yg < g.Ho;
+        const scalar_t* grad_row =
+            row_ok ? grad + ((b * g.Ho + yg) * g.Wo) * DD + int64_t(p + g.R) * g.D : grad;
+        for (int cls = 0; cls < s2; ++cls) {
+          for (int us0 = warp; us0 < n_us; us0 += kBandBatch * nwarps) {
+            for (int o0 = 0; o0 < g.D; o0 += 32) {
+              const int oi = o0 + lane;
+              scalar_t vals[kBandBatch];
+              int slots[kBandBatch];  // byte offset of the element in the bands, -1 if it lands outside this tile
 #pragma unroll
-        for (int k = 0; k < kBandBatch; ++k) {
-          const int v = v0 + k * blockDim.x;
-          slots[k] = -1;
-          vals[k] = scalar_t(0.f);
-          if (v >= band_elems) continue;
-          const int oi = v % g.D, j = v / (g.D * src_cols);
-          const int sc = (v / g.D) % src_cols - (kGrad2 ? s2 * g.R : 0);  // source column - X0
-          const int p = kGrad2 ? j + g.R - m : m - g.R - j;
-          const int col = kGrad2 ? sc - s2 * (g.R - oi) : sc;  // the written column this value lands in
-          if (col < 0 || col >= t.cols) continue;
-          const int64_t Y = yb + int64_t(s2) * j;
-          const int64_t yg = (kGrad2 ? Y - int64_t(p) * s2 : Y) - e;
-          const int64_t xg = int64_t(X0) + sc - e;
-          if (p >= -g.R && p <= g.R && Y < g.H && yg >= 0 && yg < g.Ho && xg >= 0 && xg < g.Wo)
-            vals[k] = grad[((b * g.Ho + yg) * g.Wo + xg) * DD + int64_t(p + g.R) * g.D + oi];
-          const int u = col / s2, i = u % 16, mm = u / 16;
-          const int kk = kGrad2 ? i - oi + 2 * g.R : i + oi;
-          slots[k] = ((j * a_tiles + mm * s2 + col % s2) * 16 + i) * t.pitch_a + kk * int(sizeof(scalar_t));
+              for (int k = 0; k < kBandBatch; ++k) {
+                const int us = us0 + k * nwarps;
+                const int sc = cls + s2 * us - (kGrad2 ? s2 * g.R : 0);  // source column - X0
+                const int u = kGrad2 ? us - 2 * g.R + oi : us;            // the written column's unit
+                slots[k] = -1;
+                vals[k] = scalar_t(0.f);
+                if (us >= n_us || oi >= g.D || u < 0 || u >= 16 * t.mt) continue;
+                const int64_t xg = int64_t(X0) + sc - e;
+                if (row_ok && xg >= 0 && xg < g.Wo) vals[k] = grad_row[xg * DD + oi];
+                const int i = u % 16, mm = u / 16;
+                const int kk = kGrad2 ? i - oi + 2 * g.R : i + oi;
+                slots[k] = ((j * a_tiles + mm * s2 + cls) * 16 + i) * t.pitch_a + kk * int(sizeof(scalar_t));
+              }
+#pragma unroll
+              for (int k = 0; k < kBandBatch; ++k)
+                if (slots[k] >= 0) *reinterpret_cast<scalar_t*>(as + slots[k]) = vals[k];
+            }
+          }
         }
-#pragma unroll
-        for (int k = 0; k < kBandBatch; ++k)
-          if (slots[k] >= 0) *reinterpret_cast<scalar_t*>(as + slots[k]) = vals[k];
       }
       if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
       __syncthreads();  // this row's window and bands are in place
@@ -605,7 +638,6 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
           os[(j * CB + 8 * n + 2 * tq + (r & 1)) * t.cols + col] = static_cast<scalar_t>(acc[j][n][r] * scale);
         }
     __syncthreads();
-    const int nwarps = blockDim.x / 32;
     for (int row = warp; row < NY * CB; row += nwarps) {
       const int cl = row % CB, j = row / CB;
       const int64_t c = c0 + cl, Y = yb + int64_t(s2) * j;
@@ -640,7 +672,8 @@ bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, size_t element_si
   t.a_bytes = size_t(kNhwcBwdNY) * g.s2 * t.mt * 16 * t.pitch_a;
   const size_t out_bytes = size_t(kNhwcBwdNY) * CB * t.cols * element_size;
   if (out_bytes > t.a_offset) return false;  // the epilogue tile must fit over the B buffers, not the bands
-  t.smem = t.a_offset + t.a_bytes;
+  t.table_offset = t.a_offset + t.a_bytes;  // a multiple of 16: pitch_a is
+  t.smem = t.table_offset + sizeof(int) * size_t(t.window);
   if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.W, t.cols);
   t.n_ctiles = ceil_div(g.C, CB);

@@ -197,18 +197,34 @@ struct NhwcMma {
       }
     }
   }
-  __device__ __forceinline__ static void mma(float (&d)[4], const A& a, uint32_t b0, uint32_t b1) {
-    if constexpr (kFloat) {
-      const uint32_t h0 = to_tf32(__uint_as_float(b0)), h1 = to_tf32(__uint_as_float(b1));
-      if constexpr (!kSinglePass) {
-        const uint32_t l0 = to_tf32(__uint_as_float(b0) - __uint_as_float(h0));
-        const uint32_t l1 = to_tf32(__uint_as_float(b1) - __uint_as_float(h1));
-        mma_1688_tf32(d, a.lo, h0, h1);  // the small terms first
-        mma_1688_tf32(d, a.hi, l0, l1);
+  // B operand (two registers) as loaded and, for float32, split; split once per load, reused by every A it meets
+  struct B {
+    uint32_t hi[2], lo[2];
+  };
+  __device__ __forceinline__ static B split_b(uint32_t b0, uint32_t b1) {
+    B b;
+    const uint32_t raw[2] = {b0, b1};
+#pragma unroll
+    for (int r = 0; r < 2; ++r) {
+      if constexpr (kFloat) {
+        const float x = __uint_as_float(raw[r]);
+        b.hi[r] = to_tf32(x);
+        b.lo[r] = kSinglePass ? 0u : to_tf32(x - __uint_as_float(b.hi[r]));
+      } else {
+        b.hi[r] = raw[r];
       }
-      mma_1688_tf32(d, a.hi, h0, h1);
+    }
+    return b;
+  }
+  __device__ __forceinline__ static void mma(float (&d)[4], const A& a, const B& b) {
+    if constexpr (kFloat) {
+      if constexpr (!kSinglePass) {
+        mma_1688_tf32(d, a.lo, b.hi[0], b.hi[1]);  // the small terms first
+        mma_1688_tf32(d, a.hi, b.lo[0], b.lo[1]);
+      }
+      mma_1688_tf32(d, a.hi, b.hi[0], b.hi[1]);
     } else {
-      mma_16816<scalar_t>(d, a.hi, b0, b1);
+      mma_16816<scalar_t>(d, a.hi, b.hi[0], b.hi[1]);
     }
   }
 };
@@ -333,12 +349,13 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
               bq[1] = b2[1];
               bq[2] = bq[3] = 0;
             }
+            const typename Mma::B b_n = Mma::split_b(bq[0], bq[1]), b_n1 = Mma::split_b(bq[2], bq[3]);
 #pragma unroll
             for (int j = 0; j < NY; ++j) {
               const int pl = m - j;  // f2 row m pairs output row j with displacement p0 + m - j
               if (pl < 0 || pl >= NP) continue;
-              Mma::mma(acc[j][pl][n], a[j], bq[0], bq[1]);
-              if (n + 1 < NT) Mma::mma(acc[j][pl][n + 1], a[j], bq[2], bq[3]);
+              Mma::mma(acc[j][pl][n], a[j], b_n);
+              if (n + 1 < NT) Mma::mma(acc[j][pl][n + 1], a[j], b_n1);
             }
           }
         }
@@ -615,10 +632,11 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
               ldmatrix_x4_trans_bytes(bq, bs + size_t(16 * ks + b_krow) * t.pitch_b +
                                               size_t(8 * (n + b_ntile)) * sizeof(scalar_t));
             }
+            const typename Mma::B b_n = Mma::split_b(bq[0], bq[1]), b_n1 = Mma::split_b(bq[2], bq[3]);
 #pragma unroll
             for (int j = 0; j < NY; ++j) {
-              Mma::mma(acc[j][n], a[j], bq[0], bq[1]);
-              Mma::mma(acc[j][n + 1], a[j], bq[2], bq[3]);
+              Mma::mma(acc[j][n], a[j], b_n);
+              Mma::mma(acc[j][n + 1], a[j], b_n1);
             }
           }
         }

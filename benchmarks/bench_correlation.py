@@ -152,6 +152,7 @@ def use_variant(backend):
         os.environ.pop("DISTANCENET_OPS_CUDA_LAYOUT", None)
         os.environ.pop("DISTANCENET_OPS_CUDA_FORWARD_TILE", None)
         os.environ.pop("DISTANCENET_OPS_CUDA_BACKWARD_CB", None)
+        os.environ.pop("DISTANCENET_OPS_CUDA_FORWARD_STAGES", None)
         for part in filter(None, (variant or "").split("+")):  # e.g. cuda[fwd1x3+bwd32]
             if part in ("nchw", "nhwc"):
                 os.environ["DISTANCENET_OPS_CUDA_LAYOUT"] = part
@@ -159,8 +160,11 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = "1x3"
             elif part == "bwd32":
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "32"
+            elif part == "fwd3stage":
+                os.environ["DISTANCENET_OPS_CUDA_FORWARD_STAGES"] = "3"
             else:
-                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, bwd32, joined by +)")
+                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, bwd32, fwd3stage, joined "
+                         f"by +)")
 
 
 def make_forward(backend, shape):

@@ -11,13 +11,15 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_correlation  # noqa: E402
 
-CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE", "DISTANCENET_OPS_CUDA_BACKWARD_CB")
+CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE", "DISTANCENET_OPS_CUDA_BACKWARD_CB",
+              "DISTANCENET_OPS_CUDA_FORWARD_STAGES")
 
 
 @pytest.mark.parametrize("backend,expected", [
     ("cuda", {}),
     ("cuda[nchw]", {"DISTANCENET_OPS_CUDA_LAYOUT": "nchw"}),
     ("cuda[fwd1x3+bwd32]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3", "DISTANCENET_OPS_CUDA_BACKWARD_CB": "32"}),
+    ("cuda[fwd3stage]", {"DISTANCENET_OPS_CUDA_FORWARD_STAGES": "3"}),
 ])
 def test_cuda_variants_set_exactly_their_knobs(monkeypatch, backend, expected):
     for name in CUDA_KNOBS:

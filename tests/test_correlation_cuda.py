@@ -142,6 +142,24 @@ def test_one_row_forward_tile_matches_float64(monkeypatch, dtype, case):
     assert out.dtype == dtype and out.is_contiguous() and max_error(out, ref) <= dtype_bound(ref, dtype)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
+@pytest.mark.parametrize("tile", ["2x3", "1x3"])
+@pytest.mark.parametrize("case", list(NHWC_CASES))
+def test_three_stage_forward_matches_float64(monkeypatch, dtype, tile, case):
+    """DISTANCENET_OPS_CUDA_FORWARD_STAGES=3 (two copies in flight) gives the two-stage results within the same
+    bounds, with either tile (the channel counts of the cases end stages partway and leave a single stage)."""
+    shape, config = NHWC_CASES[case]
+    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
+    ref = corr(input1.double(), input2.double(), config)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", tile)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_STAGES", "3")
+    out = corr(input1, input2, config)
+    assert out.dtype == dtype and out.is_contiguous() and max_error(out, ref) <= dtype_bound(ref, dtype)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_STAGES", "4")
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_STAGES must be 2 or 3"):
+        corr(input1, input2, config)
+
+
 def test_forward_tile_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "3x1")

@@ -542,6 +542,10 @@ bool knob_selects(const char* name, const char* default_value, const char* other
 // (see kMmaNY in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster.
 bool forward_tile_is_1x3() { return knob_selects("DISTANCENET_OPS_CUDA_FORWARD_TILE", "2x3", "1x3"); }
 
+// DISTANCENET_OPS_CUDA_FORWARD_STAGES=3: three cp.async stages in the channels-last forward instead of two (see
+// kNhwcStages in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster.
+int forward_stages() { return knob_selects("DISTANCENET_OPS_CUDA_FORWARD_STAGES", "2", "3") ? 3 : kNhwcStages; }
+
 // DISTANCENET_OPS_CUDA_BACKWARD_CB=32: the channels-last backward with 32 gradient channels per block instead of 64
 // (see kNhwcBwdCB in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster.
 int backward_channels_per_block() {
@@ -560,8 +564,10 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   const int NT = mma_forward_nt(g);
   const bool one_row = forward_tile_is_1x3();
   NhwcForwardTiling t;
-  if (!plan_forward_mma_nhwc(g, NT, one_row ? 1 : kMmaNY, kMmaNP, input1.element_size(), block_smem_limit(input1),
-                             t)) {
+  const int NY = one_row ? 1 : kMmaNY, smem_limit = int(block_smem_limit(input1));
+  // three stages where they fit in shared memory, else two
+  if (!plan_forward_mma_nhwc(g, NT, NY, kMmaNP, forward_stages(), input1.element_size(), smem_limit, t) &&
+      !plan_forward_mma_nhwc(g, NT, NY, kMmaNP, kNhwcStages, input1.element_size(), smem_limit, t)) {
     return false;
   }
   // one transposing copy for NCHW inputs (a no-op for channels-last ones)
@@ -570,13 +576,8 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   if (!nhwc_chunks_fit(f1, f2, g)) return false;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
-      if (t.ny == 1) {
-        if (NT == 3) launch_forward_mma_nhwc<3, 1, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
-        else launch_forward_mma_nhwc<5, 1, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
-      } else {
-        if (NT == 3) launch_forward_mma_nhwc<3, kMmaNY, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
-        else launch_forward_mma_nhwc<5, kMmaNY, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
-      }
+      if (NT == 3) launch_forward_mma_nhwc_planned<3, scalar_t>(f1, f2, out, g, t, stream);
+      else launch_forward_mma_nhwc_planned<5, scalar_t>(f1, f2, out, g, t, stream);
     }
   });
   return true;

@@ -113,10 +113,13 @@ int mma_backward_ks(const Geometry& g) {
 // when the caller allowed TF32 for float32 matmuls (torch.set_float32_matmul_precision("high" / "medium")).
 constexpr int kNhwcStageBytes = 64;  // channel bytes of one staged pixel per stage
 constexpr int kNhwcPitch = 80;       // its row pitch in shared memory: 20 words, so 8 rows cover all 32 banks
+// Stages in flight in the forward: 2 by default (this stage's mma work overlaps the next stage's copy); 3
+// (DISTANCENET_OPS_CUDA_FORWARD_STAGES=3) keeps two copies in flight, for when one stage's mma work is shorter than
+// an L2 round trip, at 1.5x the shared memory.
 constexpr int kNhwcStages = 2;
 
 struct NhwcForwardTiling {
-  int ny;  // NY of the instantiation to launch
+  int ny, stages;  // NY and STAGES of the instantiation to launch
   int mt, u1, u2, cols, threads;
   int pixels1, pixels;  // staged pixels of f1 (NY rows), of f1 and f2 together (NY + NP - 1 f2 rows)
   int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
@@ -230,7 +233,7 @@ struct NhwcMma {
 };
 
 // (1 x NP asks the compiler for two resident blocks of kMaxThreads: at most 128 registers a thread)
-template <typename scalar_t, int NT, bool kSinglePass, int NY, int NP>
+template <typename scalar_t, int NT, bool kSinglePass, int NY, int NP, int STAGES>
 __global__ void __launch_bounds__(kMaxThreads, NY == 1 ? 2 : 1)
 correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
                              scalar_t* __restrict__ out, Geometry g, NhwcForwardTiling t) {
@@ -289,9 +292,14 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     const scalar_t* f1_image = f1 + b * g.H * g.W * g.C;
     const scalar_t* f2_image = f2 + b * g.H * g.W * g.C;
 
-    // Stage s into buffer s % 2: 16-byte part `part` (fixed per thread: blockDim is a multiple of 4) of each pixel.
+    // Stage s into buffer s % STAGES: 16-byte part `part` (fixed per thread: blockDim is a multiple of 4) of each
+    // pixel; one commit group per call, empty past the last stage, so that the wait below counts groups exactly.
     auto issue = [&](int s) {
-      unsigned char* buf = smem_bytes + size_t(s % kNhwcStages) * t.stage_bytes;
+      if (s >= n_stages) {
+        cp_async_commit();
+        return;
+      }
+      unsigned char* buf = smem_bytes + size_t(s % STAGES) * t.stage_bytes;
       const int part = threadIdx.x & 3;
       const int64_t c = int64_t(s) * CC + part * EPC;
       const bool c_ok = c < g.C;
@@ -314,16 +322,14 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
 #pragma unroll
           for (int r = 0; r < 4; ++r) acc[j][pl][n][r] = 0.f;
 
-    issue(0);
+#pragma unroll
+    for (int s = 0; s < STAGES - 1; ++s) issue(s);
     for (int s = 0; s < n_stages; ++s) {
-      if (s + 1 < n_stages) {
-        issue(s + 1);
-        cp_async_wait<1>();
-      } else {
-        cp_async_wait<0>();
-      }
+      // into the buffer stage s - 1 used (the __syncthreads closing iteration s - 1 saw it consumed)
+      issue(s + STAGES - 1);
+      cp_async_wait<STAGES - 1>();  // groups 0..s have landed for this thread
       __syncthreads();  // stage s landed for every thread
-      const unsigned char* f1s = smem_bytes + size_t(s % kNhwcStages) * t.stage_bytes;
+      const unsigned char* f1s = smem_bytes + size_t(s % STAGES) * t.stage_bytes;
       const unsigned char* f2s = f1s + f2_offset;
 #pragma unroll
       for (int ks = 0; ks < kNhwcStageBytes / 32; ++ks) {
@@ -360,7 +366,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
           }
         }
       }
-      __syncthreads();  // buffer s % 2 is consumed before stage s + 2 is copied into it
+      __syncthreads();  // buffer s % STAGES is consumed before stage s + STAGES is copied into it
     }
 
     // Band to shared memory (rounded once), then contiguous runs along x of one (p, o) output channel per warp.
@@ -406,10 +412,11 @@ bool nhwc_chunks_fit(const at::Tensor& f1, const at::Tensor& f2, const Geometry&
          reinterpret_cast<uintptr_t>(f2.const_data_ptr()) % 16 == 0;
 }
 
-bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, size_t element_size, size_t smem_limit,
-                           NhwcForwardTiling& t) {
+bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, int stages, size_t element_size,
+                           size_t smem_limit, NhwcForwardTiling& t) {
   if (NT == 0 || g.s2 > 8) return false;
   t.ny = NY;
+  t.stages = stages;
   const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
   t.u1 = 16 * t.mt;
@@ -422,7 +429,7 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, size_t ele
   t.pixels = t.pixels1 + g.s2 * (NY + NP - 1) * t.u2;
   t.stage_bytes = size_t(t.pixels) * kNhwcPitch;
   const size_t band = size_t(NY) * NP * g.D * t.cols * element_size;
-  t.table_offset = std::max(kNhwcStages * t.stage_bytes, (band + 15) / 16 * 16);
+  t.table_offset = std::max(stages * t.stage_bytes, (band + 15) / 16 * 16);
   t.smem = t.table_offset + sizeof(int) * size_t(t.pixels);
   if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.Wo, t.cols);
@@ -438,16 +445,29 @@ bool tf32_allowed() {
   return at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST;
 }
 
-template <int NT, int NY, int NP, typename scalar_t>
+template <int NT, int NY, int NP, int STAGES, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
-  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false, NY, NP>;
+  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false, NY, NP, STAGES>;
   if constexpr (std::is_same_v<scalar_t, float>)
-    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true, NY, NP>;
+    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true, NY, NP, STAGES>;
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
                                                            out.mutable_data_ptr<scalar_t>(), g, t);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// The instantiation a forward tiling names: NT from the band, NY and STAGES from the knobs.
+template <int NT, typename scalar_t>
+void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
+                                     const NhwcForwardTiling& t, cudaStream_t stream) {
+  if (t.ny == 1) {
+    if (t.stages == 3) launch_forward_mma_nhwc<NT, 1, kMmaNP, 3, scalar_t>(f1, f2, out, g, t, stream);
+    else launch_forward_mma_nhwc<NT, 1, kMmaNP, kNhwcStages, scalar_t>(f1, f2, out, g, t, stream);
+  } else {
+    if (t.stages == 3) launch_forward_mma_nhwc<NT, kMmaNY, kMmaNP, 3, scalar_t>(f1, f2, out, g, t, stream);
+    else launch_forward_mma_nhwc<NT, kMmaNY, kMmaNP, kNhwcStages, scalar_t>(f1, f2, out, g, t, stream);
+  }
 }
 
 // ---- backward on channels-last tensors --------------------------------------------------------------------------

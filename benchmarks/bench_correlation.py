@@ -158,13 +158,13 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_LAYOUT"] = part
             elif part == "fwd1x3":
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = "1x3"
-            elif part == "bwd32":
-                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "32"
+            elif part in ("bwd32", "bwd128"):
+                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = part[3:]
             elif part == "fwd3stage":
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_STAGES"] = "3"
             else:
-                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, bwd32, fwd3stage, joined "
-                         f"by +)")
+                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, bwd32, bwd128, fwd3stage, "
+                         f"joined by +)")
 
 
 def make_forward(backend, shape):

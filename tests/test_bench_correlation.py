@@ -19,7 +19,7 @@ CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE"
     ("cuda", {}),
     ("cuda[nchw]", {"DISTANCENET_OPS_CUDA_LAYOUT": "nchw"}),
     ("cuda[fwd1x3+bwd32]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3", "DISTANCENET_OPS_CUDA_BACKWARD_CB": "32"}),
-    ("cuda[fwd3stage]", {"DISTANCENET_OPS_CUDA_FORWARD_STAGES": "3"}),
+    ("cuda[fwd3stage+bwd128]", {"DISTANCENET_OPS_CUDA_FORWARD_STAGES": "3", "DISTANCENET_OPS_CUDA_BACKWARD_CB": "128"}),
 ])
 def test_cuda_variants_set_exactly_their_knobs(monkeypatch, backend, expected):
     for name in CUDA_KNOBS:

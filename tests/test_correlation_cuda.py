@@ -168,15 +168,16 @@ def test_forward_tile_knob_rejects_unknown_values(monkeypatch):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
+@pytest.mark.parametrize("channels", ["32", "128"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
-def test_32_channel_backward_tile_matches_float64(monkeypatch, dtype, case):
-    """DISTANCENET_OPS_CUDA_BACKWARD_CB=32 (32 gradient channels per block, two blocks per SM): both gradients
-    within the 64-channel tile's bounds."""
+def test_other_backward_tiles_match_float64(monkeypatch, dtype, channels, case):
+    """DISTANCENET_OPS_CUDA_BACKWARD_CB=32 (32 gradient channels and two rows per block, two blocks per SM) and 128
+    (one row): both gradients within the 64-channel tile's bounds."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
     grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
     refs = grads(input1.double(), input2.double(), config, grad.double())
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "32")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
     for got, ref in zip(grads(input1, input2, config, grad), refs):
         assert got.dtype == dtype and got.is_contiguous() and max_error(got, ref) <= dtype_bound(ref, dtype)
 
@@ -185,7 +186,7 @@ def test_backward_tile_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     grad = torch.randn(corr(input1, input2, FLOWNETC).shape, device="cuda").to(torch.bfloat16)
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "48")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_CB must be 64 or 32"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_CB must be 64, 32 or 128"):
         grads(input1, input2, FLOWNETC, grad)
 
 

@@ -546,10 +546,16 @@ bool forward_tile_is_1x3() { return knob_selects("DISTANCENET_OPS_CUDA_FORWARD_T
 // kNhwcStages in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster.
 int forward_stages() { return knob_selects("DISTANCENET_OPS_CUDA_FORWARD_STAGES", "2", "3") ? 3 : kNhwcStages; }
 
-// DISTANCENET_OPS_CUDA_BACKWARD_CB=32: the channels-last backward with 32 gradient channels per block instead of 64
-// (see kNhwcBwdCB in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster.
+// DISTANCENET_OPS_CUDA_BACKWARD_CB=32 or 128: the channels-last backward with 32 gradient channels per block (two
+// rows) or 128 (one row) instead of 64 (two rows); see kNhwcBwdCB in correlation_mma.cuh. Opt-in until a GPU
+// benchmark says which is faster.
 int backward_channels_per_block() {
-  return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_CB", "64", "32") ? 32 : kNhwcBwdCB;
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_BACKWARD_CB");
+  if (value == nullptr || std::strcmp(value, "64") == 0) return kNhwcBwdCB;
+  if (std::strcmp(value, "32") == 0) return 32;
+  TORCH_CHECK(std::strcmp(value, "128") == 0, "DISTANCENET_OPS_CUDA_BACKWARD_CB must be 64, 32 or 128, got '", value,
+              "'");
+  return 128;
 }
 
 // Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit).
@@ -589,7 +595,8 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   if (!nhwc_applies(input1, g)) return false;
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;
-  if (!plan_backward_mma_nhwc(g, KS, backward_channels_per_block(), input1.element_size(), block_smem_limit(input1),
+  const int CB = backward_channels_per_block();
+  if (!plan_backward_mma_nhwc(g, KS, CB, CB == 128 ? 1 : kNhwcBwdNY, input1.element_size(), block_smem_limit(input1),
                               t)) {
     return false;
   }
@@ -600,13 +607,8 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   const auto grad = grad_output.contiguous(at::MemoryFormat::ChannelsLast);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
-      if (t.cb == 32) {
-        if (KS == 2) launch_backward_mma_nhwc<2, 32, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-        else launch_backward_mma_nhwc<3, 32, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-      } else {
-        if (KS == 2) launch_backward_mma_nhwc<2, kNhwcBwdCB, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-        else launch_backward_mma_nhwc<3, kNhwcBwdCB, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-      }
+      if (KS == 2) launch_backward_mma_nhwc_planned<2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+      else launch_backward_mma_nhwc_planned<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
     }
   });
   return true;

@@ -486,11 +486,14 @@ constexpr int kNhwcBwdNY = 2;
 // the B buffers (float32 at FlowNetC: 91 KB of shared memory instead of 132 KB), so two blocks fit per SM where the
 // 64-channel float32 tile runs one (on the H100 the bf16 backward, two blocks per SM, ran at twice its IPC), at the
 // price of filling each row's bands for twice as many channel tiles.
+// 128 (DISTANCENET_OPS_CUDA_BACKWARD_CB=128) with one input row per block (NY = 1, the same accumulators as 2 x 64)
+// fills each band for half as many channel tiles (the band fill is most of the backward's instructions) at the
+// price of staging each row of the other input for one (row, p) pair instead of two.
 constexpr int kNhwcBwdCB = 64;
 constexpr int kBandBatch = 8;  // grad_out loads in flight per thread while the bands are filled
 
 struct NhwcBackwardTiling {
-  int cb;                                       // CB of the instantiation to launch
+  int cb, ny;                                   // CB and NY of the instantiation to launch
   int mt, u2, cols, threads, window;            // window: staged columns of the other input, s2 * u2
   int pitch_b, pitch_a;                         // bytes
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
@@ -503,14 +506,14 @@ __device__ __forceinline__ void ldmatrix_x4_trans_bytes(uint32_t (&r)[4], const 
 }
 
 // (32 channels ask the compiler for two resident blocks of kMaxThreads: at most 128 registers a thread)
-template <typename scalar_t, int KS, bool kGrad2, bool kSinglePass, int CB>
-__global__ void __launch_bounds__(kMaxThreads, CB == 32 ? 2 : 1)
+template <typename scalar_t, int KS, bool kGrad2, bool kSinglePass, int CB, int NY>
+__global__ void __launch_bounds__(kMaxThreads, CB * NY <= 64 ? 2 : 1)
 correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
                               scalar_t* __restrict__ out, Geometry g, NhwcBackwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
   using Mma = NhwcMma<scalar_t, kSinglePass>;
   constexpr bool kFloat = std::is_same_v<scalar_t, float>;
-  constexpr int NY = kNhwcBwdNY, EPC = 16 / sizeof(scalar_t);
+  constexpr int EPC = 16 / sizeof(scalar_t);
   static_assert(CB % 16 == 0, "B fragments are loaded two n-tiles of 8 channels at a time");
   constexpr int KSUB = kFloat ? 2 : 1;  // mma k-steps per 16 window units (k8 for tf32, k16 for 16-bit)
   extern __shared__ __align__(16) unsigned char smem_bytes[];
@@ -691,10 +694,11 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
 #endif
 }
 
-bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, size_t element_size, size_t smem_limit,
+bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, int NY, size_t element_size, size_t smem_limit,
                             NhwcBackwardTiling& t) {
   if (KS == 0 || g.s2 > 8) return false;
   t.cb = CB;
+  t.ny = NY;
   const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
   t.u2 = 16 * (t.mt - 1) + 16 * KS;
@@ -707,29 +711,29 @@ bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, size_t element_si
   t.pitch_a = int(16 * KS * element_size + 16);
   t.b_bytes = size_t(g.s2) * t.u2 * t.pitch_b;
   t.a_offset = 2 * t.b_bytes;
-  t.a_bytes = size_t(kNhwcBwdNY) * g.s2 * t.mt * 16 * t.pitch_a;
-  const size_t out_bytes = size_t(kNhwcBwdNY) * CB * t.cols * element_size;
+  t.a_bytes = size_t(NY) * g.s2 * t.mt * 16 * t.pitch_a;
+  const size_t out_bytes = size_t(NY) * CB * t.cols * element_size;
   if (out_bytes > t.a_offset) return false;  // the epilogue tile must fit over the B buffers, not the bands
   t.table_offset = t.a_offset + t.a_bytes;  // a multiple of 16: pitch_a is
   t.smem = t.table_offset + sizeof(int) * size_t(t.window);
   if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.W, t.cols);
   t.n_ctiles = ceil_div(g.C, CB);
-  t.n_ytiles = ceil_div(class_h, kNhwcBwdNY);
+  t.n_ytiles = ceil_div(class_h, NY);
   t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
   return true;
 }
 
-template <int KS, int CB, typename scalar_t>
+template <int KS, int CB, int NY, typename scalar_t>
 void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                               at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, const NhwcBackwardTiling& t,
                               cudaStream_t stream) {
-  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, false, CB>;
-  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, false, CB>;
+  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, false, CB, NY>;
+  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, false, CB, NY>;
   if constexpr (std::is_same_v<scalar_t, float>) {
     if (tf32_allowed()) {
-      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, true, CB>;
-      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, true, CB>;
+      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, true, CB, NY>;
+      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, true, CB, NY>;
     }
   }
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
@@ -740,4 +744,14 @@ void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, cons
   kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(), f1.const_data_ptr<scalar_t>(),
                                                             grad2.mutable_data_ptr<scalar_t>(), g, t);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// The instantiation a backward tiling names: KS from the band, (CB, NY) from the knob.
+template <int KS, typename scalar_t>
+void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
+                                      at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
+                                      const NhwcBackwardTiling& t, cudaStream_t stream) {
+  if (t.cb == 32) launch_backward_mma_nhwc<KS, 32, kNhwcBwdNY, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+  else if (t.cb == 128) launch_backward_mma_nhwc<KS, 128, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+  else launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
 }

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .amp import amp_dtype, autocast
 from .metrics import distance_metrics, fit_scale, format_table, sequence_metrics
 
 
@@ -41,8 +42,7 @@ def predict(model, dataset, batch_size=32, device=None, amp="none", indices=None
     sequences, starts, true, est = [], [], [], []
     non_monotone_sum, ordinal = 0.0, None
     for batch in batches:
-        with torch.autocast(device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16,
-                            enabled=amp != "none"):
+        with autocast(device, amp_dtype(amp)):
             logits = model(**model.batch_inputs(batch))
         logits = logits.float()
         est.append(model.decode(logits).float().cpu().numpy().reshape(-1))

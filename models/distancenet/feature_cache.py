@@ -12,11 +12,10 @@ Size: one pair's conv3_1 output is 256 x 32 x 48 at 768x256 (786 KB in bfloat16)
 frames take 11.7 GB per flip state, 23.4 GB with flips: GPU memory on an 80 GB card, host memory otherwise.
 """
 
-import contextlib
-
 import numpy as np
 import torch
 
+from .amp import autocast
 from .data.dataset import IndexBatchLoader
 
 
@@ -56,7 +55,7 @@ class FrozenFeatureCache:
         was_training = model.training
         model.eval()  # the frozen layers behave the same either way (their norms stay in eval); this is for safety
         try:
-            with torch.no_grad(), _autocast(self.device, autocast_dtype):
+            with torch.no_grad(), autocast(self.device, autocast_dtype):
                 for sequence, offset, count in zip(dataset.sequences, offsets, pair_counts):
                     frames = cache.frames(sequence)
                     for begin in range(0, count, chunk):
@@ -129,6 +128,3 @@ class FeatureLoader(IndexBatchLoader):
     def batch(self, indices):
         return {"features": self.cache.gather(indices), **self.window_fields(indices)}
 
-
-def _autocast(device, dtype):
-    return torch.autocast(device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()

@@ -31,6 +31,7 @@ import torch.nn as nn
 from torch.utils.data import DistributedSampler, Sampler
 
 from . import distributed
+from .amp import amp_dtype, autocast
 from .config import validate
 from .evaluate import predict
 from .metrics import distance_metrics
@@ -212,7 +213,7 @@ def _feature_loader(core, dataset, sampler, config, device, info):
             raise TrainingError(f"feature_cache: needs a frozen prefix through conv3_1 (frozen: "
                                 f"{core.config['frozen']}) and a cache-backed WindowDataset")
         return None
-    dtype = _amp_dtype(config["amp"])
+    dtype = amp_dtype(config["amp"])
     size = FrozenFeatureCache.nbytes(core, dataset, dtype or torch.float32)
     fits = device.type == "cuda" and size <= 0.5 * torch.cuda.mem_get_info(device)[0]
     if wanted == "auto" and not fits:
@@ -234,7 +235,7 @@ def _validation_features(core, val_set, train_loader, config, device):
     if not isinstance(train_loader, FeatureLoader) or not isinstance(val_set, WindowDataset) or len(val_set) == 0:
         return None
     return FrozenFeatureCache(core, val_set, device, storage=train_loader.cache.storage,
-                              autocast_dtype=_amp_dtype(config["amp"]))
+                              autocast_dtype=amp_dtype(config["amp"]))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -288,16 +289,6 @@ def lr_scheduler(optimizer, config: dict, total_steps: int):
 def _lstm_parameters(model: nn.Module):
     return [p for module in model.modules() if isinstance(module, nn.LSTM)
             for p in module.parameters() if p.requires_grad]
-
-
-def _amp_dtype(amp: str):
-    """The autocast dtype of the config's amp mode (None: float32, no autocast)."""
-    return {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[amp]
-
-
-def _autocast(device: torch.device, amp: str):
-    dtype = _amp_dtype(amp)
-    return contextlib.nullcontext() if dtype is None else torch.autocast(device.type, dtype=dtype)
 
 
 def _log(info, message):
@@ -442,7 +433,7 @@ def _fit(model, train_set, val_set, config, run_dir, info, state, fail_at_step):
         distances = distances.to(device, non_blocking=True).float()
         no_sync = ddp.no_sync() if info.enabled and not sync else contextlib.nullcontext()
         with no_sync:
-            with _autocast(device, config["amp"]):
+            with autocast(device, amp_dtype(config["amp"])):
                 logits = ddp(**inputs)
             loss = core.loss(logits.float(), distances, weights=weights)
             scaler.scale(loss * scale).backward()

@@ -68,7 +68,8 @@ def parse_args(argv=None):
     parser.add_argument("--variants", default="",
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT] (see "
                         "distancenet_ops.triton.correlation.LAYOUTS, e.g. triton[given]), cuda[nchw] (the NCHW FFMA "
-                        "kernels), cuda[fwd1x3+bwd32] (the one-row forward tile, the 32-channel backward tile)")
+                        "kernels), cuda[fwd2x3+bwd64] (the two-row forward tile and the 64-channel two-row backward "
+                        "tile: the earlier defaults)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -142,6 +143,10 @@ def split_variant(backend):
     return name, variant.rstrip("]") or None
 
 
+# the extension's environment knobs (csrc/cuda/correlation.cu), read on every call
+CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE", "DISTANCENET_OPS_CUDA_BACKWARD_CB")
+
+
 def use_variant(backend):
     """Make the backend's kernels run in its variant (the triton layout) until the next call."""
     name, variant = split_variant(backend)
@@ -149,22 +154,17 @@ def use_variant(backend):
         from distancenet_ops.triton import correlation as triton_correlation
         triton_correlation.LAYOUT = variant or DEFAULT_TRITON_LAYOUT
     if name == "cuda":  # the extension reads these on every call
-        os.environ.pop("DISTANCENET_OPS_CUDA_LAYOUT", None)
-        os.environ.pop("DISTANCENET_OPS_CUDA_FORWARD_TILE", None)
-        os.environ.pop("DISTANCENET_OPS_CUDA_BACKWARD_CB", None)
-        os.environ.pop("DISTANCENET_OPS_CUDA_FORWARD_STAGES", None)
-        for part in filter(None, (variant or "").split("+")):  # e.g. cuda[fwd1x3+bwd32]
+        for knob in CUDA_KNOBS:
+            os.environ.pop(knob, None)
+        for part in filter(None, (variant or "").split("+")):  # e.g. cuda[fwd2x3+bwd64]
             if part in ("nchw", "nhwc"):
                 os.environ["DISTANCENET_OPS_CUDA_LAYOUT"] = part
-            elif part == "fwd1x3":
-                os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = "1x3"
-            elif part in ("bwd32", "bwd128"):
-                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = part[3:]
-            elif part == "fwd3stage":
-                os.environ["DISTANCENET_OPS_CUDA_FORWARD_STAGES"] = "3"
+            elif part == "fwd2x3":
+                os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = "2x3"
+            elif part == "bwd64":
+                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "64"
             else:
-                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, bwd32, bwd128, fwd3stage, "
-                         f"joined by +)")
+                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd2x3, bwd64, joined by +)")
 
 
 def make_forward(backend, shape):

@@ -11,15 +11,13 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_correlation  # noqa: E402
 
-CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE", "DISTANCENET_OPS_CUDA_BACKWARD_CB",
-              "DISTANCENET_OPS_CUDA_FORWARD_STAGES")
+CUDA_KNOBS = bench_correlation.CUDA_KNOBS
 
 
 @pytest.mark.parametrize("backend,expected", [
     ("cuda", {}),
     ("cuda[nchw]", {"DISTANCENET_OPS_CUDA_LAYOUT": "nchw"}),
-    ("cuda[fwd1x3+bwd32]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3", "DISTANCENET_OPS_CUDA_BACKWARD_CB": "32"}),
-    ("cuda[fwd3stage+bwd128]", {"DISTANCENET_OPS_CUDA_FORWARD_STAGES": "3", "DISTANCENET_OPS_CUDA_BACKWARD_CB": "128"}),
+    ("cuda[fwd2x3+bwd64]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x3", "DISTANCENET_OPS_CUDA_BACKWARD_CB": "64"}),
 ])
 def test_cuda_variants_set_exactly_their_knobs(monkeypatch, backend, expected):
     for name in CUDA_KNOBS:
@@ -36,7 +34,7 @@ def test_unknown_cuda_variant_is_refused():
 def test_floor_unit_follows_the_variant():
     import torch
     assert bench_correlation.gpu_unit("cuda", torch.float32, "forward") == "tensor"
-    assert bench_correlation.gpu_unit("cuda[nchw+bwd32]", torch.float32, "forward") == "ffma"
+    assert bench_correlation.gpu_unit("cuda[nchw+bwd64]", torch.float32, "forward") == "ffma"
 
 
 def test_cpu_run_writes_rows_with_speedups(tmp_path, capsys):

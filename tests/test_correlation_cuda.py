@@ -131,53 +131,34 @@ def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
-def test_one_row_forward_tile_matches_float64(monkeypatch, dtype, case):
-    """DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3 (one output row per block, two blocks per SM) gives the 2x3 tile's
-    results within the same bounds."""
+def test_two_row_forward_tile_matches_float64(monkeypatch, dtype, case):
+    """DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3 (two output rows per block, the earlier default) gives the default 1x3
+    tile's results within the same bounds."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", "sliced")
     ref = corr(input1.double(), input2.double(), config)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "1x3")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "2x3")
     out = corr(input1, input2, config)
     assert out.dtype == dtype and out.is_contiguous() and max_error(out, ref) <= dtype_bound(ref, dtype)
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
-@pytest.mark.parametrize("tile", ["2x3", "1x3"])
-@pytest.mark.parametrize("case", list(NHWC_CASES))
-def test_three_stage_forward_matches_float64(monkeypatch, dtype, tile, case):
-    """DISTANCENET_OPS_CUDA_FORWARD_STAGES=3 (two copies in flight) gives the two-stage results within the same
-    bounds, with either tile (the channel counts of the cases end stages partway and leave a single stage)."""
-    shape, config = NHWC_CASES[case]
-    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
-    ref = corr(input1.double(), input2.double(), config)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", tile)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_STAGES", "3")
-    out = corr(input1, input2, config)
-    assert out.dtype == dtype and out.is_contiguous() and max_error(out, ref) <= dtype_bound(ref, dtype)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_STAGES", "4")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_STAGES must be 2 or 3"):
-        corr(input1, input2, config)
 
 
 def test_forward_tile_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "3x1")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_TILE must be 2x3 or 1x3"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_TILE must be 1x3 or 2x3"):
         corr(input1, input2, FLOWNETC)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
-@pytest.mark.parametrize("channels", ["32", "128"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
-def test_other_backward_tiles_match_float64(monkeypatch, dtype, channels, case):
-    """DISTANCENET_OPS_CUDA_BACKWARD_CB=32 (32 gradient channels and two rows per block, two blocks per SM) and 128
-    (one row): both gradients within the 64-channel tile's bounds."""
+def test_64_channel_backward_tile_matches_float64(monkeypatch, dtype, case):
+    """DISTANCENET_OPS_CUDA_BACKWARD_CB=64 (64 gradient channels and two input rows per block, the earlier
+    default): both gradients within the default 128-channel tile's bounds."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
     grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
     refs = grads(input1.double(), input2.double(), config, grad.double())
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "64")
     for got, ref in zip(grads(input1, input2, config, grad), refs):
         assert got.dtype == dtype and got.is_contiguous() and max_error(got, ref) <= dtype_bound(ref, dtype)
 
@@ -185,8 +166,8 @@ def test_other_backward_tiles_match_float64(monkeypatch, dtype, channels, case):
 def test_backward_tile_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     grad = torch.randn(corr(input1, input2, FLOWNETC).shape, device="cuda").to(torch.bfloat16)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "48")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_CB must be 64, 32 or 128"):
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "32")
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_CB must be 128 or 64"):
         grads(input1, input2, FLOWNETC, grad)
 
 

@@ -538,24 +538,16 @@ bool knob_selects(const char* name, const char* default_value, const char* other
   return true;
 }
 
-// DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3: the channels-last forward with one output row per block instead of two
-// (see kMmaNY in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster.
-bool forward_tile_is_1x3() { return knob_selects("DISTANCENET_OPS_CUDA_FORWARD_TILE", "2x3", "1x3"); }
+// DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3: the channels-last forward with two output rows per block instead of one
+// (see kMmaNY in correlation_mma.cuh), the default until the H100 timed both.
+int forward_rows_per_block() {
+  return knob_selects("DISTANCENET_OPS_CUDA_FORWARD_TILE", "1x3", "2x3") ? kMmaNYWide : kMmaNY;
+}
 
-// DISTANCENET_OPS_CUDA_FORWARD_STAGES=3: three cp.async stages in the channels-last forward instead of two (see
-// kNhwcStages in correlation_mma.cuh); opt-in until a GPU benchmark says which is faster.
-int forward_stages() { return knob_selects("DISTANCENET_OPS_CUDA_FORWARD_STAGES", "2", "3") ? 3 : kNhwcStages; }
-
-// DISTANCENET_OPS_CUDA_BACKWARD_CB=32 or 128: the channels-last backward with 32 gradient channels per block (two
-// rows) or 128 (one row) instead of 64 (two rows); see kNhwcBwdCB in correlation_mma.cuh. Opt-in until a GPU
-// benchmark says which is faster.
+// DISTANCENET_OPS_CUDA_BACKWARD_CB=64: the channels-last backward with 64 gradient channels and two input rows per
+// block instead of 128 and one (see kNhwcBwdCB in correlation_mma.cuh), the default until the H100 timed both.
 int backward_channels_per_block() {
-  const char* value = std::getenv("DISTANCENET_OPS_CUDA_BACKWARD_CB");
-  if (value == nullptr || std::strcmp(value, "64") == 0) return kNhwcBwdCB;
-  if (std::strcmp(value, "32") == 0) return 32;
-  TORCH_CHECK(std::strcmp(value, "128") == 0, "DISTANCENET_OPS_CUDA_BACKWARD_CB must be 64, 32 or 128, got '", value,
-              "'");
-  return 128;
+  return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_CB", "128", "64") ? kNhwcBwdCBNarrow : kNhwcBwdCB;
 }
 
 // Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit).
@@ -568,12 +560,9 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
                   cudaStream_t stream) {
   if (!nhwc_applies(input1, g)) return false;
   const int NT = mma_forward_nt(g);
-  const bool one_row = forward_tile_is_1x3();
   NhwcForwardTiling t;
-  const int NY = one_row ? 1 : kMmaNY, smem_limit = int(block_smem_limit(input1));
-  // three stages where they fit in shared memory, else two
-  if (!plan_forward_mma_nhwc(g, NT, NY, kMmaNP, forward_stages(), input1.element_size(), smem_limit, t) &&
-      !plan_forward_mma_nhwc(g, NT, NY, kMmaNP, kNhwcStages, input1.element_size(), smem_limit, t)) {
+  if (!plan_forward_mma_nhwc(g, NT, forward_rows_per_block(), kMmaNP, input1.element_size(),
+                             block_smem_limit(input1), t)) {
     return false;
   }
   // one transposing copy for NCHW inputs (a no-op for channels-last ones)
@@ -596,8 +585,8 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;
   const int CB = backward_channels_per_block();
-  if (!plan_backward_mma_nhwc(g, KS, CB, CB == 128 ? 1 : kNhwcBwdNY, input1.element_size(), block_smem_limit(input1),
-                              t)) {
+  if (!plan_backward_mma_nhwc(g, KS, CB, CB == kNhwcBwdCB ? kNhwcBwdNY : kNhwcBwdNYNarrow, input1.element_size(),
+                              block_smem_limit(input1), t)) {
     return false;
   }
   const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);

@@ -26,11 +26,13 @@
 // (The first tensor-core kernels read NCHW and gathered 2-byte elements with per-element index arithmetic into
 // shared memory; on an H100 they were latency-bound, slower than FFMA in the bf16 forward. These replaced them.)
 
-// Output rows of one class (NY) and vertical displacements (NP) per forward block: 2 x 3 by default. 1 x 3
-// (DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3) halves the accumulators (~60 fp32 registers a thread instead of 120) and
-// the stages (42 KB instead of 61 KB at FlowNetC), so two blocks fit per SM where 2 x 3 runs one (Nsight Compute on
-// the H100: 9.4 % occupancy, latency-bound, L2 11 % busy), at the price of 1.5x the staged f2 rows per pair.
-constexpr int kMmaNY = 2;
+// Output rows of one class (NY) and vertical displacements (NP) per forward block: 1 x 3 by default. Against 2 x 3
+// (DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3) it halves the accumulators (~60 fp32 registers a thread instead of 120)
+// and the stages (42 KB instead of 61 KB at FlowNetC), so two blocks fit per SM where 2 x 3 runs one, at the price
+// of 1.5x the staged f2 rows per pair. On the H100 at FlowNetC, batch 36: float32 2.22 vs 2.57 ms, bfloat16 0.94
+// vs 1.14 ms (benchmarks/results/correlation_gpu_h100_v31.log).
+constexpr int kMmaNY = 1;
+constexpr int kMmaNYWide = 2;
 constexpr int kMmaNP = 3;
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
@@ -113,13 +115,12 @@ int mma_backward_ks(const Geometry& g) {
 // when the caller allowed TF32 for float32 matmuls (torch.set_float32_matmul_precision("high" / "medium")).
 constexpr int kNhwcStageBytes = 64;  // channel bytes of one staged pixel per stage
 constexpr int kNhwcPitch = 80;       // its row pitch in shared memory: 20 words, so 8 rows cover all 32 banks
-// Stages in flight in the forward: 2 by default (this stage's mma work overlaps the next stage's copy); 3
-// (DISTANCENET_OPS_CUDA_FORWARD_STAGES=3) keeps two copies in flight, for when one stage's mma work is shorter than
-// an L2 round trip, at 1.5x the shared memory.
+// Stages in flight in the forward: this stage's mma work overlaps the next stage's copy. (Three stages, two copies
+// in flight, timed the same on the H100: float32 2.58 vs 2.57 ms, bfloat16 1.14 vs 1.14 ms with the 2 x 3 tile.)
 constexpr int kNhwcStages = 2;
 
 struct NhwcForwardTiling {
-  int ny, stages;  // NY and STAGES of the instantiation to launch
+  int ny;  // NY of the instantiation to launch
   int mt, u1, u2, cols, threads;
   int pixels1, pixels;  // staged pixels of f1 (NY rows), of f1 and f2 together (NY + NP - 1 f2 rows)
   int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
@@ -233,12 +234,13 @@ struct NhwcMma {
 };
 
 // (1 x NP asks the compiler for two resident blocks of kMaxThreads: at most 128 registers a thread)
-template <typename scalar_t, int NT, bool kSinglePass, int NY, int NP, int STAGES>
+template <typename scalar_t, int NT, bool kSinglePass, int NY, int NP>
 __global__ void __launch_bounds__(kMaxThreads, NY == 1 ? 2 : 1)
 correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
                              scalar_t* __restrict__ out, Geometry g, NhwcForwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
   using Mma = NhwcMma<scalar_t, kSinglePass>;
+  constexpr int STAGES = kNhwcStages;
   constexpr int ROWS2 = NY + NP - 1;
   constexpr int EPC = 16 / sizeof(scalar_t);           // elements per 16-byte chunk
   constexpr int CC = kNhwcStageBytes / sizeof(scalar_t);  // channels per stage
@@ -412,11 +414,10 @@ bool nhwc_chunks_fit(const at::Tensor& f1, const at::Tensor& f2, const Geometry&
          reinterpret_cast<uintptr_t>(f2.const_data_ptr()) % 16 == 0;
 }
 
-bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, int stages, size_t element_size,
-                           size_t smem_limit, NhwcForwardTiling& t) {
+bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, size_t element_size, size_t smem_limit,
+                           NhwcForwardTiling& t) {
   if (NT == 0 || g.s2 > 8) return false;
   t.ny = NY;
-  t.stages = stages;
   const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
   t.u1 = 16 * t.mt;
@@ -429,7 +430,7 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, int stages
   t.pixels = t.pixels1 + g.s2 * (NY + NP - 1) * t.u2;
   t.stage_bytes = size_t(t.pixels) * kNhwcPitch;
   const size_t band = size_t(NY) * NP * g.D * t.cols * element_size;
-  t.table_offset = std::max(stages * t.stage_bytes, (band + 15) / 16 * 16);
+  t.table_offset = std::max(kNhwcStages * t.stage_bytes, (band + 15) / 16 * 16);
   t.smem = t.table_offset + sizeof(int) * size_t(t.pixels);
   if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.Wo, t.cols);
@@ -445,29 +446,24 @@ bool tf32_allowed() {
   return at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST;
 }
 
-template <int NT, int NY, int NP, int STAGES, typename scalar_t>
+template <int NT, int NY, int NP, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
-  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false, NY, NP, STAGES>;
+  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false, NY, NP>;
   if constexpr (std::is_same_v<scalar_t, float>)
-    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true, NY, NP, STAGES>;
+    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true, NY, NP>;
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
                                                            out.mutable_data_ptr<scalar_t>(), g, t);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// The instantiation a forward tiling names: NT from the band, NY and STAGES from the knobs.
+// The instantiation a forward tiling names: NT from the band, NY from the knob.
 template <int NT, typename scalar_t>
 void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                                      const NhwcForwardTiling& t, cudaStream_t stream) {
-  if (t.ny == 1) {
-    if (t.stages == 3) launch_forward_mma_nhwc<NT, 1, kMmaNP, 3, scalar_t>(f1, f2, out, g, t, stream);
-    else launch_forward_mma_nhwc<NT, 1, kMmaNP, kNhwcStages, scalar_t>(f1, f2, out, g, t, stream);
-  } else {
-    if (t.stages == 3) launch_forward_mma_nhwc<NT, kMmaNY, kMmaNP, 3, scalar_t>(f1, f2, out, g, t, stream);
-    else launch_forward_mma_nhwc<NT, kMmaNY, kMmaNP, kNhwcStages, scalar_t>(f1, f2, out, g, t, stream);
-  }
+  if (t.ny == kMmaNY) launch_forward_mma_nhwc<NT, kMmaNY, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
+  else launch_forward_mma_nhwc<NT, kMmaNYWide, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
 }
 
 // ---- backward on channels-last tensors --------------------------------------------------------------------------
@@ -481,15 +477,15 @@ void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2,
 //    are contiguous: consecutive threads read consecutive addresses (in NCHW each o is another plane);
 //  * float32 runs 3xTF32 (TF32 alone only on opt-in), 16-bit mma.sync m16n8k16; fp32 accumulators, one rounding.
 // Every gradient element is summed by one thread in a fixed order: deterministic.
-constexpr int kNhwcBwdNY = 2;
-// Gradient channels per block: 64 by default. 32 (DISTANCENET_OPS_CUDA_BACKWARD_CB=32) halves the accumulators and
-// the B buffers (float32 at FlowNetC: 91 KB of shared memory instead of 132 KB), so two blocks fit per SM where the
-// 64-channel float32 tile runs one (on the H100 the bf16 backward, two blocks per SM, ran at twice its IPC), at the
-// price of filling each row's bands for twice as many channel tiles.
-// 128 (DISTANCENET_OPS_CUDA_BACKWARD_CB=128) with one input row per block (NY = 1, the same accumulators as 2 x 64)
-// fills each band for half as many channel tiles (the band fill is most of the backward's instructions) at the
-// price of staging each row of the other input for one (row, p) pair instead of two.
-constexpr int kNhwcBwdCB = 64;
+// Gradient channels (CB) and input rows (NY) per block: 128 x 1 by default. Against 64 x 2
+// (DISTANCENET_OPS_CUDA_BACKWARD_CB=64; the same accumulators) each band is filled for half as many channel tiles
+// (the band fill is most of the backward's instructions), at the price of staging each row of the other input for
+// one (row, p) pair instead of two. On the H100 at FlowNetC, batch 36: float32 5.99 vs 6.97 ms, bfloat16 3.01 vs
+// 3.21 ms. (32 x 2, two blocks per SM, was 6.51 / 5.15 ms and is gone.)
+constexpr int kNhwcBwdCB = 128;
+constexpr int kNhwcBwdNY = 1;
+constexpr int kNhwcBwdCBNarrow = 64;
+constexpr int kNhwcBwdNYNarrow = 2;
 constexpr int kBandBatch = 8;  // grad_out loads in flight per thread while the bands are filled
 
 struct NhwcBackwardTiling {
@@ -505,9 +501,8 @@ __device__ __forceinline__ void ldmatrix_x4_trans_bytes(uint32_t (&r)[4], const 
   ldmatrix_x4_trans(r, reinterpret_cast<const uint16_t*>(p));
 }
 
-// (32 channels ask the compiler for two resident blocks of kMaxThreads: at most 128 registers a thread)
 template <typename scalar_t, int KS, bool kGrad2, bool kSinglePass, int CB, int NY>
-__global__ void __launch_bounds__(kMaxThreads, CB * NY <= 64 ? 2 : 1)
+__global__ void __launch_bounds__(kMaxThreads)
 correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
                               scalar_t* __restrict__ out, Geometry g, NhwcBackwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
@@ -751,7 +746,10 @@ template <int KS, typename scalar_t>
 void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                                       at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
                                       const NhwcBackwardTiling& t, cudaStream_t stream) {
-  if (t.cb == 32) launch_backward_mma_nhwc<KS, 32, kNhwcBwdNY, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-  else if (t.cb == 128) launch_backward_mma_nhwc<KS, 128, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-  else launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+  if (t.cb == kNhwcBwdCB) {
+    launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+  } else {
+    launch_backward_mma_nhwc<KS, kNhwcBwdCBNarrow, kNhwcBwdNYNarrow, scalar_t>(grad, f1, f2, grad1, grad2, g, t,
+                                                                              stream);
+  }
 }

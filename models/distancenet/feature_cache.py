@@ -34,8 +34,8 @@ class FrozenFeatureCache:
                              "does not reach a pairwise layer (FlowNetC: conv1..conv3_1 frozen); nothing to cache")
         if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
             raise ValueError(f"FrozenFeatureCache: chunk must be a positive int (pairs per pass), got {chunk!r}")
-        self.device = torch.device(device)
-        self.storage = torch.device(storage) if storage is not None else self.device
+        self.device = _indexed(torch.device(device))
+        self.storage = _indexed(torch.device(storage)) if storage is not None else self.device
         self.dataset, self.window = dataset, dataset.window
         self.flips = (False, True) if dataset.flip_prob > 0 else (False,)
         self.channels_last = encoder.channels_last
@@ -112,8 +112,16 @@ class FrozenFeatureCache:
             pairs, flip = pairs.to(self.storage), flip.to(self.storage)
         out = self.features[flip, pairs]
         if out.device != self.device:
-            out = (out.pin_memory() if self.device.type == "cuda" else out).to(self.device, non_blocking=True)
+            pinned = out.device.type == "cpu" and self.device.type == "cuda"
+            out = (out.pin_memory() if pinned else out).to(self.device, non_blocking=pinned)
         return out.permute(0, 3, 1, 2) if self.channels_last else out
+
+
+def _indexed(device: torch.device) -> torch.device:
+    """'cuda' as the device it stands for now ('cuda:0', ...), so that it compares equal to its tensors' device."""
+    if device.type == "cuda" and device.index is None:
+        return torch.device("cuda", torch.cuda.current_device())
+    return device
 
 
 class FeatureLoader(IndexBatchLoader):

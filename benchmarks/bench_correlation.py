@@ -378,6 +378,10 @@ def device_name(device):
 
 
 def git_sha():
+    """The commit the rows come from: DISTANCENET_GIT_SHA when set (the device machine's copy of the tree keeps an
+    older .git, so device_run.sh callers name the commit), else git describe."""
+    if os.environ.get("DISTANCENET_GIT_SHA"):
+        return os.environ["DISTANCENET_GIT_SHA"]
     try:
         # "-dirty" when the tree has uncommitted changes: the row then names no commit exactly
         return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7"], cwd=ROOT,

@@ -16,7 +16,6 @@ import csv
 import io
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -30,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "models"))  # run f
 
 from distancenet.data import (DeviceWindowLoader, EpochShuffleSampler, WindowDataset, make_loader,  # noqa: E402
                               open_cache, write_cache)
+from bench_correlation import git_sha  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 RESULTS = Path(__file__).resolve().parent / "results" / "loader.csv"
 FIELDS = ["date", "git_sha", "cpu", "cores", "torch", "workers", "batch_size", "sampler", "flip_prob", "window",
@@ -45,14 +45,6 @@ def cpu_model():
     except OSError:
         pass
     return platform.processor() or platform.machine()
-
-
-def git_sha():
-    try:
-        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7"], capture_output=True,
-                              text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def synthesise_cache(out, sequences, frames, size, seed=0):

@@ -6,6 +6,8 @@
 # kernel once with Nsight Compute)
 # Each stage has a timeout (TEST_TIMEOUT, BENCH_TIMEOUT, TRAIN_TIMEOUT seconds) so a call ends inside its limit;
 # BENCH_ARGS / TRAIN_ARGS pass options through. Logs and CSV rows go under $OUT (benchmarks/results/ without it).
+# DISTANCENET_GIT_SHA=<commit> names the commit in the CSV rows: the device machine's copy of the tree keeps an
+# older .git, so git describe there names the wrong one.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-benchmarks/results}
@@ -14,7 +16,7 @@ stages=${*:-tests bench train}
 has() { [[ " $stages " == *" $1 "* ]]; }
 log() { echo "== $(date +%H:%M:%S) $*"; }
 
-log "device"
+log "device (rows stamped ${DISTANCENET_GIT_SHA:-with git describe, which is stale on the device copy})"
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv,noheader
 python3 -c 'import torch, triton; print("torch", torch.__version__, "cuda", torch.version.cuda, "triton", triton.__version__)'
 

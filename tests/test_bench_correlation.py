@@ -46,3 +46,11 @@ def test_cpu_run_writes_rows_with_speedups(tmp_path, capsys):
     assert {row["backend"] for row in rows} == {"torch", "cpu"}
     assert all(row["speedup_vs_torch"] for row in rows)
     assert "MISMATCH" not in capsys.readouterr().out
+
+
+def test_rows_name_the_commit_given(monkeypatch):
+    """The device machine's copy keeps a stale .git: DISTANCENET_GIT_SHA names the commit instead."""
+    monkeypatch.setenv("DISTANCENET_GIT_SHA", "0123abc")
+    assert bench_correlation.git_sha() == "0123abc"
+    monkeypatch.delenv("DISTANCENET_GIT_SHA")
+    assert bench_correlation.git_sha() != "0123abc"

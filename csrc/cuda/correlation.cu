@@ -584,9 +584,8 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   if (!nhwc_applies(input1, g)) return false;
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;
-  const int CB = backward_channels_per_block();
-  if (!plan_backward_mma_nhwc(g, KS, CB, CB == kNhwcBwdCB ? kNhwcBwdNY : kNhwcBwdNYNarrow, input1.element_size(),
-                              block_smem_limit(input1), t)) {
+  if (!plan_backward_mma_nhwc(g, KS, backward_channels_per_block(), input1.element_size(), block_smem_limit(input1),
+                              t)) {
     return false;
   }
   const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);

@@ -489,7 +489,7 @@ constexpr int kNhwcBwdNYNarrow = 2;
 constexpr int kBandBatch = 8;  // grad_out loads in flight per thread while the bands are filled
 
 struct NhwcBackwardTiling {
-  int cb, ny;                                   // CB and NY of the instantiation to launch
+  int cb, ny;                                   // CB and NY of the instantiation to launch (NY follows CB)
   int mt, u2, cols, threads, window;            // window: staged columns of the other input, s2 * u2
   int pitch_b, pitch_a;                         // bytes
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
@@ -689,11 +689,11 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
 #endif
 }
 
-bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, int NY, size_t element_size, size_t smem_limit,
+bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, size_t element_size, size_t smem_limit,
                             NhwcBackwardTiling& t) {
   if (KS == 0 || g.s2 > 8) return false;
   t.cb = CB;
-  t.ny = NY;
+  const int NY = t.ny = CB == kNhwcBwdCB ? kNhwcBwdNY : kNhwcBwdNYNarrow;  // the rows paired with CB
   const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
   t.u2 = 16 * (t.mt - 1) + 16 * KS;

@@ -167,6 +167,21 @@ def use_variant(backend):
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd2x3, bwd64, joined by +)")
 
 
+def report_autotune():
+    """Which candidate block shape the Triton autotuner kept for each kernel, and the next best ones (it re-tunes
+    per dtype, so this is printed after each dtype's rows)."""
+    from distancenet_ops.triton import correlation as triton_correlation
+    for kernel in (triton_correlation._correlation_forward_kernel, triton_correlation._correlation_grad1_kernel,
+                   triton_correlation._correlation_grad2_kernel):
+        timings = getattr(kernel, "configs_timings", None) or {}
+        ranked = sorted(timings.items(), key=lambda item: item[1])[:3]
+        # timings are [median, p20, p80] lists in ms
+        name = getattr(kernel.fn, "__name__", kernel.fn)
+        print(f"    autotune {name}: kept {getattr(kernel, 'best_config', None)}; best of {len(timings)}: "
+              + "; ".join(f"{config} {t[0] if isinstance(t, (list, tuple)) else t:.3f} ms"
+                          for config, t in ranked), flush=True)
+
+
 def make_forward(backend, shape):
     """f(input1, input2) -> the cost volume as that backend computes it."""
     backend = split_variant(backend)[0]
@@ -468,6 +483,8 @@ def main(argv=None):
                                      speedup_vs_peer=ratio(torch_ms, (PEER,) + key, seconds)))
                     print(f"  {backend:>28} {pass_name:<17} {rows[-1]['shape']:<14} {rows[-1]['dtype']:<9}"
                           f" {rows[-1]['median_ms']:>9} ms", flush=True)
+                if split_variant(backend)[0] == "triton":
+                    report_autotune()
     print()
     print_table(rows)
     if args.csv:

@@ -105,6 +105,29 @@ def triton_and_formula(input1, input2, config):
     return out, ref, got, torch.autograd.grad(ref, (a, b), grad.double())
 
 
+CANDIDATE_RUNS = max(len(triton_correlation.FORWARD_CANDIDATES), len(triton_correlation.BACKWARD_CANDIDATES))
+
+
+@needs_triton_here
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("candidate", range(CANDIDATE_RUNS))
+def test_every_autotune_candidate_gives_the_formula(monkeypatch, candidate, dtype):
+    """The autotuner may pick any candidate block shape on the user's GPU, so each one runs here on its own: a shape
+    with several column tiles, window chunks and a partial channel block (C = 40), at FlowNetC's geometry."""
+    forward = triton_correlation.FORWARD_CANDIDATES
+    backward = triton_correlation.BACKWARD_CANDIDATES
+    monkeypatch.setattr(KERNELS[0], "configs", [forward[candidate % len(forward)]])
+    for kernel in KERNELS[1:]:
+        monkeypatch.setattr(kernel, "configs", [backward[candidate % len(backward)]])
+    input1, input2 = make_inputs((1, 40, 5, 70), dtype, DEVICE, "channels_last", requires_grad=True)
+    out, ref, got, want = triton_and_formula(input1, input2, GRAD_CONFIGS["flownetc"])
+    # 16-bit: every output and gradient is rounded once to the input dtype (8 significant bits for bfloat16)
+    relative = 2e-6 if dtype == torch.float32 else 1e-2
+    assert (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+    for g, w in zip(got, want):
+        assert g.dtype == dtype and (g.double() - w).abs().max().item() <= relative * w.abs().max().item()
+
+
 @needs_triton_here
 @pytest.mark.parametrize("layout", triton_correlation.LAYOUTS)
 @pytest.mark.parametrize("memory_format", ["contiguous", "channels_last"])

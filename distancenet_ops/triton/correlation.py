@@ -62,18 +62,24 @@ _BACKWARD_OP = "distancenet_ops::correlation_triton_backward"
 # operation rather than per element, needs to finish in minutes; BLOCK_N = 32 is less than FlowNetC's band of 36
 # window columns, so the tests there go through the window chunking too.
 if INTERPRETED:
-    _FORWARD_CONFIGS = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
-    _BACKWARD_CONFIGS = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
+    FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
+    BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
 else:
-    _FORWARD_CONFIGS = [
+    FORWARD_CANDIDATES = [
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=3),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
         triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=8, num_stages=3),
         triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+        # 16-column tiles in 16-column window chunks: at FlowNetC (48 output columns per class, a band of 21) the
+        # 32-wide tiles above compute 2 x 32 x 64 products per class row for 48 x 21 useful ones (25 %); 16 x 16
+        # chunks compute 3 x 16 x 48 (44 %), for ~1.1x the f2 window loads per output column.
+        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 64}, num_warps=8, num_stages=3),
     ]
-    _BACKWARD_CONFIGS = [
+    BACKWARD_CANDIDATES = [
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 128}, num_warps=8, num_stages=2),
@@ -82,10 +88,17 @@ else:
         # smaller channel tiles (more programs in flight) and a deeper pipeline; the autotuner keeps whichever wins.
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 32}, num_warps=4, num_stages=4),
         triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=4),
+        # 16-column tiles, 16-column window chunks (the forward's reasoning: 44 % of the products in the band, not 25)
+        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 64}, num_warps=4, num_stages=3),
+        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=4, num_stages=3),
+        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_C": 64}, num_warps=4, num_stages=3),
     ]
-    if os.environ.get("DISTANCENET_OPS_TRITON_AUTOTUNE", "1") == "0":
-        # Test runs on a GPU compile each new configuration once instead of once per candidate block shape.
-        _FORWARD_CONFIGS, _BACKWARD_CONFIGS = _FORWARD_CONFIGS[:1], _BACKWARD_CONFIGS[:1]
+# The autotuner times every candidate on a new key; DISTANCENET_OPS_TRITON_AUTOTUNE=0 keeps the first only, so that
+# test runs on a GPU compile each new configuration once instead of once per candidate (tests/test_correlation_triton
+# runs every candidate on its own).
+AUTOTUNE = os.environ.get("DISTANCENET_OPS_TRITON_AUTOTUNE", "1") != "0"
+_FORWARD_CONFIGS = FORWARD_CANDIDATES if AUTOTUNE else FORWARD_CANDIDATES[:1]
+_BACKWARD_CONFIGS = BACKWARD_CANDIDATES if AUTOTUNE else BACKWARD_CANDIDATES[:1]
 # How the kernels see their tensors (the kernels take any strides; this picks what the wrappers hand them):
 #   "nhwc" (default): the inputs and grad_output in channels-last layout, so that each tile column a kernel loads
 #       is one contiguous run of channels (NCHW rows are read at stride s2, wasting half of every sector, and the

@@ -69,7 +69,7 @@ def parse_args(argv=None):
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT] (see "
                         "distancenet_ops.triton.correlation.LAYOUTS, e.g. triton[given]), cuda[nchw] (the NCHW FFMA "
                         "kernels), cuda[fwd2x3+bwd64] (the two-row forward tile and the 64-channel two-row backward "
-                        "tile: the earlier defaults)")
+                        "tile: the earlier defaults), cuda[fwd2x2] (two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -159,12 +159,12 @@ def use_variant(backend):
         for part in filter(None, (variant or "").split("+")):  # e.g. cuda[fwd2x3+bwd64]
             if part in ("nchw", "nhwc"):
                 os.environ["DISTANCENET_OPS_CUDA_LAYOUT"] = part
-            elif part == "fwd2x3":
-                os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = "2x3"
+            elif part in ("fwd2x3", "fwd2x2", "fwd1x3r168"):
+                os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = part[3:]
             elif part == "bwd64":
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "64"
             else:
-                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd2x3, bwd64, joined by +)")
+                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd2x3, fwd2x2, fwd1x3r168, bwd64, joined by +)")
 
 
 def report_autotune():

@@ -18,6 +18,7 @@ CUDA_KNOBS = bench_correlation.CUDA_KNOBS
     ("cuda", {}),
     ("cuda[nchw]", {"DISTANCENET_OPS_CUDA_LAYOUT": "nchw"}),
     ("cuda[fwd2x3+bwd64]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x3", "DISTANCENET_OPS_CUDA_BACKWARD_CB": "64"}),
+    ("cuda[fwd2x2]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x2"}),
 ])
 def test_cuda_variants_set_exactly_their_knobs(monkeypatch, backend, expected):
     for name in CUDA_KNOBS:
@@ -27,8 +28,8 @@ def test_cuda_variants_set_exactly_their_knobs(monkeypatch, backend, expected):
 
 
 def test_unknown_cuda_variant_is_refused():
-    with pytest.raises(SystemExit, match="unknown cuda variant 'fwd2x2'"):
-        bench_correlation.use_variant("cuda[fwd2x2]")
+    with pytest.raises(SystemExit, match="unknown cuda variant 'fwd3x3'"):
+        bench_correlation.use_variant("cuda[fwd3x3]")
 
 
 def test_floor_unit_follows_the_variant():

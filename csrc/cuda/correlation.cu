@@ -538,10 +538,17 @@ bool knob_selects(const char* name, const char* default_value, const char* other
   return true;
 }
 
-// DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3: the channels-last forward with two output rows per block instead of one
-// (see kMmaNY in correlation_mma.cuh), the default until the H100 timed both.
-int forward_rows_per_block() {
-  return knob_selects("DISTANCENET_OPS_CUDA_FORWARD_TILE", "1x3", "2x3") ? kMmaNYWide : kMmaNY;
+// DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3 / 2x2 / 1x3r168: the channels-last forward with two output rows per block
+// (and three or two displacements), or the default one row and three with room for 168 registers instead of 128
+// (see ForwardTile in correlation_mma.cuh).
+ForwardTile forward_tile() {
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_FORWARD_TILE");
+  if (value == nullptr || std::strcmp(value, "1x3") == 0) return kForwardTile;
+  if (std::strcmp(value, "1x3r168") == 0) return kForwardTileRoomy;
+  if (std::strcmp(value, "2x3") == 0) return kForwardTileWide;
+  TORCH_CHECK(std::strcmp(value, "2x2") == 0, "DISTANCENET_OPS_CUDA_FORWARD_TILE must be 1x3, 1x3r168, 2x3 or 2x2, "
+              "got '", value, "'");
+  return kForwardTileSquare;
 }
 
 // DISTANCENET_OPS_CUDA_BACKWARD_CB=64: the channels-last backward with 64 gradient channels and two input rows per
@@ -561,8 +568,7 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   if (!nhwc_applies(input1, g)) return false;
   const int NT = mma_forward_nt(g);
   NhwcForwardTiling t;
-  if (!plan_forward_mma_nhwc(g, NT, forward_rows_per_block(), kMmaNP, input1.element_size(),
-                             block_smem_limit(input1), t)) {
+  if (!plan_forward_mma_nhwc(g, NT, forward_tile(), input1.element_size(), block_smem_limit(input1), t)) {
     return false;
   }
   // one transposing copy for NCHW inputs (a no-op for channels-last ones)

@@ -31,9 +31,19 @@
 // and the stages (42 KB instead of 61 KB at FlowNetC), so two blocks fit per SM where 2 x 3 runs one, at the price
 // of 1.5x the staged f2 rows per pair. On the H100 at FlowNetC, batch 36: float32 2.22 vs 2.57 ms, bfloat16 0.94
 // vs 1.14 ms (benchmarks/results/correlation_gpu_h100_v31.log).
-constexpr int kMmaNY = 1;
-constexpr int kMmaNYWide = 2;
-constexpr int kMmaNP = 3;
+// DISTANCENET_OPS_CUDA_FORWARD_TILE=2x2 (80 accumulators, 50 KB stages at FlowNetC: still two blocks per SM) stages
+// 3 f2 rows for 4 (y, p) pairs instead of 3 for 3: 25 % fewer staged bytes than 1 x 3, which moves ~2 GB (bf16)
+// and ~4 GB (float32) from L2 at FlowNetC, batch 36.
+// Registers (maxnreg; 0: two blocks of kMaxThreads, at most 128): 1 x 3 in float32 spills 64 bytes at 128 (ptxas,
+// sm_90; 40 at 168), 2 x 2 needs more; both may take 168, which still fits two blocks of FlowNetC's 192 threads per
+// SM (DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3r168 for the one-row tile).
+struct ForwardTile {
+  int ny, np, maxnreg;
+};
+constexpr ForwardTile kForwardTile{1, 3, 0};
+constexpr ForwardTile kForwardTileRoomy{1, 3, 168};
+constexpr ForwardTile kForwardTileWide{2, 3, 0};
+constexpr ForwardTile kForwardTileSquare{2, 2, 168};
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
@@ -120,7 +130,7 @@ constexpr int kNhwcPitch = 80;       // its row pitch in shared memory: 20 words
 constexpr int kNhwcStages = 2;
 
 struct NhwcForwardTiling {
-  int ny;  // NY of the instantiation to launch
+  ForwardTile tile;  // the instantiation to launch
   int mt, u1, u2, cols, threads;
   int pixels1, pixels;  // staged pixels of f1 (NY rows), of f1 and f2 together (NY + NP - 1 f2 rows)
   int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
@@ -233,9 +243,16 @@ struct NhwcMma {
   }
 };
 
-// (1 x NP asks the compiler for two resident blocks of kMaxThreads: at most 128 registers a thread)
-template <typename scalar_t, int NT, bool kSinglePass, int NY, int NP>
-__global__ void __launch_bounds__(kMaxThreads, NY == 1 ? 2 : 1)
+// Registers: MAXNREG = 0 with at most 3 (y, p) pairs asks for two resident blocks of kMaxThreads (at most 128
+// registers a thread); 2 x 3 (120 accumulators) runs one block; MAXNREG caps the registers instead (see ForwardTile).
+#if defined(__CUDACC_VER_MAJOR__) && (__CUDACC_VER_MAJOR__ > 12 || (__CUDACC_VER_MAJOR__ == 12 && __CUDACC_VER_MINOR__ >= 4))
+#define DISTANCENET_MAXNREG(n) __maxnreg__(n)
+#else
+#define DISTANCENET_MAXNREG(n)  // older nvcc: the 2 x 2 tile then runs one block per SM, or spills
+#endif
+template <typename scalar_t, int NT, bool kSinglePass, int NY, int NP, int MAXNREG>
+__global__ void __launch_bounds__(kMaxThreads, MAXNREG == 0 && NY * NP <= 3 ? 2 : 1)
+    DISTANCENET_MAXNREG(MAXNREG == 0 ? 255 : MAXNREG)
 correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
                              scalar_t* __restrict__ out, Geometry g, NhwcForwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
@@ -414,10 +431,11 @@ bool nhwc_chunks_fit(const at::Tensor& f1, const at::Tensor& f2, const Geometry&
          reinterpret_cast<uintptr_t>(f2.const_data_ptr()) % 16 == 0;
 }
 
-bool plan_forward_mma_nhwc(const Geometry& g, int NT, int NY, int NP, size_t element_size, size_t smem_limit,
+bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t element_size, size_t smem_limit,
                            NhwcForwardTiling& t) {
   if (NT == 0 || g.s2 > 8) return false;
-  t.ny = NY;
+  const int NY = tile.ny, NP = tile.np;
+  t.tile = tile;
   const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
   t.u1 = 16 * t.mt;
@@ -446,24 +464,30 @@ bool tf32_allowed() {
   return at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST;
 }
 
-template <int NT, int NY, int NP, typename scalar_t>
+template <int NT, int NY, int NP, int MAXNREG, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
-  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false, NY, NP>;
+  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false, NY, NP, MAXNREG>;
   if constexpr (std::is_same_v<scalar_t, float>)
-    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true, NY, NP>;
+    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true, NY, NP, MAXNREG>;
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
                                                            out.mutable_data_ptr<scalar_t>(), g, t);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// The instantiation a forward tiling names: NT from the band, NY from the knob.
+// The instantiation a forward tiling names: NT from the band, NY x NP from the knob.
 template <int NT, typename scalar_t>
 void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                                      const NhwcForwardTiling& t, cudaStream_t stream) {
-  if (t.ny == kMmaNY) launch_forward_mma_nhwc<NT, kMmaNY, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
-  else launch_forward_mma_nhwc<NT, kMmaNYWide, kMmaNP, scalar_t>(f1, f2, out, g, t, stream);
+  const auto is = [&](const ForwardTile& o) {
+    return t.tile.ny == o.ny && t.tile.np == o.np && t.tile.maxnreg == o.maxnreg;
+  };
+  constexpr ForwardTile a = kForwardTile, b = kForwardTileRoomy, c = kForwardTileWide, d = kForwardTileSquare;
+  if (is(a)) launch_forward_mma_nhwc<NT, a.ny, a.np, a.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
+  else if (is(b)) launch_forward_mma_nhwc<NT, b.ny, b.np, b.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
+  else if (is(c)) launch_forward_mma_nhwc<NT, c.ny, c.np, c.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
+  else launch_forward_mma_nhwc<NT, d.ny, d.np, d.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
 }
 
 // ---- backward on channels-last tensors --------------------------------------------------------------------------

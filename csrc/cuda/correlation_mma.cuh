@@ -195,40 +195,28 @@ __device__ __forceinline__ void mma_1688_tf32(float (&d)[4], const uint32_t (&a)
 template <typename scalar_t, bool kSinglePass>
 struct NhwcMma {
   static constexpr bool kFloat = std::is_same_v<scalar_t, float>;
-  // A operand as loaded (raw bits) and, for float32, split
-  struct A {
-    uint32_t hi[4], lo[4];
+  // An operand fragment (A: 4 registers, B: 2) as loaded (raw bits) and, for float32, split into TF32 hi and lo
+  template <int N>
+  struct Fragment {
+    uint32_t hi[N], lo[N];
   };
-  __device__ __forceinline__ static void split_a(const uint32_t (&raw)[4], A& a) {
+  using A = Fragment<4>;
+  using B = Fragment<2>;
+  // split once per load: a B fragment is reused by every A it meets
+  template <int N>
+  __device__ __forceinline__ static Fragment<N> split(const uint32_t* raw) {
+    Fragment<N> f;
 #pragma unroll
-    for (int r = 0; r < 4; ++r) {
+    for (int r = 0; r < N; ++r) {
       if constexpr (kFloat) {
         const float x = __uint_as_float(raw[r]);
-        a.hi[r] = to_tf32(x);
-        a.lo[r] = kSinglePass ? 0u : to_tf32(x - __uint_as_float(a.hi[r]));
+        f.hi[r] = to_tf32(x);
+        f.lo[r] = kSinglePass ? 0u : to_tf32(x - __uint_as_float(f.hi[r]));
       } else {
-        a.hi[r] = raw[r];
+        f.hi[r] = raw[r];
       }
     }
-  }
-  // B operand (two registers) as loaded and, for float32, split; split once per load, reused by every A it meets
-  struct B {
-    uint32_t hi[2], lo[2];
-  };
-  __device__ __forceinline__ static B split_b(uint32_t b0, uint32_t b1) {
-    B b;
-    const uint32_t raw[2] = {b0, b1};
-#pragma unroll
-    for (int r = 0; r < 2; ++r) {
-      if constexpr (kFloat) {
-        const float x = __uint_as_float(raw[r]);
-        b.hi[r] = to_tf32(x);
-        b.lo[r] = kSinglePass ? 0u : to_tf32(x - __uint_as_float(b.hi[r]));
-      } else {
-        b.hi[r] = raw[r];
-      }
-    }
-    return b;
+    return f;
   }
   __device__ __forceinline__ static void mma(float (&d)[4], const A& a, const B& b) {
     if constexpr (kFloat) {
@@ -357,7 +345,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
         for (int j = 0; j < NY; ++j) {
           uint32_t raw[4];
           ldmatrix_x4_bytes(raw, f1s + (size_t(j * s2 + q) * t.u1 + 16 * mt + a_unit) * kNhwcPitch + 32 * ks + a_byte);
-          Mma::split_a(raw, a[j]);
+          a[j] = Mma::template split<4>(raw);
         }
 #pragma unroll
         for (int m = 0; m < ROWS2; ++m) {
@@ -374,7 +362,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
               bq[1] = b2[1];
               bq[2] = bq[3] = 0;
             }
-            const typename Mma::B b_n = Mma::split_b(bq[0], bq[1]), b_n1 = Mma::split_b(bq[2], bq[3]);
+            const typename Mma::B b_n = Mma::template split<2>(bq), b_n1 = Mma::template split<2>(bq + 2);
 #pragma unroll
             for (int j = 0; j < NY; ++j) {
               const int pl = m - j;  // f2 row m pairs output row j with displacement p0 + m - j
@@ -658,7 +646,7 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
           for (int j = 0; j < NY; ++j) {
             uint32_t raw[4];
             ldmatrix_x4_bytes(raw, as + (size_t((j * a_tiles + mt * s2 + q) * 16 + a_row)) * t.pitch_a + kbyte + a_byte);
-            Mma::split_a(raw, a[j]);
+            a[j] = Mma::template split<4>(raw);
           }
 #pragma unroll
           for (int n = 0; n < CB / 8; n += 2) {
@@ -674,7 +662,7 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
               ldmatrix_x4_trans_bytes(bq, bs + size_t(16 * ks + b_krow) * t.pitch_b +
                                               size_t(8 * (n + b_ntile)) * sizeof(scalar_t));
             }
-            const typename Mma::B b_n = Mma::split_b(bq[0], bq[1]), b_n1 = Mma::split_b(bq[2], bq[3]);
+            const typename Mma::B b_n = Mma::template split<2>(bq), b_n1 = Mma::template split<2>(bq + 2);
 #pragma unroll
             for (int j = 0; j < NY; ++j) {
               Mma::mma(acc[j][n], a[j], b_n);

@@ -49,9 +49,10 @@ def gpu_unit(backend, dtype, pass_name):
 
 
 try:
+    from distancenet_ops.triton.correlation import F32_MODE as DEFAULT_TRITON_F32
     from distancenet_ops.triton.correlation import LAYOUT as DEFAULT_TRITON_LAYOUT
 except ImportError:  # no triton installed
-    DEFAULT_TRITON_LAYOUT = None
+    DEFAULT_TRITON_LAYOUT = DEFAULT_TRITON_F32 = None
 
 
 def parse_args(argv=None):
@@ -66,8 +67,9 @@ def parse_args(argv=None):
                         help=f"comma-separated (default: every available one, and {PEER} if importable)")
     parser.add_argument("--repeats", type=int, default=None, help="timed repetitions (default: cpu 15, cuda 100)")
     parser.add_argument("--variants", default="",
-                        help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT] (see "
-                        "distancenet_ops.triton.correlation.LAYOUTS, e.g. triton[given]), cuda[nchw] (the NCHW FFMA "
+                        help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT+F32] (see "
+                        "distancenet_ops.triton.correlation.LAYOUTS and F32_MODES, e.g. triton[given], "
+                        "triton[presplit]), cuda[nchw] (the NCHW FFMA "
                         "kernels), cuda[fwd2x3+bwd64] (the two-row forward tile and the 64-channel two-row backward "
                         "tile: the earlier defaults), cuda[fwd2x2] (two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
@@ -150,9 +152,17 @@ CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE"
 def use_variant(backend):
     """Make the backend's kernels run in its variant (the triton layout) until the next call."""
     name, variant = split_variant(backend)
-    if name == "triton":
+    if name == "triton":  # e.g. triton[given], triton[presplit], triton[given+presplit]
         from distancenet_ops.triton import correlation as triton_correlation
-        triton_correlation.LAYOUT = variant or DEFAULT_TRITON_LAYOUT
+        triton_correlation.LAYOUT, triton_correlation.F32_MODE = DEFAULT_TRITON_LAYOUT, DEFAULT_TRITON_F32
+        for part in filter(None, (variant or "").split("+")):
+            if part in triton_correlation.LAYOUTS:
+                triton_correlation.LAYOUT = part
+            elif part in triton_correlation.F32_MODES:
+                triton_correlation.F32_MODE = part
+            else:
+                sys.exit(f"--variants: unknown triton variant {part!r} (a layout of {triton_correlation.LAYOUTS} "
+                         f"or a float32 mode of {triton_correlation.F32_MODES}, joined by +)")
     if name == "cuda":  # the extension reads these on every call
         for knob in CUDA_KNOBS:
             os.environ.pop(knob, None)

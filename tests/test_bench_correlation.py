@@ -55,3 +55,15 @@ def test_rows_name_the_commit_given(monkeypatch):
     assert bench_correlation.git_sha() == "0123abc"
     monkeypatch.delenv("DISTANCENET_GIT_SHA")
     assert bench_correlation.git_sha() != "0123abc"
+
+
+def test_triton_variants_set_layout_and_float32_mode(monkeypatch):
+    triton_correlation = pytest.importorskip("distancenet_ops.triton.correlation")
+    monkeypatch.setattr(triton_correlation, "LAYOUT", "left over")
+    monkeypatch.setattr(triton_correlation, "F32_MODE", "left over")
+    bench_correlation.use_variant("triton[given+presplit]")
+    assert (triton_correlation.LAYOUT, triton_correlation.F32_MODE) == ("given", "presplit")
+    bench_correlation.use_variant("triton")
+    assert (triton_correlation.LAYOUT, triton_correlation.F32_MODE) == ("nhwc", "tf32x3")
+    with pytest.raises(SystemExit, match="unknown triton variant 'nchw'"):
+        bench_correlation.use_variant("triton[nchw]")

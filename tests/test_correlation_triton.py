@@ -105,6 +105,44 @@ def triton_and_formula(input1, input2, config):
     return out, ref, got, torch.autograd.grad(ref, (a, b), grad.double())
 
 
+@needs_triton_here
+@pytest.mark.parametrize("layout", ["given", "nhwc"])
+@pytest.mark.parametrize("config_name", list(GRAD_CONFIGS))
+def test_presplit_float32_matches_the_float64_formula(monkeypatch, config_name, layout):
+    """DISTANCENET_OPS_TRITON_F32=presplit (the inputs split into TF32 high parts and rests before the kernels):
+    output and both gradients at float32-level error, whatever layout the kernels are handed."""
+    monkeypatch.setattr(triton_correlation, "F32_MODE", "presplit")
+    monkeypatch.setattr(triton_correlation, "LAYOUT", layout)
+    assert triton_correlation.dot_precision(torch.float32) == "presplit"
+    config = GRAD_CONFIGS[config_name]
+    k, d, _, _, pad = config
+    grow = 2 * max(0, d + (k - 1) // 2 - pad)
+    input1, input2 = make_inputs((2, 3, 5 + grow, 9 + grow), torch.float32, DEVICE, "sliced", requires_grad=True)
+    out, ref, got, want = triton_and_formula(input1, input2, config)
+    assert (out.double() - ref).abs().max().item() <= 2e-6 * ref.abs().max().item()
+    for g, w in zip(got, want):
+        assert (g.double() - w).abs().max().item() <= 2e-6 * w.abs().max().item()
+
+
+def test_split_tf32_parts_add_up_and_the_high_part_is_tf32():
+    x = torch.randn(2, 5, 3, 7, device=DEVICE) * torch.logspace(-20, 20, 7, device=DEVICE)
+    if not RUNS_HERE:
+        pytest.skip("the split kernel needs a GPU or TRITON_INTERPRET=1")
+    high, low = triton_correlation._split_tf32(x)
+    assert high.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(high + low, x)  # exact: low is the float32 rest
+    assert torch.equal(high.view(torch.int32) & 0x1FFF, torch.zeros_like(high, dtype=torch.int32))
+    assert (low.abs() <= x.abs() * 2.0 ** -11).all()  # rounded to nearest, not truncated
+
+
+def test_f32_knob_rejects_unknown_values():
+    import subprocess
+    import sys
+    result = subprocess.run([sys.executable, "-c", "import distancenet_ops.triton.correlation"],
+                            env={**os.environ, "DISTANCENET_OPS_TRITON_F32": "tf32x9"}, capture_output=True, text=True)
+    assert result.returncode != 0 and "DISTANCENET_OPS_TRITON_F32 must be one of" in result.stderr
+
+
 CANDIDATE_RUNS = max(len(triton_correlation.FORWARD_CANDIDATES), len(triton_correlation.BACKWARD_CANDIDATES))
 
 

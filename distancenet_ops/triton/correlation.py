@@ -29,7 +29,8 @@ Precision: float32 inputs use tl.dot(input_precision="tf32x3") by default: three
 (hi*hi + hi*lo + lo*hi), which keeps float32-level error (~1e-6 relative, what the tests and the `cuda` backend
 give) while still running on tensor cores; plain "tf32" (10-bit mantissa, ~1e-3 relative error, about 3x faster)
 is used only when the caller opted into it with torch.set_float32_matmul_precision("high" or "medium"), the same
-switch that lets torch.matmul use TF32. 16-bit inputs use native bf16/fp16 dots with float32 accumulation; every
+switch that lets torch.matmul use TF32. (DISTANCENET_OPS_TRITON_F32=presplit splits the inputs once before the
+kernels instead of every operand tile inside them; see F32_MODES.) 16-bit inputs use native bf16/fp16 dots with float32 accumulation; every
 output and gradient is rounded once to the input dtype. float64 is not supported (Triton's dots stop at float32):
 it raises and names the `cuda` and `torch` backends.
 
@@ -113,6 +114,16 @@ LAYOUTS = ("given", "nhwc", "nhwc-all")
 LAYOUT = os.environ.get("DISTANCENET_OPS_TRITON_LAYOUT", "nhwc")
 if LAYOUT not in LAYOUTS:
     raise ValueError(f"DISTANCENET_OPS_TRITON_LAYOUT must be one of {LAYOUTS}, got {LAYOUT!r}")
+# How float32 reaches float32 accuracy on TF32 tensor cores (both three TF32 products per multiply-add):
+#   "tf32x3" (default): tl.dot(input_precision="tf32x3"), which splits both operands into high and low parts inside
+#       the kernel on every k-step, on their way from shared memory to the tensor cores;
+#   "presplit": one pass over each input writes its TF32 high part and the float32 rest (channels-last, 2x the
+#       input's bytes, freed after the call), and the kernels load both and run three plain TF32 dots, so the
+#       operands go straight from memory to the tensor cores; the gathered grad_out band is split in registers.
+F32_MODES = ("tf32x3", "presplit")
+F32_MODE = os.environ.get("DISTANCENET_OPS_TRITON_F32", "tf32x3")
+if F32_MODE not in F32_MODES:
+    raise ValueError(f"DISTANCENET_OPS_TRITON_F32 must be one of {F32_MODES}, got {F32_MODE!r}")
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
 _TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2"]
 _SIZE_ARGS = ["C", "H", "W", "Ho", "Wo"]
@@ -121,7 +132,7 @@ _SIZE_ARGS = ["C", "H", "W", "Ho", "Wo"]
 @triton.autotune(configs=_FORWARD_CONFIGS, key=_TUNE_KEY)
 @triton.jit(do_not_specialize=_SIZE_ARGS)
 def _correlation_forward_kernel(
-        f1_ptr, f2_ptr, out_ptr, scale,
+        f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, out_ptr, scale,
         C, H, W, Ho, Wo,
         s1b, s1c, s1h, s1w, s2b, s2c, s2h, s2w, sob, soc, soh, sow,
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
@@ -156,21 +167,54 @@ def _correlation_forward_kernel(
                     # broadcast scalar boolean to int32, which its masked loads reject
                     ok1 = tl.where(row1_ok, x_ok & (cols1 >= 0) & (cols1 < W), False)
                     ok2 = row2_ok & (cols2 >= 0) & (cols2 < W)
-                    a_ptrs = f1_base + row1.to(tl.int64) * s1h + kk[:, None] * s1c + cols1[None, :] * s1w
-                    b_ptrs = f2_base + (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None] + kk[None, :] * s2c
+                    a_offsets = row1.to(tl.int64) * s1h + kk[:, None] * s1c + cols1[None, :] * s1w
+                    b_offsets = (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None] + kk[None, :] * s2c
                     for c0 in range(0, C, BLOCK_K):
-                        c_ok = (c0 + kk) < C
-                        a = tl.load(a_ptrs, mask=c_ok[:, None] & ok1[None, :], other=0.0)
-                        bt = tl.load(b_ptrs, mask=c_ok[None, :] & ok2[:, None], other=0.0)
-                        acc = _dot(bt, a, acc, PRECISION)
-                        a_ptrs += BLOCK_K * s1c
-                        b_ptrs += BLOCK_K * s2c
+                        a_mask = ((c0 + kk) < C)[:, None] & ok1[None, :]
+                        b_mask = ((c0 + kk) < C)[None, :] & ok2[:, None]
+                        a = tl.load(f1_base + a_offsets, mask=a_mask, other=0.0)
+                        bt = tl.load(f2_base + b_offsets, mask=b_mask, other=0.0)
+                        if PRECISION == "presplit":  # f1 / f2 hold the TF32 high parts, f1lo / f2lo the rest
+                            a_lo = tl.load(f1lo_ptr + b.to(tl.int64) * s1b + a_offsets, mask=a_mask, other=0.0)
+                            bt_lo = tl.load(f2lo_ptr + b.to(tl.int64) * s2b + b_offsets, mask=b_mask, other=0.0)
+                            acc = _dot3(bt, bt_lo, a, a_lo, acc)
+                        else:
+                            acc = _dot(bt, a, acc, PRECISION)
+                        a_offsets += BLOCK_K * s1c
+                        b_offsets += BLOCK_K * s2c
             # keep the band: o + R = m - h*i in [0, D), channel p_idx * D + (m - h*i)
             band = m[:, None] - HSTEP * i[None, :]
             keep = (band >= 0) & (band < D) & x_ok[None, :] & p_ok[:, None]
             channel = (p_idx[:, None] * D + band).to(tl.int64)
             tl.store(out_base + channel * soc + x[None, :] * sow, (acc * scale).to(out_ptr.dtype.element_ty),
                      mask=keep)
+
+
+@triton.jit
+def _tf32_high(x):
+    """x rounded to TF32 (10 mantissa bits, to nearest on the magnitude): exact on the tensor cores."""
+    bits = x.to(tl.uint32, bitcast=True)
+    return ((bits + 0x1000) & 0xFFFFE000).to(tl.float32, bitcast=True)
+
+
+@triton.jit
+def _split_kernel(x_ptr, high_ptr, low_ptr, n, BLOCK: tl.constexpr):
+    """high = x rounded to TF32, low = x - high (exact in float32), over n contiguous elements."""
+    offsets = tl.program_id(0).to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
+    ok = offsets < n
+    x = tl.load(x_ptr + offsets, mask=ok, other=0.0)
+    high = _tf32_high(x)
+    tl.store(high_ptr + offsets, high, mask=ok)
+    tl.store(low_ptr + offsets, x - high, mask=ok)
+
+
+@triton.jit
+def _dot3(a, a_lo, b, b_lo, acc):
+    """acc + a @ b for float32 a = a + a_lo and b = b + b_lo split into TF32 high parts and float32 rests: three
+    TF32 products (the small terms first; lo x lo, ~2^-22 relative, dropped), each operand straight from memory."""
+    acc = tl.dot(a_lo, b, acc, input_precision="tf32")
+    acc = tl.dot(a, b_lo, acc, input_precision="tf32")
+    return tl.dot(a, b, acc, input_precision="tf32")
 
 
 @triton.jit
@@ -217,7 +261,7 @@ def _store_gradient_tile(ptr, values, b, row, cols, cc, c_ok, W, sxb, sxc, sxh, 
 @triton.autotune(configs=_BACKWARD_CONFIGS, key=_TUNE_KEY)
 @triton.jit(do_not_specialize=_SIZE_ARGS)
 def _correlation_grad1_kernel(
-        go_ptr, f2_ptr, g1_ptr, scale,
+        go_ptr, f2_ptr, f2lo_ptr, g1_ptr, scale,
         C, H, W, Ho, Wo,
         sgb, sgc, sgh, sgw, s2b, s2c, s2h, s2w, sxb, sxc, sxh, sxw,
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
@@ -229,7 +273,7 @@ def _correlation_grad1_kernel(
     b, row, first_col, i, cols, cc, c_ok = _gradient_tile(H, C, S2, BLOCK_X, BLOCK_C)
     r = tl.arange(0, BLOCK_P * BLOCK_N)
     SPAN = BLOCK_X - 1 + D
-    f2_base = f2_ptr + b.to(tl.int64) * s2b + cc.to(tl.int64)[:, None] * s2c
+    f2_offset = b.to(tl.int64) * s2b + cc.to(tl.int64)[:, None] * s2c
     go_base = go_ptr + b.to(tl.int64) * sgb
     acc = tl.zeros((BLOCK_C, BLOCK_X), dtype=tl.float32)
     for j in range(KSIZE):
@@ -251,19 +295,24 @@ def _correlation_grad1_kernel(
                     p_idx = p0 + r // BLOCK_N
                     row2 = row + (p_idx - R) * S2
                     ok2 = (p_idx < D) & (row2 >= 0) & (row2 < H) & cols2_ok
-                    f2 = tl.load(f2_base + (row2.to(tl.int64) * s2h + cols2 * s2w)[None, :],
-                                 mask=c_ok[:, None] & ok2[None, :], other=0.0)
+                    offsets = f2_offset + (row2.to(tl.int64) * s2h + cols2 * s2w)[None, :]
+                    f2 = tl.load(f2_ptr + offsets, mask=c_ok[:, None] & ok2[None, :], other=0.0)
                     channel = (p_idx[:, None] * D + band).to(tl.int64)
                     g = tl.load(go_base + channel * sgc + y.to(tl.int64) * sgh + x[None, :] * sgw,
                                 mask=in_band & (p_idx < D)[:, None], other=0.0)
-                    acc = _dot(f2, g.to(f2.dtype), acc, PRECISION)
+                    if PRECISION == "presplit":
+                        f2_lo = tl.load(f2lo_ptr + offsets, mask=c_ok[:, None] & ok2[None, :], other=0.0)
+                        g_high = _tf32_high(g)
+                        acc = _dot3(f2, f2_lo, g_high, g - g_high, acc)
+                    else:
+                        acc = _dot(f2, g.to(f2.dtype), acc, PRECISION)
     _store_gradient_tile(g1_ptr, acc * scale, b, row, cols, cc, c_ok, W, sxb, sxc, sxh, sxw)
 
 
 @triton.autotune(configs=_BACKWARD_CONFIGS, key=_TUNE_KEY)
 @triton.jit(do_not_specialize=_SIZE_ARGS)
 def _correlation_grad2_kernel(
-        go_ptr, f1_ptr, g2_ptr, scale,
+        go_ptr, f1_ptr, f1lo_ptr, g2_ptr, scale,
         C, H, W, Ho, Wo,
         sgb, sgc, sgh, sgw, s1b, s1c, s1h, s1w, sxb, sxc, sxh, sxw,
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
@@ -275,7 +324,7 @@ def _correlation_grad2_kernel(
     b, row, first_col, i, cols, cc, c_ok = _gradient_tile(H, C, S2, BLOCK_X, BLOCK_C)
     r = tl.arange(0, BLOCK_P * BLOCK_N)
     SPAN = BLOCK_X - 1 + D
-    f1_base = f1_ptr + b.to(tl.int64) * s1b + cc.to(tl.int64)[:, None] * s1c
+    f1_offset = b.to(tl.int64) * s1b + cc.to(tl.int64)[:, None] * s1c
     go_base = go_ptr + b.to(tl.int64) * sgb
     acc = tl.zeros((BLOCK_C, BLOCK_X), dtype=tl.float32)
     for j in range(KSIZE):
@@ -296,12 +345,18 @@ def _correlation_grad2_kernel(
                     y_num = row1 + PAD - DISP - j  # the output row whose patch row j is row1, if any
                     y = tl.maximum(y_num, 0) // S1
                     y_ok = row1_ok & (y_num >= 0) & (y_num % S1 == 0) & (y < Ho)
-                    f1 = tl.load(f1_base + (row1.to(tl.int64) * s1h + cols1 * s1w)[None, :],
-                                 mask=c_ok[:, None] & (row1_ok & cols1_ok)[None, :], other=0.0)
+                    offsets = f1_offset + (row1.to(tl.int64) * s1h + cols1 * s1w)[None, :]
+                    f1_mask = c_ok[:, None] & (row1_ok & cols1_ok)[None, :]
+                    f1 = tl.load(f1_ptr + offsets, mask=f1_mask, other=0.0)
                     channel = (p_idx[:, None] * D + (2 * R - band)).to(tl.int64)
                     g = tl.load(go_base + channel * sgc + (y.to(tl.int64) * sgh + x * sgw)[:, None],
                                 mask=in_band & (y_ok & x_ok)[:, None], other=0.0)
-                    acc = _dot(f1, g.to(f1.dtype), acc, PRECISION)
+                    if PRECISION == "presplit":
+                        f1_lo = tl.load(f1lo_ptr + offsets, mask=f1_mask, other=0.0)
+                        g_high = _tf32_high(g)
+                        acc = _dot3(f1, f1_lo, g_high, g - g_high, acc)
+                    else:
+                        acc = _dot(f1, g.to(f1.dtype), acc, PRECISION)
     _store_gradient_tile(g2_ptr, acc * scale, b, row, cols, cc, c_ok, W, sxb, sxc, sxh, sxw)
 
 
@@ -311,7 +366,23 @@ def dot_precision(dtype: torch.dtype) -> str:
         return "upcast"  # Triton's interpreter (3.9) computes bf16 dots wrongly; exact float32 products instead
     if dtype != torch.float32:
         return "native"
-    return "tf32x3" if torch.get_float32_matmul_precision() == "highest" else "tf32"
+    if torch.get_float32_matmul_precision() != "highest":
+        return "tf32"
+    return "presplit" if F32_MODE == "presplit" else "tf32x3"
+
+
+_SPLIT_BLOCK = 1024
+
+
+def _split_tf32(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(TF32 high part, float32 rest) of a float32 tensor, both channels-last: the operands of "presplit"."""
+    tensor = _channels_last(tensor)
+    high, low = torch.empty_like(tensor), torch.empty_like(tensor)
+    if tensor.numel() and _launches(tensor):
+        with _device_guard(tensor):
+            wrap_triton(_split_kernel)[(triton.cdiv(tensor.numel(), _SPLIT_BLOCK),)](
+                tensor, high, low, tensor.numel(), BLOCK=_SPLIT_BLOCK)
+    return high, low
 
 
 def _check_supported(input1: torch.Tensor, input2: torch.Tensor) -> None:
@@ -374,8 +445,12 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     if out.numel() == 0:
         return out  # no launch with an empty grid
     geometry, step, h_step = _geometry(params)
+    precision = dot_precision(input1.dtype)
     if LAYOUT != "given":
         input1, input2 = _channels_last(input1), _channels_last(input2)
+    low1, low2 = input1, input2  # read only by "presplit"
+    if precision == "presplit":
+        (input1, low1), (input2, low2) = _split_tf32(input1), _split_tf32(input2)
     target = out.contiguous(memory_format=torch.channels_last) if LAYOUT == "nhwc-all" else out
 
     def grid(meta):
@@ -385,9 +460,9 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
         return out
     with _device_guard(input1):
         wrap_triton(_correlation_forward_kernel)[grid](
-            input1, input2, target, 1.0 / (kernel_size ** 2 * channels),
+            input1, input2, low1, low2, target, 1.0 / (kernel_size ** 2 * channels),
             channels, height, width, out_h, out_w, *input1.stride(), *input2.stride(), *target.stride(),
-            G=step, HSTEP=h_step, PRECISION=dot_precision(input1.dtype), **geometry)
+            G=step, HSTEP=h_step, PRECISION=precision, **geometry)
     return target.contiguous() if target is not out else out
 
 
@@ -414,6 +489,9 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
         grad_output, input1, input2 = (_channels_last(t) for t in (grad_output, input1, input2))
     scale = 1.0 / (kernel_size ** 2 * channels)
     precision = dot_precision(input1.dtype)
+    low1, low2 = input1, input2  # read only by "presplit"
+    if precision == "presplit":
+        (input1, low1), (input2, low2) = _split_tf32(input1), _split_tf32(input2)
 
     def grid(meta):
         return (batch * height, stride2 * triton.cdiv(triton.cdiv(width, stride2), meta["BLOCK_X"]),
@@ -423,10 +501,10 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
         return grad1, grad2
     with _device_guard(input1):
         wrap_triton(_correlation_grad1_kernel)[grid](
-            grad_output, input2, grad1, scale, channels, height, width, out_h, out_w,
+            grad_output, input2, low2, grad1, scale, channels, height, width, out_h, out_w,
             *grad_output.stride(), *input2.stride(), *grad1.stride(), PRECISION=precision, **geometry)
         wrap_triton(_correlation_grad2_kernel)[grid](
-            grad_output, input1, grad2, scale, channels, height, width, out_h, out_w,
+            grad_output, input1, low1, grad2, scale, channels, height, width, out_h, out_w,
             *grad_output.stride(), *input1.stride(), *grad2.stride(), PRECISION=precision, **geometry)
     if LAYOUT == "nhwc-all":
         grad1, grad2 = grad1.contiguous(memory_format=formats[0]), grad2.contiguous(memory_format=formats[1])

@@ -206,7 +206,7 @@ def test_backward_takes_a_broadcast_grad_output():
 def test_autotune_key_and_specialisation_exclude_image_size(kernel):
     """A new batch or image size must neither re-tune nor recompile: B, H, W, Ho, Wo stay out of the key, and the
     JIT does not specialise on them (only the strides keep Triton's divisibility specialisation)."""
-    assert set(kernel.keys) == {"C", "D", "KSIZE", "S1", "S2", "PRECISION"}  # float32 modes tune apart
+    assert set(kernel.keys) == {"C", "D", "KSIZE", "S1", "S2"}
     jit_fn = kernel.fn
     names = set(getattr(jit_fn, "do_not_specialize", ()) or ())
     if names and not all(isinstance(n, str) for n in names):  # triton stores indices once it resolved them

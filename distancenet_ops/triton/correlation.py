@@ -124,9 +124,8 @@ F32_MODES = ("tf32x3", "presplit")
 F32_MODE = os.environ.get("DISTANCENET_OPS_TRITON_F32", "tf32x3")
 if F32_MODE not in F32_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_F32 must be one of {F32_MODES}, got {F32_MODE!r}")
-# What the tuned block shape depends on (the float32 modes tune apart); image sizes and batch are deliberately
-# absent (see the module docstring).
-_TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2", "PRECISION"]
+# What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
+_TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2"]
 _SIZE_ARGS = ["C", "H", "W", "Ho", "Wo"]
 
 

@@ -120,6 +120,7 @@ if LAYOUT not in LAYOUTS:
 #   "presplit": one pass over each input writes its TF32 high part and the float32 rest (channels-last, 2x the
 #       input's bytes, freed after the call), and the kernels load both and run three plain TF32 dots, so the
 #       operands go straight from memory to the tensor cores; the gathered grad_out band is split in registers.
+# (The mode is not in the autotune key: whichever mode runs first tunes, the other reuses its block shape.)
 F32_MODES = ("tf32x3", "presplit")
 F32_MODE = os.environ.get("DISTANCENET_OPS_TRITON_F32", "tf32x3")
 if F32_MODE not in F32_MODES:

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: build the extension, build the peer (spatial-correlation-sampler, from a carried
-# sdist in .carry/) alongside, run the correlation tests on the GPU, and time every backend side by side.
+# sdist in .carry/) alongside, run the correlation tests on the GPU, and time every backend side by side (tests
+# first: a call cut short by its limit has checked correctness before it timed anything).
 # Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [train] [ddp] [ncu]
 # (default: tests bench train; ddp runs benchmarks/bench_ddp.py on 1, 2, 4 GPUs as present; ncu profiles each GPU
 # kernel once with Nsight Compute)
@@ -40,16 +41,16 @@ if [ -n "$peer" ]; then
   export PYTHONPATH="$PYTHONPATH:/tmp/peer"
 fi
 
-if has bench; then
-  log "bench correlation"
-  timeout "${BENCH_TIMEOUT:-900}" python3 benchmarks/bench_correlation.py --device cuda ${BENCH_ARGS:-} \
-    --csv "$OUT/correlation.csv" 2>&1 | tee "$OUT/bench.log" | tail -40
-fi
 if has tests; then
   log "tests (GPU cases; CI runs the CPU ones)"
   # one Triton block shape per configuration keeps the compile time of the many test configurations short
   DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${TEST_TIMEOUT:-900}" python3 -m pytest -q -p no:cacheprovider \
     -n "${TEST_WORKERS:-4}" -k "${TEST_K:-cuda or gpu or triton}" ${TEST_FILES:-tests/test_correlation*.py tests/test_dataset.py} 2>&1 | tee "$OUT/tests.log" | tail -30
+fi
+if has bench; then
+  log "bench correlation"
+  timeout "${BENCH_TIMEOUT:-900}" python3 benchmarks/bench_correlation.py --device cuda ${BENCH_ARGS:-} \
+    --csv "$OUT/correlation.csv" 2>&1 | tee "$OUT/bench.log" | tail -40
 fi
 if has train; then
   log "bench train"

@@ -35,7 +35,11 @@ output and gradient is rounded once to the input dtype. float64 is not supported
 it raises and names the `cuda` and `torch` backends.
 
 Sizes (B, H, W and strides) are runtime arguments excluded from specialisation and from the autotune key, so a new
-image size neither recompiles nor re-tunes; the key is (C, D, h, the patch size and the dtypes).
+image size neither recompiles nor re-tunes; the key is (C, D, h, the patch size and the dtypes). C is in the key and
+keeps the JIT's divisibility-by-16 specialisation: with it the channel masks are known constant over 16-channel runs,
+so the tile loads become 16-byte cp.async copies in a software pipeline; without it (C a runtime unknown) the
+16-bit kernels were not pipelined at all (plain 2-byte loads) and float32 used 4-byte copies (the sm_90 cubins of
+tests/test_correlation_triton_compile.py, compiled without a GPU, show both).
 """
 
 import contextlib
@@ -62,38 +66,40 @@ _BACKWARD_OP = "distancenet_ops::correlation_triton_backward"
 # every one on the CPU): BLOCK_P = 32 covers every p of the tests in one GEMM, which the interpreter, paying per
 # operation rather than per element, needs to finish in minutes; BLOCK_N = 32 is less than FlowNetC's band of 36
 # window columns, so the tests there go through the window chunking too.
+GPU_FORWARD_CANDIDATES = [
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+    # 16-column tiles in 16-column window chunks: at FlowNetC (48 output columns per class, a band of 21) the
+    # 32-wide tiles above compute 2 x 32 x 64 products per class row for 48 x 21 useful ones (25 %); 16 x 16
+    # chunks compute 3 x 16 x 48 (44 %), for ~1.1x the f2 window loads per output column.
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 64}, num_warps=8, num_stages=3),
+]
+GPU_BACKWARD_CANDIDATES = [
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 128}, num_warps=8, num_stages=2),
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 128}, num_warps=4, num_stages=3),
+    # Candidates added after the first H100 timing of the nhwc layout (float32 backward 1.46x the cuda kernel):
+    # smaller channel tiles (more programs in flight) and a deeper pipeline; the autotuner keeps whichever wins.
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 32}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=4),
+    # 16-column tiles, 16-column window chunks (the forward's reasoning: 44 % of the products in the band, not 25)
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_C": 64}, num_warps=4, num_stages=3),
+]
+# (tests/test_correlation_triton_compile.py compiles every GPU candidate for sm_90 and sm_80 without a GPU)
 if INTERPRETED:
     FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
 else:
-    FORWARD_CANDIDATES = [
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=3),
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
-        triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=8, num_stages=3),
-        triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
-        # 16-column tiles in 16-column window chunks: at FlowNetC (48 output columns per class, a band of 21) the
-        # 32-wide tiles above compute 2 x 32 x 64 products per class row for 48 x 21 useful ones (25 %); 16 x 16
-        # chunks compute 3 x 16 x 48 (44 %), for ~1.1x the f2 window loads per output column.
-        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
-        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 64}, num_warps=8, num_stages=3),
-    ]
-    BACKWARD_CANDIDATES = [
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 128}, num_warps=8, num_stages=2),
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 128}, num_warps=4, num_stages=3),
-        # Candidates added after the first H100 timing of the nhwc layout (float32 backward 1.46x the cuda kernel):
-        # smaller channel tiles (more programs in flight) and a deeper pipeline; the autotuner keeps whichever wins.
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 32}, num_warps=4, num_stages=4),
-        triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=4),
-        # 16-column tiles, 16-column window chunks (the forward's reasoning: 44 % of the products in the band, not 25)
-        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 64}, num_warps=4, num_stages=3),
-        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=4, num_stages=3),
-        triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_C": 64}, num_warps=4, num_stages=3),
-    ]
+    FORWARD_CANDIDATES, BACKWARD_CANDIDATES = GPU_FORWARD_CANDIDATES, GPU_BACKWARD_CANDIDATES
 # The autotuner times every candidate on a new key; DISTANCENET_OPS_TRITON_AUTOTUNE=0 keeps the first only, so that
 # test runs on a GPU compile each new configuration once instead of once per candidate (tests/test_correlation_triton
 # runs every candidate on its own).
@@ -127,7 +133,7 @@ if F32_MODE not in F32_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_F32 must be one of {F32_MODES}, got {F32_MODE!r}")
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
 _TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2"]
-_SIZE_ARGS = ["C", "H", "W", "Ho", "Wo"]
+_SIZE_ARGS = ["H", "W", "Ho", "Wo"]
 
 
 @triton.autotune(configs=_FORWARD_CONFIGS, key=_TUNE_KEY)

@@ -225,6 +225,19 @@ def _dot3(a, a_lo, b, b_lo, acc):
 
 
 @triton.jit
+def _band_dot(other, other_low_ptrs, other_mask, g, acc, PRECISION: tl.constexpr):
+    """acc + other @ g for a gradient kernel: the other input's tile times the gathered band of grad_out; under
+    "presplit" `other` is the TF32 high part, its rest is loaded from other_low_ptrs, and g is split here."""
+    if PRECISION == "presplit":  # (an if/else: code after a return inside a constexpr if is still compiled)
+        other_low = tl.load(other_low_ptrs, mask=other_mask, other=0.0)
+        g_high = _tf32_high(g)
+        acc = _dot3(other, other_low, g_high, g - g_high, acc)
+    else:
+        acc = _dot(other, g.to(other.dtype), acc, PRECISION)
+    return acc
+
+
+@triton.jit
 def _dot(a, b, acc, PRECISION: tl.constexpr):
     """acc + a @ b with the input precision chosen by dot_precision."""
     if PRECISION == "native":
@@ -307,12 +320,7 @@ def _correlation_grad1_kernel(
                     channel = (p_idx[:, None] * D + band).to(tl.int64)
                     g = tl.load(go_base + channel * sgc + y.to(tl.int64) * sgh + x[None, :] * sgw,
                                 mask=in_band & (p_idx < D)[:, None], other=0.0)
-                    if PRECISION == "presplit":
-                        f2_lo = tl.load(f2lo_ptr + offsets, mask=c_ok[:, None] & ok2[None, :], other=0.0)
-                        g_high = _tf32_high(g)
-                        acc = _dot3(f2, f2_lo, g_high, g - g_high, acc)
-                    else:
-                        acc = _dot(f2, g.to(f2.dtype), acc, PRECISION)
+                    acc = _band_dot(f2, f2lo_ptr + offsets, c_ok[:, None] & ok2[None, :], g, acc, PRECISION)
     _store_gradient_tile(g1_ptr, acc * scale, b, row, cols, cc, c_ok, W, sxb, sxc, sxh, sxw)
 
 
@@ -358,12 +366,7 @@ def _correlation_grad2_kernel(
                     channel = (p_idx[:, None] * D + (2 * R - band)).to(tl.int64)
                     g = tl.load(go_base + channel * sgc + (y.to(tl.int64) * sgh + x * sgw)[:, None],
                                 mask=in_band & (y_ok & x_ok)[:, None], other=0.0)
-                    if PRECISION == "presplit":
-                        f1_lo = tl.load(f1lo_ptr + offsets, mask=f1_mask, other=0.0)
-                        g_high = _tf32_high(g)
-                        acc = _dot3(f1, f1_lo, g_high, g - g_high, acc)
-                    else:
-                        acc = _dot(f1, g.to(f1.dtype), acc, PRECISION)
+                    acc = _band_dot(f1, f1lo_ptr + offsets, f1_mask, g, acc, PRECISION)
     _store_gradient_tile(g2_ptr, acc * scale, b, row, cols, cc, c_ok, W, sxb, sxc, sxh, sxw)
 
 

@@ -152,8 +152,8 @@ def _correlation_forward_kernel(
     r = tl.arange(0, BLOCK_P * BLOCK_N)
     kk = tl.arange(0, BLOCK_K).to(tl.int64)
     SPAN = HSTEP * (BLOCK_X - 1) + D  # window columns the band of the tile touches
-    f1_base = f1_ptr + b.to(tl.int64) * s1b
-    f2_base = f2_ptr + b.to(tl.int64) * s2b
+    f1_offset = b.to(tl.int64) * s1b  # image b, in f1 and f1lo alike (and f2, f2lo)
+    f2_offset = b.to(tl.int64) * s2b
     out_base = out_ptr + b.to(tl.int64) * sob + y.to(tl.int64) * soh
     for p0 in range(0, D, BLOCK_P):
         p_idx = p0 + r // BLOCK_N  # vertical displacement p = p_idx - R
@@ -174,16 +174,16 @@ def _correlation_forward_kernel(
                     # broadcast scalar boolean to int32, which its masked loads reject
                     ok1 = tl.where(row1_ok, x_ok & (cols1 >= 0) & (cols1 < W), False)
                     ok2 = row2_ok & (cols2 >= 0) & (cols2 < W)
-                    a_offsets = row1.to(tl.int64) * s1h + kk[:, None] * s1c + cols1[None, :] * s1w
-                    b_offsets = (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None] + kk[None, :] * s2c
+                    a_offsets = f1_offset + row1.to(tl.int64) * s1h + kk[:, None] * s1c + cols1[None, :] * s1w
+                    b_offsets = f2_offset + (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None] + kk[None, :] * s2c
                     for c0 in range(0, C, BLOCK_K):
                         a_mask = ((c0 + kk) < C)[:, None] & ok1[None, :]
                         b_mask = ((c0 + kk) < C)[None, :] & ok2[:, None]
-                        a = tl.load(f1_base + a_offsets, mask=a_mask, other=0.0)
-                        bt = tl.load(f2_base + b_offsets, mask=b_mask, other=0.0)
+                        a = tl.load(f1_ptr + a_offsets, mask=a_mask, other=0.0)
+                        bt = tl.load(f2_ptr + b_offsets, mask=b_mask, other=0.0)
                         if PRECISION == "presplit":  # f1 / f2 hold the TF32 high parts, f1lo / f2lo the rest
-                            a_lo = tl.load(f1lo_ptr + b.to(tl.int64) * s1b + a_offsets, mask=a_mask, other=0.0)
-                            bt_lo = tl.load(f2lo_ptr + b.to(tl.int64) * s2b + b_offsets, mask=b_mask, other=0.0)
+                            a_lo = tl.load(f1lo_ptr + a_offsets, mask=a_mask, other=0.0)
+                            bt_lo = tl.load(f2lo_ptr + b_offsets, mask=b_mask, other=0.0)
                             acc = _dot3(bt, bt_lo, a, a_lo, acc)
                         else:
                             acc = _dot(bt, a, acc, PRECISION)

@@ -39,6 +39,7 @@
 // SM (DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3r168 for the one-row tile).
 struct ForwardTile {
   int ny, np, maxnreg;
+  constexpr bool operator==(const ForwardTile&) const = default;
 };
 constexpr ForwardTile kForwardTile{1, 3, 0};
 constexpr ForwardTile kForwardTileRoomy{1, 3, 168};
@@ -468,13 +469,10 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
 template <int NT, typename scalar_t>
 void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                                      const NhwcForwardTiling& t, cudaStream_t stream) {
-  const auto is = [&](const ForwardTile& o) {
-    return t.tile.ny == o.ny && t.tile.np == o.np && t.tile.maxnreg == o.maxnreg;
-  };
   constexpr ForwardTile a = kForwardTile, b = kForwardTileRoomy, c = kForwardTileWide, d = kForwardTileSquare;
-  if (is(a)) launch_forward_mma_nhwc<NT, a.ny, a.np, a.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
-  else if (is(b)) launch_forward_mma_nhwc<NT, b.ny, b.np, b.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
-  else if (is(c)) launch_forward_mma_nhwc<NT, c.ny, c.np, c.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
+  if (t.tile == a) launch_forward_mma_nhwc<NT, a.ny, a.np, a.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
+  else if (t.tile == b) launch_forward_mma_nhwc<NT, b.ny, b.np, b.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
+  else if (t.tile == c) launch_forward_mma_nhwc<NT, c.ny, c.np, c.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
   else launch_forward_mma_nhwc<NT, d.ny, d.np, d.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
 }
 

@@ -69,9 +69,9 @@ def parse_args(argv=None):
     parser.add_argument("--variants", default="",
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT+F32] (see "
                         "distancenet_ops.triton.correlation.LAYOUTS and F32_MODES, e.g. triton[given], "
-                        "triton[presplit]), cuda[nchw] (the NCHW FFMA "
-                        "kernels), cuda[fwd2x3+bwd64] (the two-row forward tile and the 64-channel two-row backward "
-                        "tile: the earlier defaults), cuda[fwd2x2] (two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers)")
+                        "triton[presplit]), cuda[nchw] (the NCHW FFMA kernels), cuda[fwd2x3+bwd64] (the two-row "
+                        "forward tile and the 64-channel two-row backward tile: the earlier defaults), cuda[fwd2x2] "
+                        "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -174,7 +174,8 @@ def use_variant(backend):
             elif part == "bwd64":
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "64"
             else:
-                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd2x3, fwd2x2, fwd1x3r168, bwd64, joined by +)")
+                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd2x3, fwd2x2, fwd1x3r168, "
+                         f"bwd64, joined by +)")
 
 
 def report_autotune():

@@ -30,9 +30,9 @@ Precision: float32 inputs use tl.dot(input_precision="tf32x3") by default: three
 give) while still running on tensor cores; plain "tf32" (10-bit mantissa, ~1e-3 relative error, about 3x faster)
 is used only when the caller opted into it with torch.set_float32_matmul_precision("high" or "medium"), the same
 switch that lets torch.matmul use TF32. (DISTANCENET_OPS_TRITON_F32=presplit splits the inputs once before the
-kernels instead of every operand tile inside them; see F32_MODES.) 16-bit inputs use native bf16/fp16 dots with float32 accumulation; every
-output and gradient is rounded once to the input dtype. float64 is not supported (Triton's dots stop at float32):
-it raises and names the `cuda` and `torch` backends.
+kernels instead of every operand tile inside them; see F32_MODES.) 16-bit inputs use native bf16/fp16 dots with
+float32 accumulation; every output and gradient is rounded once to the input dtype. float64 is not supported
+(Triton's dots stop at float32): it raises and names the `cuda` and `torch` backends.
 
 Sizes (B, H, W and strides) are runtime arguments excluded from specialisation and from the autotune key, so a new
 image size neither recompiles nor re-tunes; the key is (C, D, h, the patch size and the dtypes). C is in the key and
@@ -62,10 +62,7 @@ _BACKWARD_OP = "distancenet_ops::correlation_triton_backward"
 
 # Block shapes: BLOCK_X tile columns, BLOCK_N window columns per chunk, BLOCK_P vertical displacements per GEMM
 # (stacked along its M side in the forward, its K side in the backward: the f1 tile, or the gradient's output
-# columns, are shared by all of them), BLOCK_K / BLOCK_C channels. The interpreter runs one config (tuning would run
-# every one on the CPU): BLOCK_P = 32 covers every p of the tests in one GEMM, which the interpreter, paying per
-# operation rather than per element, needs to finish in minutes; BLOCK_N = 32 is less than FlowNetC's band of 36
-# window columns, so the tests there go through the window chunking too.
+# columns, are shared by all of them), BLOCK_K / BLOCK_C channels.
 GPU_FORWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
@@ -95,6 +92,9 @@ GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_C": 64}, num_warps=4, num_stages=3),
 ]
 # (tests/test_correlation_triton_compile.py compiles every GPU candidate for sm_90 and sm_80 without a GPU)
+# The interpreter runs one config (tuning would run every one on the CPU): BLOCK_P = 32 covers every p of the tests
+# in one GEMM, which the interpreter, paying per operation rather than per element, needs to finish in minutes;
+# BLOCK_N = 32 is less than FlowNetC's band of 36 window columns, so the tests there go through the window chunking.
 if INTERPRETED:
     FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]

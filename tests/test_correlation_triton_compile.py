@@ -24,6 +24,12 @@ INPUT_STRIDES = (256 * 32 * 96, 1, 96 * 256, 256)
 OUTPUT_STRIDES = (441 * 32 * 96, 32 * 96, 96, 1)
 GRAD_OUTPUT_STRIDES = (441 * 32 * 96, 1, 96 * 441, 441)
 GRAD_STRIDES = (256 * 32 * 96, 32 * 96, 96, 1)
+KERNELS = {"forward": triton_correlation._correlation_forward_kernel,
+           "grad1": triton_correlation._correlation_grad1_kernel,
+           "grad2": triton_correlation._correlation_grad2_kernel}
+CANDIDATES = {"forward": triton_correlation.GPU_FORWARD_CANDIDATES,
+              "grad1": triton_correlation.GPU_BACKWARD_CANDIDATES,
+              "grad2": triton_correlation.GPU_BACKWARD_CANDIDATES}
 MODES = {"float32-tf32x3": ("fp32", "tf32x3"), "float32-presplit": ("fp32", "presplit"),
          "bfloat16": ("bf16", "native")}
 
@@ -46,9 +52,7 @@ def named(prefix, strides):
 
 
 def compile_kernel(name, config, mode, arch):
-    kernel = {"forward": triton_correlation._correlation_forward_kernel,
-              "grad1": triton_correlation._correlation_grad1_kernel,
-              "grad2": triton_correlation._correlation_grad2_kernel}[name].fn
+    kernel = KERNELS[name].fn
     element, precision = MODES[mode]
     pointers, scalars, extra_constants = kernel_arguments(name)
     constants = dict(GEOMETRY, PRECISION=precision, **extra_constants, **config.kwargs)
@@ -78,9 +82,7 @@ def compile_kernel(name, config, mode, arch):
 
 
 def cases():
-    for name, candidates in (("forward", triton_correlation.GPU_FORWARD_CANDIDATES),
-                             ("grad1", triton_correlation.GPU_BACKWARD_CANDIDATES),
-                             ("grad2", triton_correlation.GPU_BACKWARD_CANDIDATES)):
+    for name, candidates in CANDIDATES.items():
         for index in range(len(candidates)):
             for mode in MODES:
                 yield pytest.param(name, index, mode, id=f"{name}-{index}-{mode}")
@@ -89,8 +91,7 @@ def cases():
 @pytest.mark.parametrize("arch", [90, 80])
 @pytest.mark.parametrize("name,index,mode", list(cases()))
 def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
-    candidates = (triton_correlation.GPU_FORWARD_CANDIDATES if name == "forward"
-                  else triton_correlation.GPU_BACKWARD_CANDIDATES)
+    candidates = CANDIDATES[name]
     compiled = compile_kernel(name, candidates[index], mode, arch)
     assert compiled.asm.get("cubin"), "no cubin"
     # more than the limit is what the autotuner skips at launch on that GPU; every candidate must fit the H100 in the

@@ -84,12 +84,17 @@ GRAD_CONFIGS = {
 def test_float32_gradients_match_float64_formula(config_name):
     """The role of gradcheck for a backend without float64: both gradients against autograd of the formula."""
     config = GRAD_CONFIGS[config_name]
-    k, d, _, _, pad = config
-    grow = 2 * max(0, d + (k - 1) // 2 - pad)
-    input1, input2 = make_inputs((2, 3, 5 + grow, 9 + grow), torch.float32, DEVICE, "sliced", requires_grad=True)
+    input1, input2 = float32_inputs_for(config)
     for g, w in zip(*triton_and_formula(input1, input2, config)[2:]):
         assert g.dtype == torch.float32 and g.shape == w.shape
         assert (g.double() - w).abs().max().item() <= 2e-6 * w.abs().max().item()
+
+
+def float32_inputs_for(config):
+    """Two sliced float32 inputs that leave a 5 x 9 output (at least) for `config`."""
+    k, d, _, _, pad = config
+    grow = 2 * max(0, d + (k - 1) // 2 - pad)
+    return make_inputs((2, 3, 5 + grow, 9 + grow), torch.float32, DEVICE, "sliced", requires_grad=True)
 
 
 def triton_and_formula(input1, input2, config):
@@ -115,9 +120,7 @@ def test_presplit_float32_matches_the_float64_formula(monkeypatch, config_name, 
     monkeypatch.setattr(triton_correlation, "LAYOUT", layout)
     assert triton_correlation.dot_precision(torch.float32) == "presplit"
     config = GRAD_CONFIGS[config_name]
-    k, d, _, _, pad = config
-    grow = 2 * max(0, d + (k - 1) // 2 - pad)
-    input1, input2 = make_inputs((2, 3, 5 + grow, 9 + grow), torch.float32, DEVICE, "sliced", requires_grad=True)
+    input1, input2 = float32_inputs_for(config)
     out, ref, got, want = triton_and_formula(input1, input2, config)
     assert (out.double() - ref).abs().max().item() <= 2e-6 * ref.abs().max().item()
     for g, w in zip(got, want):

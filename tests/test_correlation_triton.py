@@ -146,6 +146,17 @@ def test_f32_knob_rejects_unknown_values():
     assert result.returncode != 0 and "DISTANCENET_OPS_TRITON_F32 must be one of" in result.stderr
 
 
+@pytest.mark.parametrize("triton_version, numpy_version, refused", [
+    ("3.6.0", "2.4.6", True), ("3.5.1", "2.4.0", True), ("3.6.0", "2.3.5", False), ("3.7.0", "2.4.6", False),
+    ("3.9.0", "2.4.6", False), ("3.10.0+git1a2b", "3.0.0rc1", False), ("3.6.0", "2.10.0", True)])
+def test_interpreter_refuses_the_triton_and_numpy_pair_that_cannot_run(triton_version, numpy_version, refused):
+    reason = triton_correlation.interpreter_incompatibility(triton_version, numpy_version)
+    if refused:
+        assert f"Triton {triton_version}" in reason and f"NumPy {numpy_version}" in reason and "triton>=3.7" in reason
+    else:
+        assert reason is None
+
+
 CANDIDATE_RUNS = max(len(triton_correlation.FORWARD_CANDIDATES), len(triton_correlation.BACKWARD_CANDIDATES))
 
 

@@ -45,6 +45,7 @@ tests/test_correlation_triton_compile.py, compiled without a GPU, show both).
 import contextlib
 import math
 import os
+import re
 
 import torch
 import triton
@@ -541,9 +542,28 @@ def _forward(input1: torch.Tensor, input2: torch.Tensor, params: CorrelationPara
     return torch.ops.distancenet_ops.correlation_triton(input1, input2, *params.as_args())
 
 
+def _version_tuple(version: str) -> tuple:
+    return tuple(int(re.match(r"\d*", part).group() or 0) for part in version.split(".")[:2])
+
+
+def interpreter_incompatibility(triton_version: str, numpy_version: str):
+    """Why Triton's interpreter cannot run these kernels with these versions, or None.
+
+    Triton's interpreter before 3.7 turns a scalar kernel argument into a Python int through int() of a one-element
+    array, which NumPy 2.4 refuses (TypeError: only 0-dimensional arrays can be converted to Python scalars) inside
+    every loop over a runtime bound; Triton 3.7 fixed it (triton-lang/triton#9171).
+    """
+    if _version_tuple(triton_version) < (3, 7) and _version_tuple(numpy_version) >= (2, 4):
+        return (f"Triton {triton_version}'s interpreter (TRITON_INTERPRET=1) cannot run with NumPy {numpy_version}: "
+                "it converts one-element arrays to Python ints, which NumPy 2.4 refuses; install triton>=3.7 "
+                "or numpy<2.4")
+    return None
+
+
 def _unavailable_reason():
     if INTERPRETED:
-        return None
+        import numpy  # the interpreter's own dependency
+        return interpreter_incompatibility(triton.__version__, numpy.__version__)
     if not torch.cuda.is_available():
         return "no CUDA device is visible (TRITON_INTERPRET=1 runs it on the CPU through Triton's interpreter)"
     return None

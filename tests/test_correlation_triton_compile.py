@@ -2,6 +2,7 @@
 distancenet_ops/triton/correlation.py, each autotune candidate and each dot precision (float32 as tf32x3 and as
 presplit, bfloat16 native) is lowered to a cubin for sm_90 and sm_80 with the specialisation the JIT gives
 FlowNetC's channels-last tensors at batch 36, and its shared memory must fit the architecture's per-block limit.
+presplit's split kernel must compile to 16-byte loads and stores.
 
 The autotuner skips a candidate that runs out of resources, but any other compile error would fail every call of
 the backend on that GPU; the interpreter tests (tests/test_correlation_triton.py) check the values, this checks the
@@ -106,3 +107,16 @@ def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
     assert "async_copy_global_to_local" in ttgir
     assert ttgir.count("tt.load") <= (0 if name == "forward" else 1)
     print(f"{name} {candidates[index]} {mode} sm_{arch}: {compiled.metadata.shared} bytes of shared memory")
+
+
+@pytest.mark.parametrize("arch", [90, 80])
+def test_presplit_split_kernel_compiles_to_16_byte_accesses(arch):
+    # presplit's one pass over each input is bandwidth-bound: it must read x and write both parts 16 bytes at a time
+    kernel = triton_correlation._split_kernel  # a plain JIT function (the correlation kernels are autotuned)
+    signature = {"x_ptr": "*fp32", "high_ptr": "*fp32", "low_ptr": "*fp32", "n": "i32", "BLOCK": "constexpr"}
+    attrs = {(index,): [["tt.divisibility", 16]] for index in range(4)}  # aligned pointers, n = 36*256*32*96
+    source = ASTSource(kernel, signature, {(4,): triton_correlation._SPLIT_BLOCK}, attrs)
+    compiled = triton.compile(source, target=GPUTarget("cuda", arch, 32), options=dict(num_warps=4))
+    ptx = compiled.asm["ptx"]
+    assert "ld.global.v4" in ptx and ptx.count("st.global.v4") >= 2
+    assert "ld.global.b32 " not in ptx and "st.global.b32 " not in ptx

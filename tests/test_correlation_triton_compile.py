@@ -36,7 +36,7 @@ MODES = {"float32-tf32x3": ("fp32", "tf32x3"), "float32-presplit": ("fp32", "pre
 
 
 def kernel_arguments(name):
-    """(pointer names, runtime scalars in order) of one kernel at the shapes above."""
+    """(pointer names, runtime scalars by name, constexprs beyond the geometry) of one kernel at the shapes above."""
     if name == "forward":
         return (["f1_ptr", "f2_ptr", "f1lo_ptr", "f2lo_ptr", "out_ptr"],
                 dict(SIZES, **named("s1", INPUT_STRIDES), **named("s2", INPUT_STRIDES), **named("so", OUTPUT_STRIDES)),
@@ -77,9 +77,13 @@ def compile_kernel(name, config, mode, arch):
                     attrs[(index,)] = [["tt.divisibility", 16]]
     missing = set(kernel.arg_names) - set(signature)
     assert not missing, f"arguments the test does not know: {missing}"
-    source = ASTSource(kernel, signature, constexprs, attrs)
-    return triton.compile(source, target=GPUTarget("cuda", arch, 32),
-                          options=dict(num_warps=config.num_warps, num_stages=config.num_stages))
+    return lower(ASTSource(kernel, signature, constexprs, attrs), arch, num_warps=config.num_warps,
+                 num_stages=config.num_stages)
+
+
+def lower(source, arch, **options):
+    """The compiled kernel of `source` for sm_`arch` (warps of 32), as the JIT would launch it there."""
+    return triton.compile(source, target=GPUTarget("cuda", arch, 32), options=options)
 
 
 def cases():
@@ -115,8 +119,7 @@ def test_presplit_split_kernel_compiles_to_16_byte_accesses(arch):
     kernel = triton_correlation._split_kernel  # a plain JIT function (the correlation kernels are autotuned)
     signature = {"x_ptr": "*fp32", "high_ptr": "*fp32", "low_ptr": "*fp32", "n": "i32", "BLOCK": "constexpr"}
     attrs = {(index,): [["tt.divisibility", 16]] for index in range(4)}  # aligned pointers, n = 36*256*32*96
-    source = ASTSource(kernel, signature, {(4,): triton_correlation._SPLIT_BLOCK}, attrs)
-    compiled = triton.compile(source, target=GPUTarget("cuda", arch, 32), options=dict(num_warps=4))
+    compiled = lower(ASTSource(kernel, signature, {(4,): triton_correlation._SPLIT_BLOCK}, attrs), arch, num_warps=4)
     ptx = compiled.asm["ptx"]
     assert "ld.global.v4" in ptx and ptx.count("st.global.v4") >= 2
     assert "ld.global.b32 " not in ptx and "st.global.b32 " not in ptx

@@ -461,7 +461,7 @@ def main(argv=None):
     print(f"device: {device_name(device)}; torch {torch.__version__}; measured: "
           + ", ".join(f"{k} {v / 1e9:.0f} {'GB/s' if k == 'bandwidth' else 'GFLOP/s'}" for k, v in ceiling.items()))
 
-    rows, torch_ms = [], {}
+    rows, torch_ms, written = [], {}, 0
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     common = dict(op="correlation", device=device_name(device), torch=torch.__version__,
                   cuda=torch.version.cuda or "", git_sha=git_sha(), date=date)
@@ -496,10 +496,13 @@ def main(argv=None):
                           f" {rows[-1]['median_ms']:>9} ms", flush=True)
                 if split_variant(backend)[0] == "triton":
                     report_autotune()
+                if args.csv and len(rows) > written:
+                    # after every backend, not once at the end: a run cut short by its time limit keeps its rows
+                    append_csv(args.csv, rows[written:])
+                    written = len(rows)
     print()
     print_table(rows)
     if args.csv:
-        append_csv(args.csv, rows)
         print(f"\nappended {len(rows)} rows to {args.csv}")
 
 

@@ -35,11 +35,11 @@ float32 accumulation; every output and gradient is rounded once to the input dty
 (Triton's dots stop at float32): it raises and names the `cuda` and `torch` backends.
 
 Sizes (B, H, W and strides) are runtime arguments excluded from specialisation and from the autotune key, so a new
-image size neither recompiles nor re-tunes; the key is (C, D, h, the patch size and the dtypes). C is in the key and
-keeps the JIT's divisibility-by-16 specialisation: with it the channel masks are known constant over 16-channel runs,
-so the tile loads become 16-byte cp.async copies in a software pipeline; without it (C a runtime unknown) the
-16-bit kernels were not pipelined at all (plain 2-byte loads) and float32 used 4-byte copies (the sm_90 cubins of
-tests/test_correlation_triton_compile.py, compiled without a GPU, show both).
+image size neither recompiles nor re-tunes; the key is (C, D, h, the patch size, the dot precision and the dtypes). C
+is in the key and keeps the JIT's divisibility-by-16 specialisation: with it the channel masks are known constant over
+16-channel runs, so the tile loads become 16-byte cp.async copies in a software pipeline; without it (C a runtime
+unknown) the 16-bit kernels were not pipelined at all (plain 2-byte loads) and float32 used 4-byte copies (the sm_90
+cubins of tests/test_correlation_triton_compile.py, compiled without a GPU, show both).
 """
 
 import contextlib
@@ -127,13 +127,14 @@ if LAYOUT not in LAYOUTS:
 #   "presplit": one pass over each input writes its TF32 high part and the float32 rest (channels-last, 2x the
 #       input's bytes, freed after the call), and the kernels load both and run three plain TF32 dots, so the
 #       operands go straight from memory to the tensor cores; the gathered grad_out band is split in registers.
-# (The mode is not in the autotune key: whichever mode runs first tunes, the other reuses its block shape.)
+# (The precision is in the autotune key: presplit stages twice the bytes per tile, so a block shape tuned for tf32x3
+# may not even fit its shared memory, and plain tf32 is limited elsewhere than tf32x3; each precision tunes its own.)
 F32_MODES = ("tf32x3", "presplit")
 F32_MODE = os.environ.get("DISTANCENET_OPS_TRITON_F32", "tf32x3")
 if F32_MODE not in F32_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_F32 must be one of {F32_MODES}, got {F32_MODE!r}")
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
-_TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2"]
+_TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2", "PRECISION"]
 _SIZE_ARGS = ["H", "W", "Ho", "Wo"]
 
 

@@ -219,8 +219,9 @@ def test_backward_takes_a_broadcast_grad_output():
 @pytest.mark.parametrize("kernel", KERNELS, ids=lambda k: k.fn.__name__ if hasattr(k, "fn") else str(k))
 def test_autotune_key_and_specialisation_exclude_image_size(kernel):
     """A new batch or image size must neither re-tune nor recompile: B, H, W, Ho, Wo stay out of the key, and the
-    JIT does not specialise on them (only the strides keep Triton's divisibility specialisation)."""
-    assert set(kernel.keys) == {"C", "D", "KSIZE", "S1", "S2"}
+    JIT does not specialise on them (only the strides keep Triton's divisibility specialisation). The dot precision
+    is in the key: presplit stages twice tf32x3's bytes per tile, so it cannot reuse tf32x3's block shape."""
+    assert set(kernel.keys) == {"C", "D", "KSIZE", "S1", "S2", "PRECISION"}
     jit_fn = kernel.fn
     names = set(getattr(jit_fn, "do_not_specialize", ()) or ())
     if names and not all(isinstance(n, str) for n in names):  # triton stores indices once it resolved them

@@ -76,9 +76,10 @@ if has ncu; then
   for backend in ${NCU_BACKENDS:-cuda triton}; do
     DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --launch-count 12 --section SpeedOfLight --section LaunchStats \
       --section Occupancy --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
+      --section SchedulerStats --section WarpStateStats \
       --kernel-name regex:"correlation|_corr" python3 benchmarks/profile_correlation.py --backend "$backend" \
       > "$OUT/ncu_$backend.log" 2>&1
-    grep -E "correlation|_corr|Duration|Throughput|Registers|Achieved Occupancy|Theoretical Occupancy|Block Size|Grid Size|Shared Memory Config|Executed Ipc|L1/TEX Hit|L2 Hit|Dynamic Shared" \
+    grep -E "correlation|_corr|Duration|Throughput|Registers|Achieved Occupancy|Theoretical Occupancy|Block Size|Grid Size|Shared Memory Config|Executed Ipc|L1/TEX Hit|L2 Hit|Dynamic Shared|Eligible Warps|No Eligible|Warp Cycles Per Issued|Stall" \
       "$OUT/ncu_$backend.log" | head -120
   done
 fi

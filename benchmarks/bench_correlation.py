@@ -59,7 +59,8 @@ def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--batches", default=None,
-                        help="comma-separated batch sizes (default: cpu 1,9; cuda 9,36 and FlowNet's 8x256x48x64)")
+                        help="comma-separated batch sizes of C=256, 32x96, or BxCxHxW shapes, timed in this order "
+                             "(default: cpu 1,9; cuda 9,36 and FlowNet's 8x256x48x64)")
     parser.add_argument("--dtypes", default=None,
                         help="comma-separated, of " + ", ".join(DTYPES) + " (default: cpu float32; cuda float32,"
                         "bfloat16,float16)")
@@ -88,10 +89,12 @@ def shapes_for(args):
     """(B, C, H, W) list."""
     if args.batches:
         try:
-            batches = [int(b) for b in args.batches.split(",")]
+            shapes = [tuple(int(n) for n in item.split("x")) if "x" in item else (int(item), 256, 32, 96)
+                      for item in args.batches.split(",")]
         except ValueError:
-            sys.exit(f"--batches must be comma-separated ints, got {args.batches!r}")
-        shapes = [(b, 256, 32, 96) for b in batches]
+            shapes = []
+        if not shapes or any(len(shape) != 4 or min(shape) < 1 for shape in shapes):
+            sys.exit(f"--batches must be comma-separated batch sizes or BxCxHxW shapes, got {args.batches!r}")
     elif args.device == "cpu":
         shapes = [(1, 256, 32, 96), (9, 256, 32, 96)]
     else:

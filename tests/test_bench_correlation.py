@@ -67,3 +67,29 @@ def test_triton_variants_set_layout_and_float32_mode(monkeypatch):
     assert (triton_correlation.LAYOUT, triton_correlation.F32_MODE) == ("nhwc", "tf32x3")
     with pytest.raises(SystemExit, match="unknown triton variant 'nchw'"):
         bench_correlation.use_variant("triton[nchw]")
+
+
+def test_batches_take_sizes_and_whole_shapes_in_order():
+    args = bench_correlation.parse_args(["--batches", "36,8x256x48x64,9"])
+    assert bench_correlation.shapes_for(args) == [(36, 256, 32, 96), (8, 256, 48, 64), (9, 256, 32, 96)]
+    for bad in ("36,", "2x3", "0", "8x256x48"):
+        with pytest.raises(SystemExit, match="--batches must be"):
+            bench_correlation.shapes_for(bench_correlation.parse_args(["--batches", bad]))
+
+
+def test_rows_are_written_per_backend(tmp_path, monkeypatch):
+    """A run cut short by its time limit keeps the rows of the backends it finished."""
+    results = tmp_path / "correlation.csv"
+    finished = []
+
+    def stop_at_second_backend(backend):
+        finished.append(backend)
+        if len(finished) == 2:
+            raise KeyboardInterrupt  # what the device script's timeout amounts to, as far as the rows go
+
+    monkeypatch.setattr(bench_correlation, "use_variant", stop_at_second_backend)
+    with pytest.raises(KeyboardInterrupt):
+        bench_correlation.main(["--device", "cpu", "--quick", "--batches", "1", "--backends", "cpu,torch",
+                                "--csv", str(results)])
+    with results.open(newline="") as handle:
+        assert {row["backend"] for row in csv.DictReader(handle)} == {"torch"}

@@ -32,8 +32,9 @@
 // of 1.5x the staged f2 rows per pair. On the H100 at FlowNetC, batch 36: float32 2.22 vs 2.57 ms, bfloat16 0.94
 // vs 1.14 ms (benchmarks/results/correlation_gpu_h100_v31.log).
 // DISTANCENET_OPS_CUDA_FORWARD_TILE=2x2 (80 accumulators, 50 KB stages at FlowNetC: still two blocks per SM) stages
-// 3 f2 rows for 4 (y, p) pairs instead of 3 for 3: 25 % fewer staged bytes than 1 x 3, which moves ~2 GB (bf16)
-// and ~4 GB (float32) from L2 at FlowNetC, batch 36.
+// 3 f2 rows for 4 (y, p) pairs instead of 3 for 3, but two f1 rows instead of one, and 21 displacements in tiles of
+// 2 leave one empty: at FlowNetC, batch 36, it copies 4.05 GB (float32) from L2 where 1 x 3 copies 4.36 GB, only
+// 7 % less (2 x 3: 3.17 GB, 27 % less, but one block per SM; counted from the planner's pixels and blocks).
 // Registers (maxnreg; 0: two blocks of kMaxThreads, at most 128): 1 x 3 in float32 spills 64 bytes at 128 (ptxas,
 // sm_90; 40 at 168), 2 x 2 needs more; both may take 168, which still fits two blocks of FlowNetC's 192 threads per
 // SM (DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3r168 for the one-row tile).

@@ -35,11 +35,11 @@ float32 accumulation; every output and gradient is rounded once to the input dty
 (Triton's dots stop at float32): it raises and names the `cuda` and `torch` backends.
 
 Sizes (B, H, W and strides) are runtime arguments excluded from specialisation and from the autotune key, so a new
-image size neither recompiles nor re-tunes; the key is (C, D, h, the patch size, the dot precision and the dtypes). C
-is in the key and keeps the JIT's divisibility-by-16 specialisation: with it the channel masks are known constant over
-16-channel runs, so the tile loads become 16-byte cp.async copies in a software pipeline; without it (C a runtime
-unknown) the 16-bit kernels were not pipelined at all (plain 2-byte loads) and float32 used 4-byte copies (the sm_90
-cubins of tests/test_correlation_triton_compile.py, compiled without a GPU, show both).
+image size neither recompiles nor re-tunes; the key is (C, D, the patch size, stride1, stride2, the dot precision and
+the dtypes). C is in the key and keeps the JIT's divisibility-by-16 specialisation: with it the channel masks are
+known constant over 16-channel runs, so the tile loads become 16-byte cp.async copies in a software pipeline; without
+it (C a runtime unknown) the 16-bit kernels were not pipelined at all (plain 2-byte loads) and float32 used 4-byte
+copies (the sm_90 cubins of tests/test_correlation_triton_compile.py, compiled without a GPU, show both).
 """
 
 import contextlib

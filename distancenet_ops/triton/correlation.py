@@ -503,6 +503,9 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
     precision = dot_precision(input1.dtype)
     low1, low2 = input1, input2  # read only by "presplit"
     if precision == "presplit":
+        # Split again rather than keep the forward's parts: at FlowNetC's batch 36 the parts of both inputs are
+        # 453 MB held from forward to backward for every call, while splitting anew moves 680 MB, about 0.23 ms at
+        # the H100's 3 TB/s, against a backward of several milliseconds.
         (input1, low1), (input2, low2) = _split_tf32(input1), _split_tf32(input2)
 
     def grid(meta):

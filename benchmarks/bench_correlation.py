@@ -35,6 +35,7 @@ DEFAULT_CSV = ROOT / "benchmarks" / "results" / "correlation.csv"
 COLUMNS = ["op", "backend", "pass", "shape", "dtype", "median_ms", "gflops_achieved", "floor_ms",
            "fraction_of_floor", "speedup_vs_torch", "speedup_vs_peer", "device", "torch", "cuda", "git_sha", "date"]
 FLOWNETC = dict(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
+DISTANCENET_FEATURES = (256, 32, 96)  # (C, H, W) of the conv3 features FlowNetC correlates at DistanceNet's 768x256
 PEER = "spatial_correlation_sampler"
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "float64": torch.float64}
 # The GPU unit each backend's kernels run on, which sets the arithmetic part of its floor: the cuda backend's
@@ -89,16 +90,16 @@ def shapes_for(args):
     """(B, C, H, W) list."""
     if args.batches:
         try:
-            shapes = [tuple(int(n) for n in item.split("x")) if "x" in item else (int(item), 256, 32, 96)
+            shapes = [tuple(int(n) for n in item.split("x")) if "x" in item else (int(item), *DISTANCENET_FEATURES)
                       for item in args.batches.split(",")]
         except ValueError:
             shapes = []
         if not shapes or any(len(shape) != 4 or min(shape) < 1 for shape in shapes):
             sys.exit(f"--batches must be comma-separated batch sizes or BxCxHxW shapes, got {args.batches!r}")
     elif args.device == "cpu":
-        shapes = [(1, 256, 32, 96), (9, 256, 32, 96)]
+        shapes = [(1, *DISTANCENET_FEATURES), (9, *DISTANCENET_FEATURES)]
     else:
-        shapes = [(9, 256, 32, 96), (36, 256, 32, 96), (8, 256, 48, 64)]
+        shapes = [(9, *DISTANCENET_FEATURES), (36, *DISTANCENET_FEATURES), (8, 256, 48, 64)]
     return shapes[:1] if args.quick else shapes
 
 

@@ -2,17 +2,24 @@
 distancenet_ops/triton/correlation.py, each autotune candidate and each dot precision (float32 as tf32x3 and as
 presplit, bfloat16 native) is lowered to a cubin for sm_90 and sm_80 with the specialisation the JIT gives
 FlowNetC's channels-last tensors at batch 36, and its shared memory must fit the architecture's per-block limit.
-presplit's split kernel must compile to 16-byte loads and stores.
+presplit's split kernel must compile to 16-byte loads and stores. FP fusion on or off (Triton 3.10 turns its default
+off) must give the same machine code.
 
 The autotuner skips a candidate that runs out of resources, but any other compile error would fail every call of
 the backend on that GPU; the interpreter tests (tests/test_correlation_triton.py) check the values, this checks the
 lowering. Needs only triton (its bundled ptxas).
 """
 
+import contextlib
+import re
+import subprocess
+import tempfile
+
 import pytest
 
 triton = pytest.importorskip("triton")
 triton_correlation = pytest.importorskip("distancenet_ops.triton.correlation")
+import triton.language as tl  # noqa: E402
 from triton.backends.compiler import GPUTarget  # noqa: E402
 from triton.compiler import ASTSource  # noqa: E402
 
@@ -52,7 +59,7 @@ def named(prefix, strides):
     return {f"{prefix}{axis}": s for axis, s in zip("bchw", strides)}
 
 
-def compile_kernel(name, config, mode, arch):
+def compile_kernel(name, config, mode, arch, enable_fp_fusion=True):
     kernel = KERNELS[name].fn
     element, precision = MODES[mode]
     pointers, scalars, extra_constants = kernel_arguments(name)
@@ -77,13 +84,15 @@ def compile_kernel(name, config, mode, arch):
                     attrs[(index,)] = [["tt.divisibility", 16]]
     missing = set(kernel.arg_names) - set(signature)
     assert not missing, f"arguments the test does not know: {missing}"
-    return lower(ASTSource(kernel, signature, constexprs, attrs), arch, num_warps=config.num_warps,
+    return lower(ASTSource(kernel, signature, constexprs, attrs), arch, enable_fp_fusion, num_warps=config.num_warps,
                  num_stages=config.num_stages)
 
 
-def lower(source, arch, **options):
-    """The compiled kernel of `source` for sm_`arch` (warps of 32), as the JIT would launch it there."""
-    return triton.compile(source, target=GPUTarget("cuda", arch, 32), options=options)
+def lower(source, arch, enable_fp_fusion=True, **options):
+    """The compiled kernel of `source` for sm_`arch` (warps of 32), as the JIT would launch it there (FP fusion on:
+    Triton's default before 3.10; test_fp_fusion_does_not_change_the_machine_code shows it makes no difference)."""
+    return triton.compile(source, target=GPUTarget("cuda", arch, 32),
+                          options=dict(options, enable_fp_fusion=enable_fp_fusion))
 
 
 def cases():
@@ -116,10 +125,70 @@ def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
 @pytest.mark.parametrize("arch", [90, 80])
 def test_presplit_split_kernel_compiles_to_16_byte_accesses(arch):
     # presplit's one pass over each input is bandwidth-bound: it must read x and write both parts 16 bytes at a time
-    kernel = triton_correlation._split_kernel  # a plain JIT function (the correlation kernels are autotuned)
-    signature = {"x_ptr": "*fp32", "high_ptr": "*fp32", "low_ptr": "*fp32", "n": "i32", "BLOCK": "constexpr"}
-    attrs = {(index,): [["tt.divisibility", 16]] for index in range(4)}  # aligned pointers, n = 36*256*32*96
-    compiled = lower(ASTSource(kernel, signature, {(4,): triton_correlation._SPLIT_BLOCK}, attrs), arch, num_warps=4)
+    compiled = lower(split_kernel_source(), arch, num_warps=4)
     ptx = compiled.asm["ptx"]
     assert "ld.global.v4" in ptx and ptx.count("st.global.v4") >= 2
     assert "ld.global.b32 " not in ptx and "st.global.b32 " not in ptx
+
+
+def split_kernel_source():
+    kernel = triton_correlation._split_kernel  # a plain JIT function (the correlation kernels are autotuned)
+    signature = {"x_ptr": "*fp32", "high_ptr": "*fp32", "low_ptr": "*fp32", "n": "i32", "BLOCK": "constexpr"}
+    attrs = {(index,): [["tt.divisibility", 16]] for index in range(4)}  # aligned pointers, n = 36*256*32*96
+    return ASTSource(kernel, signature, {(4,): triton_correlation._SPLIT_BLOCK}, attrs)
+
+
+def sass(compiled):
+    """The instructions of a compiled kernel's cubin, without addresses and encodings (cuobjdump from Triton's
+    wheel); the cubins themselves differ in metadata even where the code is the same."""
+    cuobjdump = getattr(getattr(getattr(triton, "knobs", None), "nvidia", None), "cuobjdump", None)
+    if cuobjdump is None or not getattr(cuobjdump, "path", None):
+        pytest.skip("this Triton has no bundled cuobjdump")
+    with open_cubin(compiled) as path:
+        listing = subprocess.run([cuobjdump.path, "-sass", path], capture_output=True, text=True, check=True).stdout
+    return [re.sub(r"/\*[0-9a-f]{4,}\*/|/\* 0x[0-9a-f]+ \*/", "", line).strip()
+            for line in listing.splitlines() if line.strip().startswith("/*") and ";" in line]
+
+
+@contextlib.contextmanager
+def open_cubin(compiled):
+    """A path to the compiled kernel's cubin, for the tools that read files."""
+    with tempfile.NamedTemporaryFile(suffix=".cubin") as file:
+        file.write(compiled.asm["cubin"])
+        file.flush()
+        yield file.name
+
+
+@pytest.mark.parametrize("name,mode", [(name, mode) for name in KERNELS for mode in MODES] + [("split", None)])
+def test_fp_fusion_does_not_change_the_machine_code(name, mode):
+    # Triton 3.9 warns that its FP-fusion default (on) turns off in 3.10. The kernels have no separate multiply and
+    # add that ptxas could contract (the products are tensor-core dots; the TF32 split is integer bit operations and
+    # one subtraction; the scale is a lone multiply), so both settings must give the same sm_90 code: the default's
+    # change cannot alter a result or a timing. (The PTX differs: mul.rn.f32 instead of mul.f32.)
+    def machine_code(enable_fp_fusion):
+        if name == "split":
+            return sass(lower(split_kernel_source(), 90, enable_fp_fusion, num_warps=4))
+        config = CANDIDATES[name][0]
+        return sass(compile_kernel(name, config, mode, 90, enable_fp_fusion))
+
+    fused, unfused = machine_code(True), machine_code(False)
+    assert len(fused) > 20, "no instructions read from the cubin"
+    assert fused == unfused
+
+
+@triton.jit
+def _multiply_add(x_ptr, y_ptr, z_ptr, out_ptr, BLOCK: tl.constexpr):
+    offsets = tl.arange(0, BLOCK)
+    x = tl.load(x_ptr + offsets)
+    y = tl.load(y_ptr + offsets)
+    z = tl.load(z_ptr + offsets)
+    tl.store(out_ptr + offsets, x * y + z)
+
+
+def test_fp_fusion_comparison_sees_a_contraction():
+    # the control for the test above: a separate multiply and add is one FFMA with fusion on, FMUL + FADD without
+    signature = {"x_ptr": "*fp32", "y_ptr": "*fp32", "z_ptr": "*fp32", "out_ptr": "*fp32", "BLOCK": "constexpr"}
+    source = ASTSource(_multiply_add, signature, {(4,): 128})
+    fused, unfused = (sass(lower(source, 90, fusion, num_warps=4)) for fusion in (True, False))
+    assert any("FFMA" in line for line in fused) and not any("FFMA" in line for line in unfused)
+    assert fused != unfused

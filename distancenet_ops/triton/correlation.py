@@ -32,7 +32,11 @@ is used only when the caller opted into it with torch.set_float32_matmul_precisi
 switch that lets torch.matmul use TF32. (DISTANCENET_OPS_TRITON_F32=presplit splits the inputs once before the
 kernels instead of every operand tile inside them; see F32_MODES.) 16-bit inputs use native bf16/fp16 dots with
 float32 accumulation; every output and gradient is rounded once to the input dtype. float64 is not supported
-(Triton's dots stop at float32): it raises and names the `cuda` and `torch` backends.
+(Triton's dots stop at float32): it raises and names the `cuda` and `torch` backends. FP fusion (on by default
+before Triton 3.10, off from 3.10) does not matter here: the kernels have no multiply-add for ptxas to contract, and
+each kernel's first candidate in each dot precision compiles to the same sm_90 code either way
+(tests/test_correlation_triton_compile.py), so the package leaves TRITON_DEFAULT_FP_FUSION to the user (Triton 3.9
+warns once that it is unset).
 
 Sizes (B, H, W and strides) are runtime arguments excluded from specialisation and from the autotune key, so a new
 image size neither recompiles nor re-tunes; the key is (C, D, the patch size, stride1, stride2, the dot precision and

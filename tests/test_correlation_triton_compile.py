@@ -10,7 +10,6 @@ the backend on that GPU; the interpreter tests (tests/test_correlation_triton.py
 lowering. Needs only triton (its bundled ptxas).
 """
 
-import contextlib
 import re
 import subprocess
 import tempfile
@@ -141,22 +140,16 @@ def split_kernel_source():
 def sass(compiled):
     """The instructions of a compiled kernel's cubin, without addresses and encodings (cuobjdump from Triton's
     wheel); the cubins themselves differ in metadata even where the code is the same."""
-    cuobjdump = getattr(getattr(getattr(triton, "knobs", None), "nvidia", None), "cuobjdump", None)
-    if cuobjdump is None or not getattr(cuobjdump, "path", None):
-        pytest.skip("this Triton has no bundled cuobjdump")
-    with open_cubin(compiled) as path:
-        listing = subprocess.run([cuobjdump.path, "-sass", path], capture_output=True, text=True, check=True).stdout
+    try:
+        cuobjdump = triton.knobs.nvidia.cuobjdump.path  # Triton >= 3.4
+    except AttributeError:
+        pytest.skip("this Triton does not say where its bundled cuobjdump is")
+    with tempfile.NamedTemporaryFile(suffix=".cubin") as cubin:
+        cubin.write(compiled.asm["cubin"])
+        cubin.flush()
+        listing = subprocess.run([cuobjdump, "-sass", cubin.name], capture_output=True, text=True, check=True).stdout
     return [re.sub(r"/\*[0-9a-f]{4,}\*/|/\* 0x[0-9a-f]+ \*/", "", line).strip()
             for line in listing.splitlines() if line.strip().startswith("/*") and ";" in line]
-
-
-@contextlib.contextmanager
-def open_cubin(compiled):
-    """A path to the compiled kernel's cubin, for the tools that read files."""
-    with tempfile.NamedTemporaryFile(suffix=".cubin") as file:
-        file.write(compiled.asm["cubin"])
-        file.flush()
-        yield file.name
 
 
 @pytest.mark.parametrize("name,mode", [(name, mode) for name in KERNELS for mode in MODES] + [("split", None)])

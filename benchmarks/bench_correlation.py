@@ -73,7 +73,8 @@ def parse_args(argv=None):
                         "distancenet_ops.triton.correlation.LAYOUTS and F32_MODES, e.g. triton[given], "
                         "triton[presplit]), cuda[nchw] (the NCHW FFMA kernels), cuda[fwd2x3+bwd64] (the two-row "
                         "forward tile and the 64-channel two-row backward tile: the earlier defaults), cuda[fwd2x2] "
-                        "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers)")
+                        "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers), "
+                        "cuda[f32mask] (float32 split into TF32 parts by masks instead of cvt.rna)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -150,7 +151,8 @@ def split_variant(backend):
 
 
 # the extension's environment knobs (csrc/cuda/correlation.cu), read on every call
-CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE", "DISTANCENET_OPS_CUDA_BACKWARD_CB")
+CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE", "DISTANCENET_OPS_CUDA_BACKWARD_CB",
+              "DISTANCENET_OPS_CUDA_F32_SPLIT")
 
 
 def use_variant(backend):
@@ -177,9 +179,11 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = part[3:]
             elif part == "bwd64":
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "64"
+            elif part == "f32mask":
+                os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = "mask"
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd2x3, fwd2x2, fwd1x3r168, "
-                         f"bwd64, joined by +)")
+                         f"bwd64, f32mask, joined by +)")
 
 
 def report_autotune():

@@ -2,7 +2,7 @@
 
 Every test runs for each backend that is available on each device present (CPU always; CUDA tests run only with
 a GPU). With TRITON_INTERPRET=1 the `triton` backend runs here on the CPU through Triton's interpreter; it is slow
-there, so tests marked `large` are skipped for it.
+there, so the largest cases skip it.
 """
 
 import os
@@ -214,6 +214,60 @@ def test_torch_compile_fullgraph(backend, device):
     assert torch.allclose(loss, eager_loss, rtol=1e-5, atol=1e-5)
     for got, want in zip([p.grad for p in model.parameters()], eager_grads):
         assert torch.allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+def nonfinite_bounds(input1, input2, config, grad):
+    """For inputs holding NaN or Inf: which entries of the output and of both gradients (for output gradient
+    `grad`, no zeros) must be non-finite, because a product of two in-image values in their sums is, and which may
+    be, because the exact op (the float64 loop) is: IEEE arithmetic also gives NaN for a non-finite value times
+    the zero padding, which a kernel that skips the padding (cpu) never computes."""
+    nonfinite1, nonfinite2 = (t.isfinite().logical_not().double() for t in (input1, input2))
+    inside = torch.ones_like(nonfinite1)  # loop_reference pads it with zeros
+
+    def sums(a, b):  # the output and both gradients of the loop at float64 inputs a, b
+        a, b = a.detach().double().requires_grad_(True), b.detach().double().requires_grad_(True)
+        out = loop_reference(a, b, *config)
+        return (out.detach(), *torch.autograd.grad(out, (a, b), grad.abs().double()))
+
+    from1, from2 = sums(nonfinite1, inside), sums(inside, nonfinite2)
+    must = (from1[0] + from2[0] > 0, from2[1] > 0, from1[2] > 0)  # grad1 sums grad_out times input2, grad2 input1
+    exact = sums(input1, input2)
+    return must, tuple(t.isfinite().logical_not() for t in exact), exact[0]
+
+
+# float32 bit patterns: the quiet NaN, a NaN whose mantissa is all ones (adding half a TF32 ulp to its bits, as a
+# float32 split into TF32 parts may, carries into the sign bit) and -Inf
+NONFINITE_BITS = {"nan": 0x7FC00000, "nan-full-mantissa": 0x7FFFFFFF, "-inf": -0x00800000}
+
+
+@pytest.mark.parametrize("backend,device", CASES)
+@pytest.mark.parametrize("config_name", ["flownetc", "k3d3s2"])
+@pytest.mark.parametrize("value", list(NONFINITE_BITS))
+@pytest.mark.parametrize("which", [0, 1], ids=["in-input1", "in-input2"])
+def test_nonfinite_input_is_never_lost(backend, device, config_name, value, which):
+    """One NaN or Inf in an input: every output and gradient entry whose sum multiplies it by an in-image value is
+    NaN or Inf, never a finite number; the forward is non-finite nowhere the exact op is finite, and accurate there.
+    (Whether a non-finite value times the zero padding counts, and whether an exact ±Inf comes out as Inf or NaN,
+    differ between kernels; the tensor-core backward may also spread a NaN to gradient entries the exact op keeps
+    finite: README, known limitation.) 32 channels, so that CUDA runs its tensor-core kernels."""
+    if INTERPRETED and backend == "triton" and (config_name, value) != ("flownetc", "nan"):
+        pytest.skip("Triton's interpreter is slow and multiplies in plain float32: one case of each input is enough")
+    config = CONFIGS[config_name]
+    inputs = list(make_inputs((2, 32, 9, 14), torch.float32, device))
+    inputs[which].view(torch.int32)[1, 3, 4, 6] = NONFINITE_BITS[value]  # the bits exactly, payload and all
+    out = call(backend, *inputs, config)
+    grad = torch.linspace(0.5, 1.5, out.numel(), device=out.device).view_as(out)
+    must, may, exact = nonfinite_bounds(*inputs, config, grad)
+    assert must[0].any() and must[1 + (1 - which)].any()
+    nonfinite = out.isfinite().logical_not()
+    assert not (must[0] & ~nonfinite).any(), "a NaN or Inf in an input was lost in the output"
+    assert not (nonfinite & ~may[0]).any(), "non-finite output where the op is finite"
+    finite = ~may[0]
+    assert (out.double()[finite] - exact[finite]).abs().max() <= 2e-6 * exact[finite].abs().max()
+    a, b = (t.detach().requires_grad_(True) for t in inputs)
+    got = torch.autograd.grad(call(backend, a, b, config), (a, b), grad)
+    for name, got_grad, must_grad in zip(("grad1", "grad2"), got, must[1:]):
+        assert not (must_grad & got_grad.isfinite()).any(), f"a NaN or Inf in an input was lost in {name}"
 
 
 @pytest.mark.parametrize("backend,device", CASES)

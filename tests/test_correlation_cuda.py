@@ -11,7 +11,8 @@ import torch
 import distancenet_ops
 from distancenet_ops import _backends
 
-from test_correlation import CONFIGS, loop_reference, make_inputs, tolerance_bound
+import test_correlation
+from test_correlation import CONFIGS, NONFINITE_BITS, loop_reference, make_inputs, tolerance_bound
 
 pytestmark = [
     pytest.mark.gpu,
@@ -170,6 +171,41 @@ def test_backward_tile_knob_rejects_unknown_values(monkeypatch):
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "32")
     with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_CB must be 128 or 64"):
         grads(input1, input2, FLOWNETC, grad)
+
+
+@pytest.mark.parametrize("case", list(NHWC_CASES))
+def test_mask_split_matches_float64(monkeypatch, case):
+    """DISTANCENET_OPS_CUDA_F32_SPLIT=mask (float32 split into TF32 parts by an integer add and masks instead of
+    cvt.rna; Tf32Split in correlation_mma.cuh): output and both gradients within the float32 bound, and no less
+    accurate than the default split beyond the accumulation's own noise."""
+    shape, config = NHWC_CASES[case]
+    input1, input2 = make_inputs(shape, torch.float32, "cuda", "channels_last")
+    grad = torch.randn(corr(input1, input2, config).shape, device="cuda")
+    want = (corr(input1.double(), input2.double(), config), *grads(input1.double(), input2.double(), config,
+                                                                   grad.double()))
+    default = (corr(input1, input2, config), *grads(input1, input2, config, grad))
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "mask")
+    masked = (corr(input1, input2, config), *grads(input1, input2, config, grad))
+    for got, cvt, ref in zip(masked, default, want):
+        scale = ref.abs().max().item()
+        assert max_error(got, ref) <= 1e-5 * scale
+        assert max_error(got, ref) <= 2 * max_error(cvt, ref) + 1e-7 * scale
+
+
+@pytest.mark.parametrize("value", list(NONFINITE_BITS))
+@pytest.mark.parametrize("which", [0, 1], ids=["in-input1", "in-input2"])
+def test_mask_split_never_loses_a_nonfinite_input(monkeypatch, value, which):
+    """The mask split has no Inf/NaN guard: a NaN whose mantissa is all ones carries into the sign when half a TF32
+    ulp is added to its bits, and only the low part keeps it NaN. The generic suite's check, with the knob on."""
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "mask")
+    test_correlation.test_nonfinite_input_is_never_lost("cuda", "cuda", "flownetc", value, which)
+
+
+def test_split_knob_rejects_unknown_values(monkeypatch):
+    input1, input2 = make_inputs((1, 16, 8, 12), torch.float32, "cuda")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "round")
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_F32_SPLIT must be cvt or mask"):
+        corr(input1, input2, FLOWNETC)
 
 
 def test_misaligned_channels_last_input_falls_back(monkeypatch):

@@ -123,7 +123,7 @@ int mma_backward_ks(const Geometry& g) {
 // this stage's mma work.
 // In bytes the ldmatrix pattern is the same for both element sizes: A = 16 units x 32 bytes (k16 of 16-bit or k8
 // of tf32), B = 8 units x 32 bytes per n-tile. float32 runs three TF32 products per multiply-add (hi*lo + lo*hi +
-// hi*hi with hi = tf32(x), lo = tf32(x - hi)), which keeps float32-level error; one TF32 product (kSinglePass) only
+// hi*hi with hi = tf32(x), lo = tf32(x - hi)), which keeps float32-level error; one TF32 product (Tf32Split::kNone) only
 // when the caller allowed TF32 for float32 matmuls (torch.set_float32_matmul_precision("high" / "medium")).
 constexpr int kNhwcStageBytes = 64;  // channel bytes of one staged pixel per stage
 constexpr int kNhwcPitch = 80;       // its row pitch in shared memory: 20 words, so 8 rows cover all 32 banks
@@ -193,8 +193,22 @@ __device__ __forceinline__ void mma_1688_tf32(float (&d)[4], const uint32_t (&a)
 #endif
 }
 
+// How float32 operands reach the TF32 tensor cores (16-bit types are multiplied as they are):
+//  kCvt  three products, hi = cvt.rna.tf32(x) and lo = cvt.rna.tf32(x - hi): the default, timed on the H100.
+//        On sm_90 each cvt.rna is three instructions or more (VIADD, FSETP, SEL: it guards Inf and NaN), ~7 an
+//        element for hi and lo, most of the float32 forward's non-mma instructions (device_cuda_notes.md).
+//  kMask three products, the same hi by integer rounding, hi = (bits(x) + 0x1000) & 0xffffe000 (round half away,
+//        what cvt.rna gives for finite x), and lo = x - hi, which is exact, truncated to TF32 by the same mask:
+//        3 instructions an element. Truncating lo instead of rounding it costs at most 2^-21 |x| against 2^-22
+//        (a numpy emulation of both at C = 256 gives the same rms error against float64; the float32
+//        accumulation dominates). No guard is needed for a NaN: where the rounding carries a NaN's mantissa into
+//        the sign, hi comes out as +-0, but lo = NaN - hi is NaN, so the sum stays NaN; an Inf gives NaN as kCvt
+//        does. DISTANCENET_OPS_CUDA_F32_SPLIT=mask until the H100 has timed it.
+//  kNone one TF32 product, only where the caller allowed TF32 matmuls.
+enum class Tf32Split { kCvt, kMask, kNone };
+
 // One k-step (32 bytes of channels) of one 16x8 tile: 16-bit mma, or float32 as one or three TF32 mmas.
-template <typename scalar_t, bool kSinglePass>
+template <typename scalar_t, Tf32Split kSplit>
 struct NhwcMma {
   static constexpr bool kFloat = std::is_same_v<scalar_t, float>;
   // An operand fragment (A: 4 registers, B: 2) as loaded (raw bits) and, for float32, split into TF32 hi and lo
@@ -210,10 +224,14 @@ struct NhwcMma {
     Fragment<N> f;
 #pragma unroll
     for (int r = 0; r < N; ++r) {
-      if constexpr (kFloat) {
+      if constexpr (kFloat && kSplit == Tf32Split::kMask) {
+        constexpr uint32_t kTf32Bits = 0xffffe000u;  // sign, exponent and the 10 mantissa bits TF32 keeps
+        f.hi[r] = (raw[r] + 0x1000u) & kTf32Bits;
+        f.lo[r] = __float_as_uint(__uint_as_float(raw[r]) - __uint_as_float(f.hi[r])) & kTf32Bits;
+      } else if constexpr (kFloat) {
         const float x = __uint_as_float(raw[r]);
         f.hi[r] = to_tf32(x);
-        f.lo[r] = kSinglePass ? 0u : to_tf32(x - __uint_as_float(f.hi[r]));
+        f.lo[r] = kSplit == Tf32Split::kNone ? 0u : to_tf32(x - __uint_as_float(f.hi[r]));
       } else {
         f.hi[r] = raw[r];
       }
@@ -222,7 +240,7 @@ struct NhwcMma {
   }
   __device__ __forceinline__ static void mma(float (&d)[4], const A& a, const B& b) {
     if constexpr (kFloat) {
-      if constexpr (!kSinglePass) {
+      if constexpr (kSplit != Tf32Split::kNone) {
         mma_1688_tf32(d, a.lo, b.hi[0], b.hi[1]);  // the small terms first
         mma_1688_tf32(d, a.hi, b.lo[0], b.lo[1]);
       }
@@ -240,13 +258,13 @@ struct NhwcMma {
 #else
 #define DISTANCENET_MAXNREG(n)  // older nvcc: the 2 x 2 tile then runs one block per SM, or spills
 #endif
-template <typename scalar_t, int NT, bool kSinglePass, int NY, int NP, int MAXNREG>
+template <typename scalar_t, int NT, Tf32Split kSplit, int NY, int NP, int MAXNREG>
 __global__ void __launch_bounds__(kMaxThreads, MAXNREG == 0 && NY * NP <= 3 ? 2 : 1)
     DISTANCENET_MAXNREG(MAXNREG == 0 ? 255 : MAXNREG)
 correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
                              scalar_t* __restrict__ out, Geometry g, NhwcForwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  using Mma = NhwcMma<scalar_t, kSinglePass>;
+  using Mma = NhwcMma<scalar_t, kSplit>;
   constexpr int STAGES = kNhwcStages;
   constexpr int ROWS2 = NY + NP - 1;
   constexpr int EPC = 16 / sizeof(scalar_t);           // elements per 16-byte chunk
@@ -454,12 +472,25 @@ bool tf32_allowed() {
   return at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST;
 }
 
+bool knob_selects(const char* name, const char* default_value, const char* other);  // correlation.cu
+
+// The float32 split the kernels run this call (read on every call, so one process can time both).
+Tf32Split float32_split() {
+  if (tf32_allowed()) return Tf32Split::kNone;
+  return knob_selects("DISTANCENET_OPS_CUDA_F32_SPLIT", "cvt", "mask") ? Tf32Split::kMask : Tf32Split::kCvt;
+}
+
 template <int NT, int NY, int NP, int MAXNREG, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
-  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, false, NY, NP, MAXNREG>;
-  if constexpr (std::is_same_v<scalar_t, float>)
-    if (tf32_allowed()) kernel = correlation_forward_mma_nhwc<scalar_t, NT, true, NY, NP, MAXNREG>;
+  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, Tf32Split::kCvt, NY, NP, MAXNREG>;
+  if constexpr (std::is_same_v<scalar_t, float>) {
+    const Tf32Split split = float32_split();
+    if (split == Tf32Split::kMask)
+      kernel = correlation_forward_mma_nhwc<scalar_t, NT, Tf32Split::kMask, NY, NP, MAXNREG>;
+    if (split == Tf32Split::kNone)
+      kernel = correlation_forward_mma_nhwc<scalar_t, NT, Tf32Split::kNone, NY, NP, MAXNREG>;
+  }
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
                                                            out.mutable_data_ptr<scalar_t>(), g, t);
@@ -512,12 +543,12 @@ __device__ __forceinline__ void ldmatrix_x4_trans_bytes(uint32_t (&r)[4], const 
   ldmatrix_x4_trans(r, reinterpret_cast<const uint16_t*>(p));
 }
 
-template <typename scalar_t, int KS, bool kGrad2, bool kSinglePass, int CB, int NY>
+template <typename scalar_t, int KS, bool kGrad2, Tf32Split kSplit, int CB, int NY>
 __global__ void __launch_bounds__(kMaxThreads)
 correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
                               scalar_t* __restrict__ out, Geometry g, NhwcBackwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  using Mma = NhwcMma<scalar_t, kSinglePass>;
+  using Mma = NhwcMma<scalar_t, kSplit>;
   constexpr bool kFloat = std::is_same_v<scalar_t, float>;
   constexpr int EPC = 16 / sizeof(scalar_t);
   static_assert(CB % 16 == 0, "B fragments are loaded two n-tiles of 8 channels at a time");
@@ -734,12 +765,17 @@ template <int KS, int CB, int NY, typename scalar_t>
 void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                               at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, const NhwcBackwardTiling& t,
                               cudaStream_t stream) {
-  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, false, CB, NY>;
-  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, false, CB, NY>;
+  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, Tf32Split::kCvt, CB, NY>;
+  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, Tf32Split::kCvt, CB, NY>;
   if constexpr (std::is_same_v<scalar_t, float>) {
-    if (tf32_allowed()) {
-      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, true, CB, NY>;
-      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, true, CB, NY>;
+    const Tf32Split split = float32_split();
+    if (split == Tf32Split::kMask) {
+      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, Tf32Split::kMask, CB, NY>;
+      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, Tf32Split::kMask, CB, NY>;
+    }
+    if (split == Tf32Split::kNone) {
+      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, Tf32Split::kNone, CB, NY>;
+      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, Tf32Split::kNone, CB, NY>;
     }
   }
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));

@@ -73,14 +73,17 @@ if has ddp; then
 fi
 if has ncu; then
   log "ncu (hardware counters of each correlation kernel)"
+  set -f  # variants too, e.g. cuda[f32mask]: not a glob
   for backend in ${NCU_BACKENDS:-cuda triton}; do
+    log_name=$(echo "$backend" | tr '[]+' '__-')
     DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --launch-count 12 --section SpeedOfLight --section LaunchStats \
       --section Occupancy --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
       --section SchedulerStats --section WarpStateStats \
       --kernel-name regex:"correlation|_corr" python3 benchmarks/profile_correlation.py --backend "$backend" \
-      > "$OUT/ncu_$backend.log" 2>&1
+      > "$OUT/ncu_$log_name.log" 2>&1
     grep -E "correlation|_corr|Duration|Throughput|Registers|Achieved Occupancy|Theoretical Occupancy|Block Size|Grid Size|Shared Memory Config|Executed Ipc|L1/TEX Hit|L2 Hit|Dynamic Shared|Eligible Warps|No Eligible|Warp Cycles Per Issued|Stall" \
-      "$OUT/ncu_$backend.log" | head -120
+      "$OUT/ncu_$log_name.log" | head -120
   done
+  set +f
 fi
 log "done"

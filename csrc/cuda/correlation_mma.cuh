@@ -123,8 +123,9 @@ int mma_backward_ks(const Geometry& g) {
 // this stage's mma work.
 // In bytes the ldmatrix pattern is the same for both element sizes: A = 16 units x 32 bytes (k16 of 16-bit or k8
 // of tf32), B = 8 units x 32 bytes per n-tile. float32 runs three TF32 products per multiply-add (hi*lo + lo*hi +
-// hi*hi with hi = tf32(x), lo = tf32(x - hi)), which keeps float32-level error; one TF32 product (Tf32Split::kNone) only
-// when the caller allowed TF32 for float32 matmuls (torch.set_float32_matmul_precision("high" / "medium")).
+// hi*hi with hi = tf32(x), lo = tf32(x - hi)), which keeps float32-level error (Tf32Split says how they are split);
+// one TF32 product only when the caller allowed TF32 for float32 matmuls (torch.set_float32_matmul_precision("high"
+// / "medium")).
 constexpr int kNhwcStageBytes = 64;  // channel bytes of one staged pixel per stage
 constexpr int kNhwcPitch = 80;       // its row pitch in shared memory: 20 words, so 8 rows cover all 32 banks
 // Stages in flight in the forward: this stage's mma work overlaps the next stage's copy. (Three stages, two copies
@@ -199,11 +200,12 @@ __device__ __forceinline__ void mma_1688_tf32(float (&d)[4], const uint32_t (&a)
 //        element for hi and lo, most of the float32 forward's non-mma instructions (device_cuda_notes.md).
 //  kMask three products, the same hi by integer rounding, hi = (bits(x) + 0x1000) & 0xffffe000 (round half away,
 //        what cvt.rna gives for finite x), and lo = x - hi, which is exact, truncated to TF32 by the same mask:
-//        3 instructions an element. Truncating lo instead of rounding it costs at most 2^-21 |x| against 2^-22
-//        (a numpy emulation of both at C = 256 gives the same rms error against float64; the float32
-//        accumulation dominates). No guard is needed for a NaN: where the rounding carries a NaN's mantissa into
-//        the sign, hi comes out as +-0, but lo = NaN - hi is NaN, so the sum stays NaN; an Inf gives NaN as kCvt
-//        does. DISTANCENET_OPS_CUDA_F32_SPLIT=mask until the H100 has timed it.
+//        3 instructions an element (VIADD, LOP3, FADD: ptxas drops the masks of values that only feed the TF32
+//        mma, which ignores the low 13 bits). Truncating lo instead of rounding it costs at most 2^-21 |x|
+//        against 2^-22 (a numpy emulation of both at C = 256 gives the same rms error against float64; the
+//        float32 accumulation dominates). No guard is needed for a NaN: where the rounding carries a NaN's
+//        mantissa into the sign, hi comes out as +-0, but lo = NaN - hi is NaN, so the sum stays NaN; an Inf
+//        gives NaN as kCvt does. DISTANCENET_OPS_CUDA_F32_SPLIT=mask until the H100 has timed it.
 //  kNone one TF32 product, only where the caller allowed TF32 matmuls.
 enum class Tf32Split { kCvt, kMask, kNone };
 
@@ -476,8 +478,9 @@ bool knob_selects(const char* name, const char* default_value, const char* other
 
 // The float32 split the kernels run this call (read on every call, so one process can time both).
 Tf32Split float32_split() {
+  const bool mask = knob_selects("DISTANCENET_OPS_CUDA_F32_SPLIT", "cvt", "mask");  // checked even when unused
   if (tf32_allowed()) return Tf32Split::kNone;
-  return knob_selects("DISTANCENET_OPS_CUDA_F32_SPLIT", "cvt", "mask") ? Tf32Split::kMask : Tf32Split::kCvt;
+  return mask ? Tf32Split::kMask : Tf32Split::kCvt;
 }
 
 template <int NT, int NY, int NP, int MAXNREG, typename scalar_t>

@@ -216,11 +216,11 @@ def test_torch_compile_fullgraph(backend, device):
         assert torch.allclose(got, want, rtol=1e-4, atol=1e-5)
 
 
-def nonfinite_bounds(input1, input2, config, grad):
+def nonfinite_must(input1, input2, config, grad):
     """For inputs holding NaN or Inf: which entries of the output and of both gradients (for output gradient
-    `grad`, no zeros) must be non-finite, because a product of two in-image values in their sums is, and which may
-    be, because the exact op (the float64 loop) is: IEEE arithmetic also gives NaN for a non-finite value times
-    the zero padding, which a kernel that skips the padding (cpu) never computes."""
+    `grad`, no zeros) must be non-finite, because a product of two in-image values in their sums is. (The exact op,
+    the float64 loop, may have more: IEEE arithmetic also gives NaN for a non-finite value times the zero padding,
+    which a kernel that skips the padding (cpu) never computes.)"""
     nonfinite1, nonfinite2 = (t.isfinite().logical_not().double() for t in (input1, input2))
     inside = torch.ones_like(nonfinite1)  # loop_reference pads it with zeros
 
@@ -230,9 +230,7 @@ def nonfinite_bounds(input1, input2, config, grad):
         return (out.detach(), *torch.autograd.grad(out, (a, b), grad.abs().double()))
 
     from1, from2 = sums(nonfinite1, inside), sums(inside, nonfinite2)
-    must = (from1[0] + from2[0] > 0, from2[1] > 0, from1[2] > 0)  # grad1 sums grad_out times input2, grad2 input1
-    exact = sums(input1, input2)
-    return must, tuple(t.isfinite().logical_not() for t in exact), exact[0]
+    return from1[0] + from2[0] > 0, from2[1] > 0, from1[2] > 0  # grad1 sums grad_out times input2, grad2 input1
 
 
 # float32 bit patterns: the quiet NaN, a NaN whose mantissa is all ones (adding half a TF32 ulp to its bits, as a
@@ -257,12 +255,12 @@ def test_nonfinite_input_is_never_lost(backend, device, config_name, value, whic
     inputs[which].view(torch.int32)[1, 3, 4, 6] = NONFINITE_BITS[value]  # the bits exactly, payload and all
     out = call(backend, *inputs, config)
     grad = torch.linspace(0.5, 1.5, out.numel(), device=out.device).view_as(out)
-    must, may, exact = nonfinite_bounds(*inputs, config, grad)
+    must = nonfinite_must(*inputs, config, grad)
+    exact = loop_reference(*inputs, *config)
     assert must[0].any() and must[1 + (1 - which)].any()
-    nonfinite = out.isfinite().logical_not()
+    nonfinite, finite = out.isfinite().logical_not(), exact.isfinite()
     assert not (must[0] & ~nonfinite).any(), "a NaN or Inf in an input was lost in the output"
-    assert not (nonfinite & ~may[0]).any(), "non-finite output where the op is finite"
-    finite = ~may[0]
+    assert not (nonfinite & finite).any(), "non-finite output where the op is finite"
     assert (out.double()[finite] - exact[finite]).abs().max() <= 2e-6 * exact[finite].abs().max()
     a, b = (t.detach().requires_grad_(True) for t in inputs)
     got = torch.autograd.grad(call(backend, a, b, config), (a, b), grad)

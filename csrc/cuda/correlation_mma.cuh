@@ -483,21 +483,29 @@ Tf32Split float32_split() {
   return mask ? Tf32Split::kMask : Tf32Split::kCvt;
 }
 
+// Calls launch(split) with this call's split as a compile-time constant (a std::integral_constant): float32_split()
+// for float32; kCvt, which they ignore, for the 16-bit types, so that they are instantiated once.
+template <typename scalar_t, typename Launch>
+void with_float32_split(Launch&& launch) {
+  if constexpr (std::is_same_v<scalar_t, float>) {
+    const Tf32Split split = float32_split();
+    if (split == Tf32Split::kMask) return launch(std::integral_constant<Tf32Split, Tf32Split::kMask>{});
+    if (split == Tf32Split::kNone) return launch(std::integral_constant<Tf32Split, Tf32Split::kNone>{});
+  }
+  launch(std::integral_constant<Tf32Split, Tf32Split::kCvt>{});
+}
+
 template <int NT, int NY, int NP, int MAXNREG, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
-  auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, Tf32Split::kCvt, NY, NP, MAXNREG>;
-  if constexpr (std::is_same_v<scalar_t, float>) {
-    const Tf32Split split = float32_split();
-    if (split == Tf32Split::kMask)
-      kernel = correlation_forward_mma_nhwc<scalar_t, NT, Tf32Split::kMask, NY, NP, MAXNREG>;
-    if (split == Tf32Split::kNone)
-      kernel = correlation_forward_mma_nhwc<scalar_t, NT, Tf32Split::kNone, NY, NP, MAXNREG>;
-  }
-  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-  kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
-                                                           out.mutable_data_ptr<scalar_t>(), g, t);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  with_float32_split<scalar_t>([&](auto split) {
+    auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, decltype(split)::value, NY, NP, MAXNREG>;
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+    kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(),
+                                                             f2.const_data_ptr<scalar_t>(),
+                                                             out.mutable_data_ptr<scalar_t>(), g, t);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
 }
 
 // The instantiation a forward tiling names: NT from the band, NY x NP from the knob.
@@ -768,27 +776,21 @@ template <int KS, int CB, int NY, typename scalar_t>
 void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                               at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, const NhwcBackwardTiling& t,
                               cudaStream_t stream) {
-  auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, Tf32Split::kCvt, CB, NY>;
-  auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, Tf32Split::kCvt, CB, NY>;
-  if constexpr (std::is_same_v<scalar_t, float>) {
-    const Tf32Split split = float32_split();
-    if (split == Tf32Split::kMask) {
-      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, Tf32Split::kMask, CB, NY>;
-      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, Tf32Split::kMask, CB, NY>;
-    }
-    if (split == Tf32Split::kNone) {
-      kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, Tf32Split::kNone, CB, NY>;
-      kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, Tf32Split::kNone, CB, NY>;
-    }
-  }
-  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-  kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(), f2.const_data_ptr<scalar_t>(),
-                                                            grad1.mutable_data_ptr<scalar_t>(), g, t);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-  kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(), f1.const_data_ptr<scalar_t>(),
-                                                            grad2.mutable_data_ptr<scalar_t>(), g, t);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  with_float32_split<scalar_t>([&](auto split) {
+    constexpr Tf32Split kSplit = decltype(split)::value;
+    auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, kSplit, CB, NY>;
+    auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, kSplit, CB, NY>;
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+    kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
+                                                              f2.const_data_ptr<scalar_t>(),
+                                                              grad1.mutable_data_ptr<scalar_t>(), g, t);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
+                                                              f1.const_data_ptr<scalar_t>(),
+                                                              grad2.mutable_data_ptr<scalar_t>(), g, t);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
 }
 
 // The instantiation a backward tiling names: KS from the band, (CB, NY) from the knob.

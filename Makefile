@@ -1,12 +1,14 @@
 # `make demo`: set up, generate the built-in data set, train and evaluate DistanceNet (tiny preset).
-# `make test`: set up, build, run the whole test suite (CPU; the Triton kernels through Triton's interpreter).
+# `make test`: set up, build, run the whole test suite (CPU; the Triton kernels through Triton's interpreter), and
+#   where nvcc exists, `make cuda-check`.
+# `make cuda-check`: build the CUDA kernels against a CUDA build of torch and check them without a GPU (below).
 PYTHON ?= python3
 TORCH_SPEC ?= torch==2.13.0
 VENV := .venv
 BIN := $(VENV)/bin
 SOURCES := setup.py $(wildcard csrc/*.cpp csrc/cpu/*.cpp csrc/cuda/*.cu csrc/cuda/*.cuh)
 
-.PHONY: all env build test test-fast demo bench info clean
+.PHONY: all env build test test-fast demo bench info clean cuda-check cuda-check-run
 
 all: build
 
@@ -32,6 +34,34 @@ test: build
 	$(BIN)/python -m distancenet_ops.info
 	$(BIN)/python -m pytest -q tests
 	TRITON_INTERPRET=1 $(BIN)/python -m pytest -q tests/test_correlation.py tests/test_correlation_triton.py -k triton
+	$(MAKE) cuda-check
+
+# The CUDA build where no GPU runs it: a second environment with a CUDA build of torch (CUDA_TORCH_SPEC, its CUDA
+# release the same as nvcc's), a copy of the tree under build/ so that .venv's CPU build is untouched, the kernels
+# compiled for CUDA_CHECK_ARCHS (sm_75: the FFMA kernels alone; sm_80 and sm_90: the tensor-core ones too) with
+# setup.py's automatic toolkit and header discovery, then tests/test_cuda_build.py (machine code for every asked
+# architecture, CUDA kernels registered) and the CPU suites against that torch.
+CUDA_TORCH_SPEC ?= torch==2.14.1
+CUDA_CHECK_ARCHS ?= 7.5;8.0;9.0
+CUDA_VENV := .venv-cuda
+CUDA_TREE := build/cuda-check
+
+$(CUDA_VENV)/.env-ready:
+	$(PYTHON) -m venv $(CUDA_VENV)
+	$(CUDA_VENV)/bin/python -m pip install -q --upgrade pip
+	$(CUDA_VENV)/bin/python -m pip install -q "$(CUDA_TORCH_SPEC)" ninja pybind11 numpy pytest
+	touch $@
+
+cuda-check:
+	@if command -v nvcc >/dev/null; then $(MAKE) cuda-check-run; else echo "cuda-check: no nvcc on PATH, skipped"; fi
+
+cuda-check-run: $(CUDA_VENV)/.env-ready
+	mkdir -p $(CUDA_TREE)
+	git ls-files -z -co --exclude-standard | tar --null --ignore-failed-read -cf - -T - | tar -xf - -C $(CUDA_TREE)
+	cd $(CUDA_TREE) && DISTANCENET_OPS_FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST="$(CUDA_CHECK_ARCHS)" \
+		$(CURDIR)/$(CUDA_VENV)/bin/python setup.py -q build_ext --inplace
+	cd $(CUDA_TREE) && EXPECT_CUDA_BUILD="$(CUDA_CHECK_ARCHS)" $(CURDIR)/$(CUDA_VENV)/bin/python -m pytest -q \
+		tests/test_cuda_build.py tests/test_info.py tests/test_correlation_cpu.py tests/test_correlation.py
 
 demo: build
 	$(BIN)/python -m distancenet demo --out runs/demo
@@ -40,4 +70,4 @@ bench: build
 	$(BIN)/python benchmarks/bench_correlation.py
 
 clean:
-	rm -rf build $(VENV) *.egg-info distancenet_ops/_C*.so distancenet_ops/_build_config.json
+	rm -rf build $(VENV) $(CUDA_VENV) *.egg-info distancenet_ops/_C*.so distancenet_ops/_build_config.json

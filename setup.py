@@ -11,8 +11,11 @@ A compile failure never fails the install: the package then installs without the
 Triton and pure-torch backends, and `python -m distancenet_ops.info` says why.
 """
 
+import glob
+import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -46,10 +49,61 @@ def _nvcc_archs(cuda_home):
     return sorted(set(archs), key=float)
 
 
+def _toolkit_root(cuda_home):
+    return cuda_home is not None and os.path.isfile(os.path.join(cuda_home, "include", "cuda_runtime.h"))
+
+
+def _locate_cuda_toolkit():
+    """Point torch's extension builder at the real toolkit where its guess would miss it.
+
+    Without CUDA_HOME / CUDA_PATH, torch takes the parent of the `nvcc` on PATH, which is wrong when that nvcc is a
+    wrapper script that execs the real one, or a link farm: the build then fails on cuda_runtime.h or -lcudart. nvcc
+    itself knows where it lives (`_HERE_` in its --dryrun output). Must run before torch.utils.cpp_extension is
+    imported: it reads the variable once, at import.
+    """
+    if os.environ.get("CUDA_HOME") or os.environ.get("CUDA_PATH"):
+        return
+    nvcc = shutil.which("nvcc")
+    if nvcc is None or _toolkit_root(os.path.dirname(os.path.dirname(nvcc))):
+        return
+    try:
+        dryrun = subprocess.run([nvcc, "--dryrun", "-E", "-x", "cu", os.devnull], capture_output=True, text=True,
+                                timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return
+    for line in (dryrun.stdout + dryrun.stderr).splitlines():
+        if line.startswith("#$ _HERE_="):
+            root = os.path.dirname(line.split("=", 1)[1].strip())
+            if _toolkit_root(root):
+                os.environ["CUDA_HOME"] = root
+                print(f"distancenet-ops: {nvcc} runs the toolkit in {root}; building with CUDA_HOME={root}")
+            return
+
+
+# torch's CUDA headers (ATen/cuda/CUDAContext.h) include these library headers, which a toolkit of nvcc and the
+# runtime alone lacks; pip's CUDA builds of torch carry them in the nvidia-* wheels they depend on.
+_LIBRARY_HEADERS = ("cublas_v2.h", "cublasLt.h", "cusparse.h", "cusolverDn.h")
+
+
+def _library_include_dirs(cuda_home):
+    """Include folders of the nvidia-* wheels that hold the library headers missing from the toolkit."""
+    missing = [h for h in _LIBRARY_HEADERS if not os.path.isfile(os.path.join(cuda_home, "include", h))]
+    spec = importlib.util.find_spec("nvidia") if missing else None
+    if spec is None or not spec.submodule_search_locations:
+        return []
+    dirs = []
+    for location in spec.submodule_search_locations:
+        for include in sorted(glob.glob(os.path.join(location, "*", "include"))):
+            if any(os.path.isfile(os.path.join(include, h)) for h in missing) and include not in dirs:
+                dirs.append(include)
+    return dirs
+
+
 def _extension_modules():
     if _flag("DISTANCENET_OPS_NO_EXTENSION"):
         print("distancenet-ops: DISTANCENET_OPS_NO_EXTENSION=1, building no extension")
         return [], {}
+    _locate_cuda_toolkit()
     import torch
     from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension
 
@@ -70,7 +124,11 @@ def _extension_modules():
     cxx_flags = ["-O3", "-fopenmp", std]
     extra_link = ["-fopenmp"]
     archs = ""
+    include_dirs = []
     if with_cuda:
+        include_dirs = _library_include_dirs(CUDA_HOME)
+        if include_dirs:
+            print(f"distancenet-ops: CUDA library headers from {', '.join(include_dirs)}")
         if "TORCH_CUDA_ARCH_LIST" not in os.environ and not torch.cuda.is_available():
             os.environ["TORCH_CUDA_ARCH_LIST"] = ";".join(_nvcc_archs(CUDA_HOME)) + "+PTX"
         archs = os.environ.get("TORCH_CUDA_ARCH_LIST", "the GPUs present")
@@ -85,7 +143,7 @@ def _extension_modules():
     if with_cuda:
         extra_compile_args["nvcc"] = ["-O3", "--use_fast_math", std, "-lineinfo",
                                       "--expt-relaxed-constexpr"]
-    ext = extension_class("distancenet_ops._C", sources, define_macros=define_macros,
+    ext = extension_class("distancenet_ops._C", sources, define_macros=define_macros, include_dirs=include_dirs,
                           extra_compile_args=extra_compile_args, extra_link_args=extra_link)
 
     class TolerantBuildExtension(BuildExtension):
@@ -93,7 +151,8 @@ def _extension_modules():
 
         def run(self):
             config = {"torch": torch.__version__, "cuda": torch.version.cuda if with_cuda else None,
-                      "cuda_archs": archs if with_cuda else None, "error": None}
+                      "cuda_archs": archs if with_cuda else None, "cuda_home": CUDA_HOME if with_cuda else None,
+                      "error": None}
             try:
                 super().run()
             except Exception as error:  # a broken toolchain must not leave the user with nothing

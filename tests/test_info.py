@@ -2,8 +2,10 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 from distancenet_ops import info
 
@@ -28,3 +30,13 @@ def test_reports_the_settings_that_choose_kernels():
     assert "DISTANCENET_OPS_CUDA_LAYOUT=nchw" in run_info(DISTANCENET_OPS_CUDA_LAYOUT="nchw")
     settings = json.loads(run_info("--json", DISTANCENET_OPS_TRITON_AUTOTUNE="0"))["settings"]
     assert settings["DISTANCENET_OPS_TRITON_AUTOTUNE"] == "0" and settings["DISTANCENET_OPS_CUDA_LAYOUT"] is None
+
+
+def test_every_run_time_knob_the_sources_read_is_reported():
+    # build-time names (setup.py's switches, compile definitions) are not run-time settings
+    build_time = {"DISTANCENET_OPS_FORCE_CUDA", "DISTANCENET_OPS_SKIP_CUDA", "DISTANCENET_OPS_NO_EXTENSION",
+                  "DISTANCENET_OPS_WITH_CUDA", "DISTANCENET_OPS_CUDA_ARCHS"}
+    root = Path(__file__).resolve().parents[1]
+    sources = [*root.glob("csrc/**/*.c*"), *root.glob("distancenet_ops/**/*.py")]
+    named = {name for path in sources for name in re.findall(r"DISTANCENET_OPS_[A-Z0-9_]+", path.read_text())}
+    assert named - build_time == set(info.KNOBS)

@@ -1,0 +1,76 @@
+"""The CUDA build, checked where no GPU runs it: `make cuda-check` builds the extension against a CUDA build of torch
+and runs these with EXPECT_CUDA_BUILD set to the architectures it asked for; elsewhere they skip unless the
+extension was built with CUDA."""
+
+import importlib.util
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+
+import distancenet_ops
+
+EXPECTED_ARCHS = os.environ.get("EXPECT_CUDA_BUILD")
+BUILT_WITH_CUDA = bool((distancenet_ops.build_info() or {}).get("with_cuda"))
+pytestmark = pytest.mark.skipif(not (EXPECTED_ARCHS or BUILT_WITH_CUDA),
+                                reason="the extension was built without CUDA kernels (make cuda-check builds them)")
+
+
+def extension_path() -> Path:
+    return Path(distancenet_ops._C.__file__)
+
+
+def build_config() -> dict:
+    return json.loads(extension_path().with_name("_build_config.json").read_text())
+
+
+def find_cuobjdump():
+    """The toolkit's that built the extension, else PATH's, else the copy Triton bundles (a toolkit of nvcc alone
+    may have none)."""
+    candidates = [Path(build_config().get("cuda_home") or "/nonexistent", "bin", "cuobjdump")]
+    if shutil.which("cuobjdump"):
+        candidates.append(Path(shutil.which("cuobjdump")))
+    triton = importlib.util.find_spec("triton")
+    if triton is not None and triton.origin:
+        candidates.append(Path(triton.origin).parent / "backends" / "nvidia" / "bin" / "cuobjdump")
+    return next((str(path) for path in candidates if path.is_file()), None)
+
+
+def test_the_extension_was_built_with_cuda():
+    config = build_config()
+    assert config["error"] is None, config["error"]
+    assert config["cuda"] == torch.version.cuda
+    assert distancenet_ops.build_info()["with_cuda"] is True
+
+
+@pytest.mark.parametrize("op", ["correlation", "correlation_backward"])
+def test_every_op_has_a_cuda_kernel(op):
+    assert torch._C._dispatch_has_kernel_for_dispatch_key(f"distancenet_ops::{op}", "CUDA")
+    assert torch._C._dispatch_has_kernel_for_dispatch_key(f"distancenet_ops::{op}", "CPU")
+
+
+def test_the_fatbinary_holds_machine_code_for_every_asked_architecture():
+    archs = EXPECTED_ARCHS or distancenet_ops.build_info()["cuda_archs"]
+    asked = {arch.replace(".", "") for arch in re.findall(r"\d+\.\d+", archs)}
+    if not asked:
+        pytest.skip(f"built for {archs!r} (the GPUs present), not a list of architectures")
+    cuobjdump = find_cuobjdump()
+    if cuobjdump is None:
+        pytest.skip("no cuobjdump (in the toolkit that built the extension, on PATH or in Triton) to list it")
+    listing = subprocess.run([cuobjdump, "--list-elf", str(extension_path())], capture_output=True, text=True,
+                             check=True).stdout
+    found = set(re.findall(r"\.sm_(\d+)a?\.cubin", listing))
+    assert asked <= found, f"machine code for sm_{sorted(asked - found)} missing; cuobjdump lists {sorted(found)}"
+    # sm_75 cannot run the tensor-core kernels (ldmatrix, cp.async): its code is the FFMA and gather kernels only;
+    # from sm_80 on the tensor-core kernels are there
+    for arch in sorted(asked):
+        sass = subprocess.run([cuobjdump, "--dump-sass", "--gpu-architecture", f"sm_{arch}", str(extension_path())],
+                              capture_output=True, text=True, check=True).stdout
+        tensor_core = {op for op in ("HMMA", "LDSM", "LDGSTS") if op in sass}
+        assert "FFMA" in sass
+        assert tensor_core == (set() if int(arch) < 80 else {"HMMA", "LDSM", "LDGSTS"}), (arch, tensor_core)

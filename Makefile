@@ -52,8 +52,12 @@ $(CUDA_VENV)/.env-ready:
 	$(CUDA_VENV)/bin/python -m pip install -q "$(CUDA_TORCH_SPEC)" ninja pybind11 numpy pytest
 	touch $@
 
+# CUDA_CHECK=0 skips it (where the CUDA torch is not on local disk, its environment downloads ~3 GB)
+CUDA_CHECK ?= 1
+
 cuda-check:
-	@if command -v nvcc >/dev/null; then $(MAKE) cuda-check-run; else echo "cuda-check: no nvcc on PATH, skipped"; fi
+	@if [ "$(CUDA_CHECK)" = 0 ]; then echo "cuda-check: CUDA_CHECK=0, skipped"; \
+	elif command -v nvcc >/dev/null; then $(MAKE) cuda-check-run; else echo "cuda-check: no nvcc on PATH, skipped"; fi
 
 cuda-check-run: $(CUDA_VENV)/.env-ready
 	mkdir -p $(CUDA_TREE)

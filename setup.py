@@ -49,7 +49,7 @@ def _nvcc_archs(cuda_home):
     return sorted(set(archs), key=float)
 
 
-def _toolkit_root(cuda_home):
+def _is_toolkit_root(cuda_home):
     return cuda_home is not None and os.path.isfile(os.path.join(cuda_home, "include", "cuda_runtime.h"))
 
 
@@ -64,7 +64,7 @@ def _locate_cuda_toolkit():
     if os.environ.get("CUDA_HOME") or os.environ.get("CUDA_PATH"):
         return
     nvcc = shutil.which("nvcc")
-    if nvcc is None or _toolkit_root(os.path.dirname(os.path.dirname(nvcc))):
+    if nvcc is None or _is_toolkit_root(os.path.dirname(os.path.dirname(nvcc))):
         return
     try:
         dryrun = subprocess.run([nvcc, "--dryrun", "-E", "-x", "cu", os.devnull], capture_output=True, text=True,
@@ -74,7 +74,7 @@ def _locate_cuda_toolkit():
     for line in (dryrun.stdout + dryrun.stderr).splitlines():
         if line.startswith("#$ _HERE_="):
             root = os.path.dirname(line.split("=", 1)[1].strip())
-            if _toolkit_root(root):
+            if _is_toolkit_root(root):
                 os.environ["CUDA_HOME"] = root
                 print(f"distancenet-ops: {nvcc} runs the toolkit in {root}; building with CUDA_HOME={root}")
             return

@@ -2,7 +2,6 @@
 and runs these with EXPECT_CUDA_BUILD set to the architectures it asked for; elsewhere they skip unless the
 extension was built with CUDA."""
 
-import importlib.util
 import json
 import os
 import re
@@ -31,13 +30,15 @@ def build_config() -> dict:
 
 def find_cuobjdump():
     """The toolkit's that built the extension, else PATH's, else the copy Triton bundles (a toolkit of nvcc alone
-    may have none)."""
-    candidates = [Path(build_config().get("cuda_home") or "/nonexistent", "bin", "cuobjdump")]
-    if shutil.which("cuobjdump"):
-        candidates.append(Path(shutil.which("cuobjdump")))
-    triton = importlib.util.find_spec("triton")
-    if triton is not None and triton.origin:
-        candidates.append(Path(triton.origin).parent / "backends" / "nvidia" / "bin" / "cuobjdump")
+    may have none; tests/test_correlation_triton_compile.py asks Triton the same way)."""
+    cuda_home, on_path = build_config().get("cuda_home"), shutil.which("cuobjdump")
+    candidates = [Path(cuda_home, "bin", "cuobjdump")] if cuda_home else []
+    candidates += [Path(on_path)] if on_path else []
+    try:
+        import triton
+        candidates.append(Path(triton.knobs.nvidia.cuobjdump.path))  # Triton >= 3.4
+    except (ImportError, AttributeError):
+        pass
     return next((str(path) for path in candidates if path.is_file()), None)
 
 

@@ -141,8 +141,9 @@ def _extension_modules():
     extension_class = CUDAExtension if with_cuda else CppExtension
     extra_compile_args = {"cxx": cxx_flags}
     if with_cuda:
-        extra_compile_args["nvcc"] = ["-O3", "--use_fast_math", std, "-lineinfo",
-                                      "--expt-relaxed-constexpr"]
+        # No --use_fast_math: it flushes denormals to zero and approximates the 1/C scale, and float32 in must
+        # give float32-accurate out; the kernels are loads and FMAs, which it would not speed up anyway.
+        extra_compile_args["nvcc"] = ["-O3", std, "-lineinfo", "--expt-relaxed-constexpr"]
     ext = extension_class("distancenet_ops._C", sources, define_macros=define_macros, include_dirs=include_dirs,
                           extra_compile_args=extra_compile_args, extra_link_args=extra_link)
 

@@ -220,7 +220,7 @@ correlation_forward_k1(const scalar_t* __restrict__ f1, const scalar_t* __restri
   const int pl = rest % t.np;
   const int j = rest / t.np;
   const int64_t plane = g.H * g.W;
-  const float scale = 1.f / float(g.C);
+  const float scale = __frcp_rn(float(g.C));  // IEEE-rounded 1/C without the division slow path
   const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
@@ -390,7 +390,7 @@ correlation_backward_k1(const scalar_t* __restrict__ grad, const scalar_t* __res
   // class column u of the staged row is input column x0 + q + s2*(u - u0)
   const int u0 = kGrad2 ? n_oi - 1 - g.R : g.R;
   const int64_t plane = g.H * g.W, DD = int64_t(g.D) * g.D;
-  const float scale = 1.f / float(g.C);
+  const float scale = __frcp_rn(float(g.C));  // IEEE-rounded 1/C without the division slow path
   const int64_t total = g.B * g.H * t.n_ctiles * t.n_xtiles;
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {

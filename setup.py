@@ -141,8 +141,7 @@ def _extension_modules():
     extension_class = CUDAExtension if with_cuda else CppExtension
     extra_compile_args = {"cxx": cxx_flags}
     if with_cuda:
-        # No --use_fast_math: it flushes denormals to zero and approximates the 1/C scale, and float32 in must
-        # give float32-accurate out; the kernels are loads and FMAs, which it would not speed up anyway.
+        # No --use_fast_math: it flushes float32 subnormals to zero, and float32 in must give float32-accurate out.
         extra_compile_args["nvcc"] = ["-O3", std, "-lineinfo", "--expt-relaxed-constexpr"]
     ext = extension_class("distancenet_ops._C", sources, define_macros=define_macros, include_dirs=include_dirs,
                           extra_compile_args=extra_compile_args, extra_link_args=extra_link)

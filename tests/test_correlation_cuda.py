@@ -72,17 +72,15 @@ def test_tiled_path_matches_float64_at_feature_size(monkeypatch, config):
     assert_float32_matches_float64(make_inputs((2, 256, 32, 96), torch.float32, "cuda"), config)
 
 
-def test_ffma_forward_keeps_subnormal_results(monkeypatch):
+def test_ffma_kernels_keep_subnormal_results(monkeypatch):
     """float32 outputs below 2**-126 are subnormal, not zero: the extension is built without --use_fast_math (which
     flushes them). Inputs of size 2**-64 give products near 2**-128 and outputs near 2**-132; a flushing kernel is
-    off by the whole output, a float32-accurate one by a few subnormal ulps (2**-149)."""
+    off by the whole output, a float32-accurate one within the float32 bound of the largest output."""
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_LAYOUT", "nchw")  # the FFMA kernels: tensor cores are not asked here
-    input1, input2 = (t * 2.0 ** -64 for t in make_inputs((2, 256, 16, 24), torch.float32, "cuda"))
-    out = corr(input1, input2, FLOWNETC)
-    ref = corr(input1.double(), input2.double(), FLOWNETC)
-    assert ref.abs().max().item() > 2.0 ** -134  # the test means something only if the exact results are subnormal
-    assert ref.abs().max().item() < 2.0 ** -126
-    assert max_error(out, ref) <= 2.0 ** -140
+    inputs = tuple(t * 2.0 ** -64 for t in make_inputs((2, 256, 16, 24), torch.float32, "cuda"))
+    largest = corr(*(t.double() for t in inputs), FLOWNETC).abs().max().item()
+    assert 2.0 ** -134 < largest < 2.0 ** -126  # the test means something only if the exact results are subnormal
+    assert_float32_matches_float64(inputs, FLOWNETC)
 
 
 @pytest.mark.parametrize("layout", ["nchw", "nhwc"])

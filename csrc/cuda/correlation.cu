@@ -49,6 +49,10 @@ struct Geometry {
 
 int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
 
+// The 1/C output scale of the k = 1 kernels, IEEE-rounded whatever the nvcc flags (an approximate reciprocal would
+// add an ulp to every output where C is not a power of two).
+__device__ __forceinline__ float inverse_channels(const Geometry& g) { return __frcp_rn(float(g.C)); }
+
 Geometry check_and_describe(const at::Tensor& input1, const at::Tensor& input2, int64_t kernel_size,
                             int64_t max_displacement, int64_t stride1, int64_t stride2, int64_t padding) {
   TORCH_CHECK(input1.defined() && input2.defined(), "correlation: input1 and input2 must be defined tensors");
@@ -220,7 +224,7 @@ correlation_forward_k1(const scalar_t* __restrict__ f1, const scalar_t* __restri
   const int pl = rest % t.np;
   const int j = rest / t.np;
   const int64_t plane = g.H * g.W;
-  const float scale = __frcp_rn(float(g.C));  // IEEE-rounded 1/C without the division slow path
+  const float scale = inverse_channels(g);
   const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
@@ -390,7 +394,7 @@ correlation_backward_k1(const scalar_t* __restrict__ grad, const scalar_t* __res
   // class column u of the staged row is input column x0 + q + s2*(u - u0)
   const int u0 = kGrad2 ? n_oi - 1 - g.R : g.R;
   const int64_t plane = g.H * g.W, DD = int64_t(g.D) * g.D;
-  const float scale = __frcp_rn(float(g.C));  // IEEE-rounded 1/C without the division slow path
+  const float scale = inverse_channels(g);
   const int64_t total = g.B * g.H * t.n_ctiles * t.n_xtiles;
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {

@@ -45,13 +45,12 @@ constexpr int64_t kMaxParam = 1 << 20;             // keeps the int shape arithm
 struct Geometry {
   int64_t B, C, H, W, Ho, Wo;
   int k, d, s1, s2, P, R, D;
+  float inv_C;  // the 1/C output scale of the k = 1 kernels, see check_and_describe
 };
 
 int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
 
-// The 1/C output scale of the k = 1 kernels, IEEE-rounded whatever the nvcc flags (an approximate reciprocal would
-// add an ulp to every output where C is not a power of two).
-__device__ __forceinline__ float inverse_channels(const Geometry& g) { return __frcp_rn(float(g.C)); }
+__device__ __forceinline__ float inverse_channels(const Geometry& g) { return g.inv_C; }
 
 Geometry check_and_describe(const at::Tensor& input1, const at::Tensor& input2, int64_t kernel_size,
                             int64_t max_displacement, int64_t stride1, int64_t stride2, int64_t padding) {
@@ -97,6 +96,10 @@ Geometry check_and_describe(const at::Tensor& input1, const at::Tensor& input2, 
   const int64_t span_h = g.H + 2 * g.P - 2 * border, span_w = g.W + 2 * g.P - 2 * border;
   g.Ho = span_h > 0 ? ceil_div(span_h, g.s1) : 0;
   g.Wo = span_w > 0 ? ceil_div(span_w, g.s1) : 0;
+  // Divided here, IEEE-rounded by the host: on the device a correctly rounded reciprocal (__frcp_rn) is a slow-path
+  // subroutine that costs the FFMA kernels ~25 registers, and an approximate one adds an ulp wherever C is not a power
+  // of two.
+  g.inv_C = 1.0f / static_cast<float>(g.C);
   TORCH_CHECK(g.Ho > 0 && g.Wo > 0, "correlation: the output would be empty: inputs of ", g.H, "x", g.W,
               " with padding ", g.P, " must exceed twice max_displacement + kernel_size//2 = ", 2 * border,
               " in height and width");

@@ -97,8 +97,8 @@ Geometry check_and_describe(const at::Tensor& input1, const at::Tensor& input2, 
   g.Ho = span_h > 0 ? ceil_div(span_h, g.s1) : 0;
   g.Wo = span_w > 0 ? ceil_div(span_w, g.s1) : 0;
   // Divided here, IEEE-rounded by the host: on the device a correctly rounded reciprocal (__frcp_rn) is a slow-path
-  // subroutine that costs the FFMA kernels ~25 registers, and an approximate one adds an ulp wherever C is not a power
-  // of two.
+  // subroutine that cost the FFMA kernels 16-27 registers at sm_90, and an approximate one adds an ulp wherever C is
+  // not a power of two.
   g.inv_C = 1.0f / static_cast<float>(g.C);
   TORCH_CHECK(g.Ho > 0 && g.Wo > 0, "correlation: the output would be empty: inputs of ", g.H, "x", g.W,
               " with padding ", g.P, " must exceed twice max_displacement + kernel_size//2 = ", 2 * border,

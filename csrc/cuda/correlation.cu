@@ -45,12 +45,10 @@ constexpr int64_t kMaxParam = 1 << 20;             // keeps the int shape arithm
 struct Geometry {
   int64_t B, C, H, W, Ho, Wo;
   int k, d, s1, s2, P, R, D;
-  float inv_C;  // the 1/C output scale of the k = 1 kernels, see check_and_describe
+  float inv_C;  // the 1/C output scale of the k = 1 kernels, divided on the host (see check_and_describe)
 };
 
 int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
-
-__device__ __forceinline__ float inverse_channels(const Geometry& g) { return g.inv_C; }
 
 Geometry check_and_describe(const at::Tensor& input1, const at::Tensor& input2, int64_t kernel_size,
                             int64_t max_displacement, int64_t stride1, int64_t stride2, int64_t padding) {
@@ -227,7 +225,7 @@ correlation_forward_k1(const scalar_t* __restrict__ f1, const scalar_t* __restri
   const int pl = rest % t.np;
   const int j = rest / t.np;
   const int64_t plane = g.H * g.W;
-  const float scale = inverse_channels(g);
+  const float scale = g.inv_C;
   const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
@@ -397,7 +395,7 @@ correlation_backward_k1(const scalar_t* __restrict__ grad, const scalar_t* __res
   // class column u of the staged row is input column x0 + q + s2*(u - u0)
   const int u0 = kGrad2 ? n_oi - 1 - g.R : g.R;
   const int64_t plane = g.H * g.W, DD = int64_t(g.D) * g.D;
-  const float scale = inverse_channels(g);
+  const float scale = g.inv_C;
   const int64_t total = g.B * g.H * t.n_ctiles * t.n_xtiles;
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {

@@ -279,7 +279,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
   const size_t f2_offset = size_t(t.pixels1) * kNhwcPitch;  // f2 rows follow the f1 rows within a stage
   int* pixel_table = reinterpret_cast<int*>(smem_bytes + t.table_offset);
   const int64_t DD = int64_t(g.D) * g.D;
-  const float scale = inverse_channels(g);
+  const float scale = g.inv_C;
   const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
   const int n_stages = int((g.C + CC - 1) / CC);
   // ldmatrix lane roles (bytes): A rows = units, lanes 8-15 / 24-31 the second 8 units, lanes 16-31 the second 16
@@ -573,7 +573,7 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
   const int q = warp % s2, mt = warp / s2, nwarps = blockDim.x / 32;
   const int a_tiles = s2 * t.mt;
   const int64_t DD = int64_t(g.D) * g.D, plane = g.H * g.W;
-  const float scale = inverse_channels(g);
+  const float scale = g.inv_C;
   const int64_t total = g.B * s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
   const int gq = lane >> 2, tq = lane & 3;
   const int a_row = (lane & 7) + 8 * ((lane >> 3) & 1), a_byte = 16 * (lane >> 4);

@@ -40,7 +40,10 @@
 // SM (DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3r168 for the one-row tile).
 struct ForwardTile {
   int ny, np, maxnreg;
-  constexpr bool operator==(const ForwardTile&) const = default;
+  // Spelled out, not "= default": that is C++20, and torch before 2.13 builds extensions as C++17.
+  constexpr bool operator==(const ForwardTile& other) const {
+    return ny == other.ny && np == other.np && maxnreg == other.maxnreg;
+  }
 };
 constexpr ForwardTile kForwardTile{1, 3, 0};
 constexpr ForwardTile kForwardTileRoomy{1, 3, 168};

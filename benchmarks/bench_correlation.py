@@ -74,7 +74,8 @@ def parse_args(argv=None):
                         "triton[presplit]), cuda[nchw] (the NCHW FFMA kernels), cuda[fwd2x3+bwd64] (the two-row "
                         "forward tile and the 64-channel two-row backward tile: the earlier defaults), cuda[fwd2x2] "
                         "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers), "
-                        "cuda[f32mask] (float32 split into TF32 parts by masks instead of cvt.rna)")
+                        "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), cuda[f32mask] "
+                        "(the default split, named)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -179,11 +180,11 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = part[3:]
             elif part == "bwd64":
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "64"
-            elif part == "f32mask":
-                os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = "mask"
+            elif part in ("f32mask", "f32cvt"):
+                os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = part[3:]
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd2x3, fwd2x2, fwd1x3r168, "
-                         f"bwd64, f32mask, joined by +)")
+                         f"bwd64, f32mask, f32cvt, joined by +)")
 
 
 def report_autotune():

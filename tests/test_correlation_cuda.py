@@ -186,18 +186,23 @@ def test_backward_tile_knob_rejects_unknown_values(monkeypatch):
 
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_mask_split_matches_float64(monkeypatch, case):
-    """DISTANCENET_OPS_CUDA_F32_SPLIT=mask (float32 split into TF32 parts by an integer add and masks instead of
-    cvt.rna; Tf32Split in correlation_mma.cuh): output and both gradients within the float32 bound, and no less
-    accurate than the default split beyond the accumulation's own noise."""
+    """The default float32 split (DISTANCENET_OPS_CUDA_F32_SPLIT=mask: TF32 parts by an integer add and masks instead
+    of cvt.rna; Tf32Split in correlation_mma.cuh): output and both gradients within the float32 bound, and no less
+    accurate than the cvt split beyond the accumulation's own noise."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, torch.float32, "cuda", "channels_last")
     grad = torch.randn(corr(input1, input2, config).shape, device="cuda")
     want = (corr(input1.double(), input2.double(), config), *grads(input1.double(), input2.double(), config,
                                                                    grad.double()))
-    default = (corr(input1, input2, config), *grads(input1, input2, config, grad))
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "cvt")
+    converted = (corr(input1, input2, config), *grads(input1, input2, config, grad))
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "mask")
     masked = (corr(input1, input2, config), *grads(input1, input2, config, grad))
-    for got, cvt, ref in zip(masked, default, want):
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_F32_SPLIT")
+    default = (corr(input1, input2, config), *grads(input1, input2, config, grad))
+    for got, same in zip(masked, default):
+        assert torch.equal(got, same)  # the mask split is the default
+    for got, cvt, ref in zip(masked, converted, want):
         scale = ref.abs().max().item()
         assert max_error(got, ref) <= 1e-5 * scale
         assert max_error(got, ref) <= 2 * max_error(cvt, ref) + 1e-7 * scale
@@ -215,7 +220,7 @@ def test_mask_split_never_loses_a_nonfinite_input(monkeypatch, value, which):
 def test_split_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.float32, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "round")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_F32_SPLIT must be cvt or mask"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_F32_SPLIT must be mask or cvt"):
         corr(input1, input2, FLOWNETC)
 
 

@@ -198,17 +198,18 @@ __device__ __forceinline__ void mma_1688_tf32(float (&d)[4], const uint32_t (&a)
 }
 
 // How float32 operands reach the TF32 tensor cores (16-bit types are multiplied as they are):
-//  kCvt  three products, hi = cvt.rna.tf32(x) and lo = cvt.rna.tf32(x - hi): the default, timed on the H100.
-//        On sm_90 each cvt.rna is three instructions or more (VIADD, FSETP, SEL: it guards Inf and NaN), ~7 an
+//  kCvt  three products, hi = cvt.rna.tf32(x) and lo = cvt.rna.tf32(x - hi): DISTANCENET_OPS_CUDA_F32_SPLIT=cvt,
+//        the default until the H200 timed kMask. On sm_90 each cvt.rna is three instructions or more (VIADD, FSETP, SEL: it guards Inf and NaN), ~7 an
 //        element for hi and lo, most of the float32 forward's non-mma instructions (device_cuda_notes.md).
-//  kMask three products, the same hi by integer rounding, hi = (bits(x) + 0x1000) & 0xffffe000 (round half away,
+//  kMask the default: three products, the same hi by integer rounding, hi = (bits(x) + 0x1000) & 0xffffe000 (round half away,
 //        what cvt.rna gives for finite x), and lo = x - hi, which is exact, truncated to TF32 by the same mask:
 //        3 instructions an element (VIADD, LOP3, FADD: ptxas drops the masks of values that only feed the TF32
 //        mma, which ignores the low 13 bits). Truncating lo instead of rounding it costs at most 2^-21 |x|
 //        against 2^-22 (a numpy emulation of both at C = 256 gives the same rms error against float64; the
 //        float32 accumulation dominates). No guard is needed for a NaN: where the rounding carries a NaN's
 //        mantissa into the sign, hi comes out as +-0, but lo = NaN - hi is NaN, so the sum stays NaN; an Inf
-//        gives NaN as kCvt does. DISTANCENET_OPS_CUDA_F32_SPLIT=mask until the H100 has timed it.
+//        gives NaN as kCvt does. On the H200 at FlowNetC, batch 36: forward 1.77 vs 2.18 ms, backward 5.56 vs
+//        6.03 ms (benchmarks/results/correlation_gpu_h200_v35.log).
 //  kNone one TF32 product, only where the caller allowed TF32 matmuls.
 enum class Tf32Split { kCvt, kMask, kNone };
 
@@ -481,9 +482,9 @@ bool knob_selects(const char* name, const char* default_value, const char* other
 
 // The float32 split the kernels run this call (read on every call, so one process can time both).
 Tf32Split float32_split() {
-  const bool mask = knob_selects("DISTANCENET_OPS_CUDA_F32_SPLIT", "cvt", "mask");  // checked even when unused
+  const bool cvt = knob_selects("DISTANCENET_OPS_CUDA_F32_SPLIT", "mask", "cvt");  // checked even when unused
   if (tf32_allowed()) return Tf32Split::kNone;
-  return mask ? Tf32Split::kMask : Tf32Split::kCvt;
+  return cvt ? Tf32Split::kCvt : Tf32Split::kMask;
 }
 
 // Calls launch(split) with this call's split as a compile-time constant (a std::integral_constant): float32_split()

@@ -59,12 +59,16 @@ cuda-check:
 	@if [ "$(CUDA_CHECK)" = 0 ]; then echo "cuda-check: CUDA_CHECK=0, skipped"; \
 	elif command -v nvcc >/dev/null; then $(MAKE) cuda-check-run; else echo "cuda-check: no nvcc on PATH, skipped"; fi
 
-cuda-check-run: $(CUDA_VENV)/.env-ready
+# CXX17_TORCH_INCLUDE: .venv's torch (before 2.14) headers, for the sources' C++17 front-end check (setup.py builds
+# as C++17 for the torch 2.11 of the device machines, as C++20 for the CUDA torch here).
+cuda-check-run: $(CUDA_VENV)/.env-ready $(VENV)/.env-ready
 	mkdir -p $(CUDA_TREE)
 	git ls-files -z -co --exclude-standard | tar --null --ignore-failed-read -cf - -T - | tar -xf - -C $(CUDA_TREE)
 	cd $(CUDA_TREE) && DISTANCENET_OPS_FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST="$(CUDA_CHECK_ARCHS)" \
 		$(CURDIR)/$(CUDA_VENV)/bin/python setup.py -q build_ext --inplace
-	cd $(CUDA_TREE) && EXPECT_CUDA_BUILD="$(CUDA_CHECK_ARCHS)" $(CURDIR)/$(CUDA_VENV)/bin/python -m pytest -q \
+	cd $(CUDA_TREE) && EXPECT_CUDA_BUILD="$(CUDA_CHECK_ARCHS)" \
+		CXX17_TORCH_INCLUDE="$$($(CURDIR)/$(BIN)/python -c 'import torch.utils.cpp_extension as c; print(c.include_paths()[0])')" \
+		$(CURDIR)/$(CUDA_VENV)/bin/python -m pytest -q \
 		tests/test_cuda_build.py tests/test_info.py tests/test_correlation_cpu.py tests/test_correlation.py
 
 demo: build

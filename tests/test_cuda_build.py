@@ -2,6 +2,7 @@
 and runs these with EXPECT_CUDA_BUILD set to the architectures it asked for; elsewhere they skip unless the
 extension was built with CUDA."""
 
+import importlib.util
 import json
 import os
 import re
@@ -75,3 +76,39 @@ def test_the_fatbinary_holds_machine_code_for_every_asked_architecture():
         tensor_core = {op for op in ("HMMA", "LDSM", "LDGSTS") if op in sass}
         assert "FFMA" in sass
         assert tensor_core == (set() if int(arch) < 80 else {"HMMA", "LDSM", "LDGSTS"}), (arch, tensor_core)
+
+
+CXX17_TORCH_INCLUDE = os.environ.get("CXX17_TORCH_INCLUDE")
+
+
+@pytest.mark.skipif(not CXX17_TORCH_INCLUDE, reason="CXX17_TORCH_INCLUDE (a torch < 2.14's include folder) not set; "
+                    "make cuda-check sets it to .venv's")
+def test_cuda_sources_pass_the_cxx17_front_end(tmp_path):
+    """setup.py builds as C++17 for torch before 2.14 (the device machines run 2.11) and as C++20 from 2.14, which
+    the extension above was built against; a C++20-only construct (a defaulted operator==) once broke the device
+    build unseen here. nvcc's front ends, host and device, at -std=c++17 against an older torch's headers."""
+    include = Path(CXX17_TORCH_INCLUDE)
+    version = (include / "torch" / "headeronly" / "version.h").read_text()
+    major, minor = (int(re.search(rf"#define TORCH_VERSION_{part} (\d+)", version).group(1))
+                    for part in ("MAJOR", "MINOR"))
+    if (major, minor) >= (2, 14):
+        pytest.skip(f"CXX17_TORCH_INCLUDE holds torch {major}.{minor}'s headers, which need C++20")
+    # generated when torch is built with CUDA, so a CPU wheel's headers lack it; it only says the CUDA library of
+    # c10 is a shared one
+    stub = tmp_path / "stub" / "c10" / "cuda" / "impl" / "cuda_cmake_macros.h"
+    stub.parent.mkdir(parents=True)
+    stub.write_text("#pragma once\n#define C10_CUDA_BUILD_SHARED_LIBS\n")
+    from torch.utils.cpp_extension import COMMON_NVCC_FLAGS
+    spec = importlib.util.find_spec("nvidia")
+    library_includes = sorted(str(p) for location in (spec.submodule_search_locations if spec else [])
+                              for p in Path(location).glob("*/include"))
+    root = Path(__file__).resolve().parents[1]
+    nvcc = Path(build_config()["cuda_home"] or "", "bin", "nvcc")
+    command = [str(nvcc) if nvcc.is_file() else "nvcc", "-std=c++17", "-arch=compute_90", "-cuda", "-Xcicc", "-O0",
+               *COMMON_NVCC_FLAGS, "-DTORCH_EXTENSION_NAME=_C", "-DTORCH_API_INCLUDE_EXTENSION_H",
+               "-DDISTANCENET_OPS_WITH_CUDA", f"-I{include}", f"-I{include / 'torch' / 'csrc' / 'api' / 'include'}",
+               f"-I{tmp_path / 'stub'}", *(f"-I{d}" for d in library_includes), f"-I{root / 'csrc'}",
+               str(root / "csrc" / "cuda" / "correlation.cu"), "-o", str(tmp_path / "correlation.cu.ii")]
+    result = subprocess.run(command, capture_output=True, text=True)
+    errors = [line for line in (result.stdout + result.stderr).splitlines() if "error" in line]
+    assert result.returncode == 0, "\n".join(errors[:10]) or result.stderr[-2000:]

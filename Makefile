@@ -66,8 +66,8 @@ cuda-check-run: $(CUDA_VENV)/.env-ready $(VENV)/.env-ready
 	git ls-files -z -co --exclude-standard | tar --null --ignore-failed-read -cf - -T - | tar -xf - -C $(CUDA_TREE)
 	cd $(CUDA_TREE) && DISTANCENET_OPS_FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST="$(CUDA_CHECK_ARCHS)" \
 		$(CURDIR)/$(CUDA_VENV)/bin/python setup.py -q build_ext --inplace
-	cd $(CUDA_TREE) && EXPECT_CUDA_BUILD="$(CUDA_CHECK_ARCHS)" \
-		CXX17_TORCH_INCLUDE="$$($(CURDIR)/$(BIN)/python -c 'import torch.utils.cpp_extension as c; print(c.include_paths()[0])')" \
+	cd $(CUDA_TREE) && EXPECT_CUDA_BUILD="$(CUDA_CHECK_ARCHS)" CXX17_TORCH_INCLUDE="$$($(CURDIR)/$(BIN)/python -c \
+		'import torch.utils.cpp_extension as c; print(c.include_paths()[0])')" \
 		$(CURDIR)/$(CUDA_VENV)/bin/python -m pytest -q \
 		tests/test_cuda_build.py tests/test_info.py tests/test_correlation_cpu.py tests/test_correlation.py
 

@@ -143,6 +143,7 @@ def _extension_modules():
     if with_cuda:
         # No --use_fast_math: it flushes float32 subnormals to zero, and float32 in must give float32-accurate out.
         extra_compile_args["nvcc"] = ["-O3", std, "-lineinfo", "--expt-relaxed-constexpr"]
+    library_include_dirs = list(include_dirs)  # CUDAExtension appends torch's and the toolkit's to include_dirs
     ext = extension_class("distancenet_ops._C", sources, define_macros=define_macros, include_dirs=include_dirs,
                           extra_compile_args=extra_compile_args, extra_link_args=extra_link)
 
@@ -152,7 +153,7 @@ def _extension_modules():
         def run(self):
             config = {"torch": torch.__version__, "cuda": torch.version.cuda if with_cuda else None,
                       "cuda_archs": archs if with_cuda else None, "cuda_home": CUDA_HOME if with_cuda else None,
-                      "error": None}
+                      "library_include_dirs": library_include_dirs, "error": None}
             try:
                 super().run()
             except Exception as error:  # a broken toolchain must not leave the user with nothing

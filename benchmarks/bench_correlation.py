@@ -74,8 +74,8 @@ def parse_args(argv=None):
                         "triton[presplit]), cuda[nchw] (the NCHW FFMA kernels), cuda[fwd2x3+bwd64] (the two-row "
                         "forward tile and the 64-channel two-row backward tile: the earlier defaults), cuda[fwd2x2] "
                         "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers), "
-                        "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), cuda[f32mask] "
-                        "(the default split, named)")
+                        "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), "
+                        "cuda[f32mask] (the default split, named)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)

@@ -2,7 +2,6 @@
 and runs these with EXPECT_CUDA_BUILD set to the architectures it asked for; elsewhere they skip unless the
 extension was built with CUDA."""
 
-import importlib.util
 import json
 import os
 import re
@@ -99,9 +98,8 @@ def test_cuda_sources_pass_the_cxx17_front_end(tmp_path):
     stub.parent.mkdir(parents=True)
     stub.write_text("#pragma once\n#define C10_CUDA_BUILD_SHARED_LIBS\n")
     from torch.utils.cpp_extension import COMMON_NVCC_FLAGS
-    spec = importlib.util.find_spec("nvidia")
-    library_includes = sorted(str(p) for location in (spec.submodule_search_locations if spec else [])
-                              for p in Path(location).glob("*/include"))
+    # the CUDA library headers' folders setup.py found for the build above (its _library_include_dirs)
+    library_includes = build_config().get("library_include_dirs", [])
     root = Path(__file__).resolve().parents[1]
     nvcc = Path(build_config()["cuda_home"] or "", "bin", "nvcc")
     command = [str(nvcc) if nvcc.is_file() else "nvcc", "-std=c++17", "-arch=compute_90", "-cuda", "-Xcicc", "-O0",

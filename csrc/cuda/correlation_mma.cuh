@@ -40,7 +40,7 @@
 // SM (DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3r168 for the one-row tile).
 struct ForwardTile {
   int ny, np, maxnreg;
-  // Spelled out, not "= default": that is C++20, and torch before 2.13 builds extensions as C++17.
+  // Spelled out, not "= default": that is C++20, and setup.py builds as C++17 for torch before 2.14.
   constexpr bool operator==(const ForwardTile& other) const {
     return ny == other.ny && np == other.np && maxnreg == other.maxnreg;
   }
@@ -199,10 +199,11 @@ __device__ __forceinline__ void mma_1688_tf32(float (&d)[4], const uint32_t (&a)
 
 // How float32 operands reach the TF32 tensor cores (16-bit types are multiplied as they are):
 //  kCvt  three products, hi = cvt.rna.tf32(x) and lo = cvt.rna.tf32(x - hi): DISTANCENET_OPS_CUDA_F32_SPLIT=cvt,
-//        the default until the H200 timed kMask. On sm_90 each cvt.rna is three instructions or more (VIADD, FSETP, SEL: it guards Inf and NaN), ~7 an
-//        element for hi and lo, most of the float32 forward's non-mma instructions (device_cuda_notes.md).
-//  kMask the default: three products, the same hi by integer rounding, hi = (bits(x) + 0x1000) & 0xffffe000 (round half away,
-//        what cvt.rna gives for finite x), and lo = x - hi, which is exact, truncated to TF32 by the same mask:
+//        the default until the H200 timed kMask. On sm_90 each cvt.rna is three instructions or more (VIADD,
+//        FSETP, SEL: it guards Inf and NaN), ~7 an element for hi and lo, most of the float32 forward's non-mma
+//        instructions (device_cuda_notes.md).
+//  kMask the default: three products, the same hi by integer rounding, hi = (bits(x) + 0x1000) & 0xffffe000
+//        (round half away, what cvt.rna gives for finite x), and lo = x - hi, which is exact, truncated to TF32 by the same mask:
 //        3 instructions an element (VIADD, LOP3, FADD: ptxas drops the masks of values that only feed the TF32
 //        mma, which ignores the low 13 bits). Truncating lo instead of rounding it costs at most 2^-21 |x|
 //        against 2^-22 (a numpy emulation of both at C = 256 gives the same rms error against float64; the

@@ -123,7 +123,7 @@ def test_presplit_float32_matches_the_float64_formula(monkeypatch, config_name, 
     input1, input2 = float32_inputs_for(config)
     out, ref, got, want = triton_and_formula(input1, input2, config)
     # 4e-6, not the in-kernel split's 2e-6: the rests are float32 values that the dots round to TF32 once more,
-    # about 2^-22 of each product; over k3d2s2s1pad0's 225 gradient terms the H200 measured 2.2e-6.
+    # about 2^-22 of each product; over k3d2s2s1pad0's 225 gradient terms the H200 measured 2.3e-6.
     assert (out.double() - ref).abs().max().item() <= 4e-6 * ref.abs().max().item()
     for g, w in zip(got, want):
         assert (g.double() - w).abs().max().item() <= 4e-6 * w.abs().max().item()

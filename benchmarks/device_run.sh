@@ -74,15 +74,27 @@ fi
 if has ncu; then
   log "ncu (hardware counters of each correlation kernel)"
   set -f  # variants too, e.g. cuda[f32mask]: not a glob
+  stall_metrics=""
+  for reason in barrier long_scoreboard short_scoreboard mio_throttle lg_throttle math_pipe_throttle wait \
+      not_selected selected dispatch_stall no_instruction branch_resolving membar drain misc tex_throttle; do
+    stall_metrics="$stall_metrics${stall_metrics:+,}smsp__average_warps_issue_stalled_${reason}_per_issue_active.ratio"
+  done
   for backend in ${NCU_BACKENDS:-cuda triton}; do
     log_name=$(echo "$backend" | tr '[]+' '__-')
-    DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --launch-count 12 --section SpeedOfLight --section LaunchStats \
-      --section Occupancy --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
-      --section SchedulerStats --section WarpStateStats \
-      --kernel-name regex:"correlation|_corr" python3 benchmarks/profile_correlation.py --backend "$backend" \
-      > "$OUT/ncu_$log_name.log" 2>&1
-    grep -E "correlation|_corr|Duration|Throughput|Registers|Achieved Occupancy|Theoretical Occupancy|Block Size|Grid Size|Shared Memory Config|Executed Ipc|L1/TEX Hit|L2 Hit|Dynamic Shared|Eligible Warps|No Eligible|Warp Cycles Per Issued|Stall" \
-      "$OUT/ncu_$log_name.log" | head -120
+    # The WarpStateStats section names only the top stall reason in its rule text; the breakdown is these metrics
+    # (warps stalled for each reason per issued instruction). An ncu that lacks one of them refuses the whole list,
+    # so the profile is repeated without it rather than lost.
+    for metrics in "$stall_metrics" ""; do
+      DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --launch-count 12 --section SpeedOfLight --section LaunchStats \
+        --section Occupancy --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
+        --section SchedulerStats --section WarpStateStats ${metrics:+--metrics "$metrics"} \
+        --kernel-name regex:"correlation|_corr" python3 benchmarks/profile_correlation.py --backend "$backend" \
+        > "$OUT/ncu_$log_name.log" 2>&1
+      grep -q "==ERROR==" "$OUT/ncu_$log_name.log" || break
+      [ -z "$metrics" ] || log "ncu refused the stall metrics; again without them"
+    done
+    grep -E "correlation|_corr|Duration|Throughput|Registers|Achieved Occupancy|Theoretical Occupancy|Block Size|Grid Size|Shared Memory Config|Executed Ipc|L1/TEX Hit|L2 Hit|Dynamic Shared|Eligible Warps|No Eligible|Warp Cycles Per Issued|Stall|stalled" \
+      "$OUT/ncu_$log_name.log" | head -160
   done
   set +f
 fi

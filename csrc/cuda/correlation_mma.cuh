@@ -38,17 +38,29 @@
 // Registers (maxnreg; 0: two blocks of kMaxThreads, at most 128): 1 x 3 in float32 spills 64 bytes at 128 (ptxas,
 // sm_90; 40 at 168), 2 x 2 needs more; both may take 168, which still fits two blocks of FlowNetC's 192 threads per
 // SM (DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3r168 for the one-row tile).
+// Stage layout (pitch): 80 bytes a staged pixel (64 of channels, 16 of padding so that the 8 rows one ldmatrix
+// phase reads fall on distinct bank groups), or 64 bytes with the 16-byte chunks of each pixel XOR-swizzled by bits
+// 1-2 of its row (kSwizzledPitch: the same distinct bank groups, 20 % less shared memory a stage). The swizzle is
+// what lets two blocks of 2 x 3 (2 x 49 KB of stages at FlowNetC, 168 registers) or three stages of 1 x 3 (3 x 34
+// KB) fit one SM with a second block: DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3r168 / 1x3s3. Whether the kernels are
+// bound by the L2 -> SM bytes of the staged rows (2 x 3 stages 27 % fewer per pair than 1 x 3) or by the copies
+// in flight (three stages keep two in flight) is what these two answer on the device.
+constexpr int kPaddedPitch = 80;
+constexpr int kSwizzledPitch = 64;
 struct ForwardTile {
-  int ny, np, maxnreg;
+  int ny, np, maxnreg, stages, pitch;
   // Spelled out, not "= default": that is C++20, and setup.py builds as C++17 for torch before 2.14.
   constexpr bool operator==(const ForwardTile& other) const {
-    return ny == other.ny && np == other.np && maxnreg == other.maxnreg;
+    return ny == other.ny && np == other.np && maxnreg == other.maxnreg && stages == other.stages &&
+           pitch == other.pitch;
   }
 };
-constexpr ForwardTile kForwardTile{1, 3, 0};
-constexpr ForwardTile kForwardTileRoomy{1, 3, 168};
-constexpr ForwardTile kForwardTileWide{2, 3, 0};
-constexpr ForwardTile kForwardTileSquare{2, 2, 168};
+constexpr ForwardTile kForwardTile{1, 3, 0, 2, kPaddedPitch};
+constexpr ForwardTile kForwardTileRoomy{1, 3, 168, 2, kPaddedPitch};
+constexpr ForwardTile kForwardTileWide{2, 3, 0, 2, kPaddedPitch};
+constexpr ForwardTile kForwardTileSquare{2, 2, 168, 2, kPaddedPitch};
+constexpr ForwardTile kForwardTileWideRoomy{2, 3, 168, 2, kSwizzledPitch};
+constexpr ForwardTile kForwardTileDeep{1, 3, 0, 3, kSwizzledPitch};
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
@@ -130,14 +142,22 @@ int mma_backward_ks(const Geometry& g) {
 // one TF32 product only when the caller allowed TF32 for float32 matmuls (torch.set_float32_matmul_precision("high"
 // / "medium")).
 constexpr int kNhwcStageBytes = 64;  // channel bytes of one staged pixel per stage
-constexpr int kNhwcPitch = 80;       // its row pitch in shared memory: 20 words, so 8 rows cover all 32 banks
-// Stages in flight in the forward: this stage's mma work overlaps the next stage's copy. (Three stages, two copies
-// in flight, timed the same on the H100: float32 2.58 vs 2.57 ms, bfloat16 1.14 vs 1.14 ms with the 2 x 3 tile.)
-constexpr int kNhwcStages = 2;
+// Stages (ForwardTile::stages): two by default, this stage's mma work overlapping the next stage's copy. (Three
+// stages, two copies in flight, timed the same on the H100 with the 2 x 3 tile at one block per SM: float32 2.58
+// vs 2.57 ms, bfloat16 1.14 vs 1.14 ms.) The pitch (ForwardTile::pitch) is the bytes of one staged pixel.
+
+// Byte offset of 16-byte chunk `chunk` (0-3) of staged pixel `pix` in a stage of this pitch. Swizzled: chunk ^
+// bits 1-2 of pix, so that the 8 consecutive pixels (rows) of one ldmatrix phase, at one chunk, fall on 8 distinct
+// 16-byte bank groups (pix * 64 puts even and odd rows 64 bytes apart, the XOR spreads each four rows apart).
+template <int PITCH>
+__device__ __forceinline__ int staged_chunk_offset(int pix, int chunk) {
+  if constexpr (PITCH == kSwizzledPitch) return pix * PITCH + 16 * (chunk ^ ((pix >> 1) & 3));
+  return pix * PITCH + 16 * chunk;
+}
 
 struct NhwcForwardTiling {
   ForwardTile tile;  // the instantiation to launch
-  int mt, u1, u2, cols, threads;
+  int mt, u1, u2, cols, threads;  // u1, u2 (and so every staged row) are multiples of 8 pixels
   int pixels1, pixels;  // staged pixels of f1 (NY rows), of f1 and f2 together (NY + NP - 1 f2 rows)
   int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
   size_t stage_bytes, table_offset, smem;  // the pixel table follows the stages (and the epilogue's band)
@@ -265,14 +285,13 @@ struct NhwcMma {
 #else
 #define DISTANCENET_MAXNREG(n)  // older nvcc: the 2 x 2 tile then runs one block per SM, or spills
 #endif
-template <typename scalar_t, int NT, Tf32Split kSplit, int NY, int NP, int MAXNREG>
+template <typename scalar_t, int NT, Tf32Split kSplit, int NY, int NP, int MAXNREG, int STAGES, int PITCH>
 __global__ void __launch_bounds__(kMaxThreads, MAXNREG == 0 && NY * NP <= 3 ? 2 : 1)
     DISTANCENET_MAXNREG(MAXNREG == 0 ? 255 : MAXNREG)
 correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
                              scalar_t* __restrict__ out, Geometry g, NhwcForwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
   using Mma = NhwcMma<scalar_t, kSplit>;
-  constexpr int STAGES = kNhwcStages;
   constexpr int ROWS2 = NY + NP - 1;
   constexpr int EPC = 16 / sizeof(scalar_t);           // elements per 16-byte chunk
   constexpr int CC = kNhwcStageBytes / sizeof(scalar_t);  // channels per stage
@@ -281,7 +300,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
   const int s2 = g.s2, e = g.d - g.P;
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
   const int q = warp % s2, mt = warp / s2, nwarps = blockDim.x / 32;
-  const size_t f2_offset = size_t(t.pixels1) * kNhwcPitch;  // f2 rows follow the f1 rows within a stage
+  const size_t f2_offset = size_t(t.pixels1) * PITCH;  // f2 rows follow the f1 rows within a stage
   int* pixel_table = reinterpret_cast<int*>(smem_bytes + t.table_offset);
   const int64_t DD = int64_t(g.D) * g.D;
   const float scale = g.inv_C;
@@ -304,7 +323,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     const int yb = qy + s2 * yt * NY;
 
     // The staged pixels in shared-memory order: f1 rows (j, class, unit), then f2 rows (m, class, unit), so pixel
-    // `pix` lands at byte pix * kNhwcPitch of a stage. Their image offsets (y * W + x, -1 outside the image) are the
+    // `pix` lands at bytes staged_chunk_offset(pix, 0..3) of a stage. Their image offsets (y * W + x, -1 outside the image) are the
     // same for every stage of this block: worked out once here, so that a stage's copy is a table lookup and one
     // address add per 16-byte chunk (the per-chunk index arithmetic, runtime divisions included, was most of this
     // kernel's instructions on the H100).
@@ -341,7 +360,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
         const int at = pixel_table[pix];
         const bool valid = c_ok && at >= 0;
         const scalar_t* image = pix < t.pixels1 ? f1_image : f2_image;
-        cp_async_16(buf + size_t(pix) * kNhwcPitch + part * 16, valid ? image + int64_t(at) * g.C + c : image, valid);
+        cp_async_16(buf + staged_chunk_offset<PITCH>(pix, part), valid ? image + int64_t(at) * g.C + c : image, valid);
       }
       cp_async_commit();
     };
@@ -367,24 +386,27 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
       const unsigned char* f2s = f1s + f2_offset;
 #pragma unroll
       for (int ks = 0; ks < kNhwcStageBytes / 32; ++ks) {
+        // every staged row starts at a multiple of 8 pixels, so a lane's swizzle depends on its unit alone
+        const int a_chunk = staged_chunk_offset<PITCH>(a_unit, 2 * ks + a_byte / 16);
+        const int b_chunk = staged_chunk_offset<PITCH>(b_unit, 2 * ks + b_byte / 16);
         typename Mma::A a[NY];
 #pragma unroll
         for (int j = 0; j < NY; ++j) {
           uint32_t raw[4];
-          ldmatrix_x4_bytes(raw, f1s + (size_t(j * s2 + q) * t.u1 + 16 * mt + a_unit) * kNhwcPitch + 32 * ks + a_byte);
+          ldmatrix_x4_bytes(raw, f1s + (size_t(j * s2 + q) * t.u1 + 16 * mt) * PITCH + a_chunk);
           a[j] = Mma::template split<4>(raw);
         }
 #pragma unroll
         for (int m = 0; m < ROWS2; ++m) {
-          const unsigned char* bp = f2s + (size_t(m * s2 + q) * t.u2 + 16 * mt + b_unit) * kNhwcPitch + 32 * ks + b_byte;
+          const unsigned char* bp = f2s + (size_t(m * s2 + q) * t.u2 + 16 * mt) * PITCH + b_chunk;
 #pragma unroll
           for (int n = 0; n < NT; n += 2) {
             uint32_t bq[4];
             if (n + 1 < NT) {
-              ldmatrix_x4_bytes(bq, bp + size_t(8 * n) * kNhwcPitch);
+              ldmatrix_x4_bytes(bq, bp + size_t(8 * n) * PITCH);
             } else {
               uint32_t b2[2];
-              ldmatrix_x2_bytes(b2, bp + size_t(8 * n) * kNhwcPitch);  // lanes 0-15's addresses: tile n only
+              ldmatrix_x2_bytes(b2, bp + size_t(8 * n) * PITCH);  // lanes 0-15's addresses: tile n only
               bq[0] = b2[0];
               bq[1] = b2[1];
               bq[2] = bq[3] = 0;
@@ -461,9 +483,9 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t e
   if (g.H * g.W > INT_MAX) return false;
   t.pixels1 = g.s2 * NY * t.u1;
   t.pixels = t.pixels1 + g.s2 * (NY + NP - 1) * t.u2;
-  t.stage_bytes = size_t(t.pixels) * kNhwcPitch;
+  t.stage_bytes = size_t(t.pixels) * tile.pitch;
   const size_t band = size_t(NY) * NP * g.D * t.cols * element_size;
-  t.table_offset = std::max(kNhwcStages * t.stage_bytes, (band + 15) / 16 * 16);
+  t.table_offset = std::max(tile.stages * t.stage_bytes, (band + 15) / 16 * 16);
   t.smem = t.table_offset + sizeof(int) * size_t(t.pixels);
   if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.Wo, t.cols);
@@ -500,11 +522,11 @@ void with_float32_split(Launch&& launch) {
   launch(std::integral_constant<Tf32Split, Tf32Split::kCvt>{});
 }
 
-template <int NT, int NY, int NP, int MAXNREG, typename scalar_t>
+template <int NT, int NY, int NP, int MAXNREG, int STAGES, int PITCH, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
   with_float32_split<scalar_t>([&](auto split) {
-    auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, decltype(split)::value, NY, NP, MAXNREG>;
+    auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, decltype(split)::value, NY, NP, MAXNREG, STAGES, PITCH>;
     C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
     kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(),
                                                              f2.const_data_ptr<scalar_t>(),
@@ -517,11 +539,17 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
 template <int NT, typename scalar_t>
 void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                                      const NhwcForwardTiling& t, cudaStream_t stream) {
-  constexpr ForwardTile a = kForwardTile, b = kForwardTileRoomy, c = kForwardTileWide, d = kForwardTileSquare;
-  if (t.tile == a) launch_forward_mma_nhwc<NT, a.ny, a.np, a.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
-  else if (t.tile == b) launch_forward_mma_nhwc<NT, b.ny, b.np, b.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
-  else if (t.tile == c) launch_forward_mma_nhwc<NT, c.ny, c.np, c.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
-  else launch_forward_mma_nhwc<NT, d.ny, d.np, d.maxnreg, scalar_t>(f1, f2, out, g, t, stream);
+  constexpr ForwardTile a = kForwardTile, b = kForwardTileRoomy, c = kForwardTileWide, d = kForwardTileSquare,
+                        e = kForwardTileWideRoomy, f = kForwardTileDeep;
+#define DISTANCENET_LAUNCH_TILE(tile) \
+  launch_forward_mma_nhwc<NT, tile.ny, tile.np, tile.maxnreg, tile.stages, tile.pitch, scalar_t>(f1, f2, out, g, t, stream)
+  if (t.tile == a) DISTANCENET_LAUNCH_TILE(a);
+  else if (t.tile == b) DISTANCENET_LAUNCH_TILE(b);
+  else if (t.tile == c) DISTANCENET_LAUNCH_TILE(c);
+  else if (t.tile == d) DISTANCENET_LAUNCH_TILE(d);
+  else if (t.tile == e) DISTANCENET_LAUNCH_TILE(e);
+  else DISTANCENET_LAUNCH_TILE(f);
+#undef DISTANCENET_LAUNCH_TILE
 }
 
 // ---- backward on channels-last tensors --------------------------------------------------------------------------

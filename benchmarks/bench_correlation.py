@@ -51,9 +51,10 @@ def gpu_unit(backend, dtype, pass_name):
 
 try:
     from distancenet_ops.triton.correlation import F32_MODE as DEFAULT_TRITON_F32
+    from distancenet_ops.triton.correlation import FORWARD_MODE as DEFAULT_TRITON_FORWARD
     from distancenet_ops.triton.correlation import LAYOUT as DEFAULT_TRITON_LAYOUT
 except ImportError:  # no triton installed
-    DEFAULT_TRITON_LAYOUT = DEFAULT_TRITON_F32 = None
+    DEFAULT_TRITON_LAYOUT = DEFAULT_TRITON_F32 = DEFAULT_TRITON_FORWARD = None
 
 
 def parse_args(argv=None):
@@ -162,14 +163,18 @@ def use_variant(backend):
     if name == "triton":  # e.g. triton[given], triton[presplit], triton[given+presplit]
         from distancenet_ops.triton import correlation as triton_correlation
         triton_correlation.LAYOUT, triton_correlation.F32_MODE = DEFAULT_TRITON_LAYOUT, DEFAULT_TRITON_F32
+        triton_correlation.FORWARD_MODE = DEFAULT_TRITON_FORWARD
         for part in filter(None, (variant or "").split("+")):
             if part in triton_correlation.LAYOUTS:
                 triton_correlation.LAYOUT = part
             elif part in triton_correlation.F32_MODES:
                 triton_correlation.F32_MODE = part
+            elif part in triton_correlation.FORWARD_MODES:
+                triton_correlation.FORWARD_MODE = part
             else:
-                sys.exit(f"--variants: unknown triton variant {part!r} (a layout of {triton_correlation.LAYOUTS} "
-                         f"or a float32 mode of {triton_correlation.F32_MODES}, joined by +)")
+                sys.exit(f"--variants: unknown triton variant {part!r} (a layout of {triton_correlation.LAYOUTS}, "
+                         f"a float32 mode of {triton_correlation.F32_MODES} or a forward of "
+                         f"{triton_correlation.FORWARD_MODES}, joined by +)")
     if name == "cuda":  # the extension reads these on every call
         for knob in CUDA_KNOBS:
             os.environ.pop(knob, None)
@@ -191,9 +196,11 @@ def report_autotune():
     """Which candidate block shape the Triton autotuner kept for each kernel, and the next best ones (it re-tunes
     per dtype, so this is printed after each dtype's rows)."""
     from distancenet_ops.triton import correlation as triton_correlation
-    for kernel in (triton_correlation._correlation_forward_kernel, triton_correlation._correlation_grad1_kernel,
-                   triton_correlation._correlation_grad2_kernel):
+    for kernel in (triton_correlation._correlation_forward_kernel, triton_correlation._correlation_forward_window_kernel,
+                   triton_correlation._correlation_grad1_kernel, triton_correlation._correlation_grad2_kernel):
         timings = getattr(kernel, "configs_timings", None) or {}
+        if not timings:
+            continue  # not run with this dtype (the other forward kernel took the calls)
         ranked = sorted(timings.items(), key=lambda item: item[1])[:3]
         # timings are [median, p20, p80] lists in ms
         name = getattr(kernel.fn, "__name__", kernel.fn)
@@ -482,7 +489,10 @@ def main(argv=None):
                     continue  # the peer has no 16-bit kernels
                 use_variant(backend)
                 forward = make_forward(backend, shape)
-                mismatch = verify(backend, forward, pairs, dtype, passes, shape)
+                try:
+                    mismatch = verify(backend, forward, pairs, dtype, passes, shape)
+                except Exception as error:  # a variant that does not build or run here: report it, time the rest
+                    mismatch = f"backend {backend!r} failed on shape {shape}, {dtype}: {type(error).__name__}: {error}"
                 if mismatch:
                     print(f"  MISMATCH: {mismatch}", flush=True)
                     continue

@@ -12,6 +12,7 @@ import torch
 
 import distancenet_ops
 from distancenet_ops import _backends
+from distancenet_ops._params import check_params
 from test_correlation import loop_reference, make_inputs
 
 triton_correlation = pytest.importorskip("distancenet_ops.triton.correlation")
@@ -180,6 +181,60 @@ def test_every_autotune_candidate_gives_the_formula(monkeypatch, candidate, dtyp
     assert (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
     for g, w in zip(got, want):
         assert g.dtype == dtype and (g.double() - w).abs().max().item() <= relative * w.abs().max().item()
+
+
+WINDOW_APPLIES = {"flownetc": True, "d40": True, "k1s2s3": False, "k3d2s2s1pad0": False}  # stride1 | stride2
+
+
+@needs_triton_here
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("config_name", list(GRAD_CONFIGS))
+def test_window_forward_writes_every_output_of_the_formula(monkeypatch, config_name, dtype):
+    """FORWARD_MODE "windows": the window kernel where stride1 divides stride2 (else the tiles kernel), every output
+    element written once (the output starts as NaN here) and equal to the formula's."""
+    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "windows")
+    def new_nan(self, *size, **kwargs):
+        shape = size[0] if len(size) == 1 and not isinstance(size[0], int) else size
+        return torch.Tensor.new_full(self, tuple(shape), float("nan"), **kwargs)
+    monkeypatch.setattr(torch.Tensor, "new_empty", new_nan)
+    config = GRAD_CONFIGS[config_name]
+    assert triton_correlation.window_kernel_applies(check_params(*config)) == WINDOW_APPLIES[config_name]
+    k, d, s1, s2, pad = config
+    grow = 2 * max(0, d + (k - 1) // 2 - pad)
+    # 40 columns: several tiles per column class, so that every chunk k of a tile's band is somebody's to write
+    input1, input2 = make_inputs((2, 3, 5 + grow, 40 + grow), dtype, DEVICE, "sliced")
+    out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
+                                      padding=pad, backend="triton")
+    ref = loop_reference(input1.double(), input2.double(), *config)
+    relative = 2e-6 if dtype == torch.float32 else 1e-2
+    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+
+
+@needs_triton_here
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("candidate", range(len(triton_correlation.WINDOW_CANDIDATES)))
+def test_every_window_candidate_gives_the_formula(monkeypatch, candidate, dtype):
+    """Each block shape the window kernel's autotuner may pick, on several tiles and window chunks and a partial
+    channel block (C = 40) at FlowNetC's geometry."""
+    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "windows")
+    monkeypatch.setattr(triton_correlation._correlation_forward_window_kernel, "configs",
+                        [triton_correlation.WINDOW_CANDIDATES[candidate]])
+    input1, input2 = make_inputs((1, 40, 5, 70), dtype, DEVICE, "channels_last")
+    config = GRAD_CONFIGS["flownetc"]
+    out = distancenet_ops.correlation(input1, input2, kernel_size=1, max_displacement=20, stride2=2, padding=20,
+                                      backend="triton")
+    ref = loop_reference(input1.double(), input2.double(), *config)
+    relative = 2e-6 if dtype == torch.float32 else 1e-2
+    assert (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+
+
+def test_forward_knob_rejects_unknown_values():
+    import subprocess
+    import sys
+    result = subprocess.run([sys.executable, "-c", "import distancenet_ops.triton.correlation"],
+                            env={**os.environ, "DISTANCENET_OPS_TRITON_FORWARD": "rows"}, capture_output=True,
+                            text=True)
+    assert result.returncode != 0 and "DISTANCENET_OPS_TRITON_FORWARD must be one of" in result.stderr
 
 
 @needs_triton_here

@@ -96,6 +96,16 @@ GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_C": 64}, num_warps=4, num_stages=3),
 ]
+# The window kernel (FORWARD_MODES): BLOCK_X output columns per tile and per window chunk alike, BLOCK_P
+# displacements stacked along M, BLOCK_K channels; up to four tiles' accumulators of (BLOCK_P * BLOCK_X) x BLOCK_X.
+GPU_WINDOW_CANDIDATES = [
+    triton.Config({"BLOCK_X": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_P": 8, "BLOCK_K": 64}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 32, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+]
 # (tests/test_correlation_triton_compile.py compiles every GPU candidate for sm_90 and sm_80 without a GPU)
 # The interpreter runs one config (tuning would run every one on the CPU): BLOCK_P = 32 covers every p of the tests
 # in one GEMM, which the interpreter, paying per operation rather than per element, needs to finish in minutes;
@@ -103,14 +113,17 @@ GPU_BACKWARD_CANDIDATES = [
 if INTERPRETED:
     FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
+    WINDOW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_P": 32, "BLOCK_K": 16})]
 else:
     FORWARD_CANDIDATES, BACKWARD_CANDIDATES = GPU_FORWARD_CANDIDATES, GPU_BACKWARD_CANDIDATES
+    WINDOW_CANDIDATES = GPU_WINDOW_CANDIDATES
 # The autotuner times every candidate on a new key; DISTANCENET_OPS_TRITON_AUTOTUNE=0 keeps the first only, so that
 # test runs on a GPU compile each new configuration once instead of once per candidate (tests/test_correlation_triton
 # runs every candidate on its own).
 AUTOTUNE = os.environ.get("DISTANCENET_OPS_TRITON_AUTOTUNE", "1") != "0"
 _FORWARD_CONFIGS = FORWARD_CANDIDATES if AUTOTUNE else FORWARD_CANDIDATES[:1]
 _BACKWARD_CONFIGS = BACKWARD_CANDIDATES if AUTOTUNE else BACKWARD_CANDIDATES[:1]
+_WINDOW_CONFIGS = WINDOW_CANDIDATES if AUTOTUNE else WINDOW_CANDIDATES[:1]
 # How the kernels see their tensors (the kernels take any strides; this picks what the wrappers hand them):
 #   "nhwc" (default): the inputs and grad_output in channels-last layout, so that each tile column a kernel loads
 #       is one contiguous run of channels (NCHW rows are read at stride s2, wasting half of every sector, and the
@@ -137,6 +150,17 @@ F32_MODES = ("tf32x3", "presplit")
 F32_MODE = os.environ.get("DISTANCENET_OPS_TRITON_F32", "tf32x3")
 if F32_MODE not in F32_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_F32 must be one of {F32_MODES}, got {F32_MODE!r}")
+# Which forward kernel takes the calls it applies to:
+#   "tiles" (default): _correlation_forward_kernel, a program per tile of output columns, which loads each window
+#       chunk of its band (KC = 3 of 16 columns at FlowNetC) and its f1 tile once per chunk and group of p;
+#   "windows": _correlation_forward_window_kernel, a program per window chunk, which loads the chunk once and
+#       the KC f1 tiles whose bands meet it, so that every f2 column is loaded once per (y, p) instead of KC times
+#       (at FlowNetC 80 instead of 144 f2 columns per class row and p), at the price of the dots of tiles beyond
+#       the image edge; it needs stride1 to divide stride2 and D <= 3 * 16 + 1, else the tiles kernel runs.
+FORWARD_MODES = ("tiles", "windows")
+FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "tiles")
+if FORWARD_MODE not in FORWARD_MODES:
+    raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
 _TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2", "PRECISION"]
 _SIZE_ARGS = ["H", "W", "Ho", "Wo"]
@@ -201,6 +225,136 @@ def _correlation_forward_kernel(
             channel = (p_idx[:, None] * D + band).to(tl.int64)
             tl.store(out_base + channel * soc + x[None, :] * sow, (acc * scale).to(out_ptr.dtype.element_ty),
                      mask=keep)
+
+
+@triton.autotune(configs=_WINDOW_CONFIGS, key=_TUNE_KEY)
+@triton.jit(do_not_specialize=_SIZE_ARGS)
+def _correlation_forward_window_kernel(
+        f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, out_ptr, scale,
+        C, H, W, Ho, Wo,
+        s1b, s1c, s1h, s1w, s2b, s2c, s2h, s2w, sob, soc, soh, sow,
+        KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
+        R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, PRECISION: tl.constexpr,
+        BLOCK_X: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
+    # The forward with the roles of the loop turned (FORWARD_MODES "windows"; needs stride1 | stride2, so that a
+    # tile of BLOCK_X output columns and a window chunk of BLOCK_X f2 columns advance by the same S2 * BLOCK_X
+    # image columns). Program (b * Ho + y, class + G * w, group of BLOCK_P displacements) owns window chunk w: the
+    # f2 columns S1*class + S2*(w*BLOCK_X + r - R) (+ patch offset), r < BLOCK_X, which are chunk k = w - t of
+    # every tile t = w - k, k < KC, whose band reaches them. It loads that chunk once per channel block and the KC
+    # f1 tiles, and runs one dot per tile: acc_k[(pl, r), i] is out[p, o = k*BLOCK_X + r - i - R, x_i(t)], a part of
+    # the band no other program computes (deterministic, no atomics). The tiles kernel instead loads every chunk
+    # of its window once per tile, KC times in all, and its f1 tile once per chunk and group of p.
+    KC: tl.constexpr = (2 * BLOCK_X - 2 + D) // BLOCK_X  # window chunks one tile's band meets
+    tl.static_assert(KC <= 4, "the window kernel keeps at most four tiles' accumulators")
+    n_tiles = ((Wo + G - 1) // G + BLOCK_X - 1) // BLOCK_X  # tiles of one class
+    pid_row = tl.program_id(0)
+    pid_w = tl.program_id(1)
+    b = pid_row // Ho
+    y = pid_row % Ho
+    cls = pid_w % G
+    w = pid_w // G
+    p0 = tl.program_id(2) * BLOCK_P
+    r = tl.arange(0, BLOCK_P * BLOCK_X)
+    i = tl.arange(0, BLOCK_X)
+    kk = tl.arange(0, BLOCK_K).to(tl.int64)
+    p_idx = p0 + r // BLOCK_X  # vertical displacement p = p_idx - R
+    p_ok = p_idx < D
+    unit2 = w * BLOCK_X + r % BLOCK_X  # class units of the window chunk's f2 columns, before the shift by R
+    f1_offset = b.to(tl.int64) * s1b
+    f2_offset = b.to(tl.int64) * s2b
+    acc0 = tl.zeros((BLOCK_P * BLOCK_X, BLOCK_X), dtype=tl.float32)
+    acc1 = tl.zeros((BLOCK_P * BLOCK_X, BLOCK_X), dtype=tl.float32)
+    acc2 = tl.zeros((BLOCK_P * BLOCK_X, BLOCK_X), dtype=tl.float32)
+    acc3 = tl.zeros((BLOCK_P * BLOCK_X, BLOCK_X), dtype=tl.float32)
+    for j in range(KSIZE):
+        row1 = y * S1 + DISP + j - PAD
+        row1_ok = (row1 >= 0) & (row1 < H)
+        row2 = row1 + (p_idx - R) * S2
+        row2_ok = p_ok & (row2 >= 0) & (row2 < H)
+        for ii in range(KSIZE):
+            col0 = S1 * cls + DISP + ii - PAD  # image column of class unit 0 of f1 (and f2 before the shift)
+            cols2 = col0 + S2 * (unit2 - R)
+            ok2 = row2_ok & (cols2 >= 0) & (cols2 < W)
+            b_offsets = f2_offset + (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None] + kk[None, :] * s2c
+            # f1 tiles t = w - k: output columns x = cls + G * (t * BLOCK_X + i), image columns col0 + S2 * unit
+            units0 = (w - 0) * BLOCK_X + i
+            units1 = (w - 1) * BLOCK_X + i
+            units2 = (w - 2) * BLOCK_X + i
+            units3 = (w - 3) * BLOCK_X + i
+            ok10 = tl.where(row1_ok, _tile_columns_ok(units0, cls, col0, G, S2, Wo, W, w - 0, n_tiles), False)
+            ok11 = tl.where(row1_ok, _tile_columns_ok(units1, cls, col0, G, S2, Wo, W, w - 1, n_tiles), False)
+            ok12 = tl.where(row1_ok, _tile_columns_ok(units2, cls, col0, G, S2, Wo, W, w - 2, n_tiles), False)
+            ok13 = tl.where(row1_ok, _tile_columns_ok(units3, cls, col0, G, S2, Wo, W, w - 3, n_tiles), False)
+            a_row = f1_offset + row1.to(tl.int64) * s1h + kk[:, None] * s1c
+            a_offsets0 = a_row + ((col0 + S2 * units0) * s1w)[None, :]
+            a_offsets1 = a_row + ((col0 + S2 * units1) * s1w)[None, :]
+            a_offsets2 = a_row + ((col0 + S2 * units2) * s1w)[None, :]
+            a_offsets3 = a_row + ((col0 + S2 * units3) * s1w)[None, :]
+            for c0 in range(0, C, BLOCK_K):
+                c_ok = (c0 + kk) < C
+                b_mask = c_ok[None, :] & ok2[:, None]
+                bt = tl.load(f2_ptr + b_offsets, mask=b_mask, other=0.0)
+                bt_lo = bt
+                if PRECISION == "presplit":
+                    bt_lo = tl.load(f2lo_ptr + b_offsets, mask=b_mask, other=0.0)
+                acc0 = _window_dot(f1_ptr, f1lo_ptr, a_offsets0, c_ok[:, None] & ok10[None, :], bt, bt_lo, acc0,
+                                   PRECISION)
+                if KC > 1:
+                    acc1 = _window_dot(f1_ptr, f1lo_ptr, a_offsets1, c_ok[:, None] & ok11[None, :], bt, bt_lo, acc1,
+                                       PRECISION)
+                if KC > 2:
+                    acc2 = _window_dot(f1_ptr, f1lo_ptr, a_offsets2, c_ok[:, None] & ok12[None, :], bt, bt_lo, acc2,
+                                       PRECISION)
+                if KC > 3:
+                    acc3 = _window_dot(f1_ptr, f1lo_ptr, a_offsets3, c_ok[:, None] & ok13[None, :], bt, bt_lo, acc3,
+                                       PRECISION)
+                b_offsets += BLOCK_K * s2c
+                a_offsets0 += BLOCK_K * s1c
+                a_offsets1 += BLOCK_K * s1c
+                a_offsets2 += BLOCK_K * s1c
+                a_offsets3 += BLOCK_K * s1c
+    out_base = out_ptr + b.to(tl.int64) * sob + y.to(tl.int64) * soh
+    _store_window_band(out_base, acc0, 0, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+    if KC > 1:
+        _store_window_band(out_base, acc1, 1, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+    if KC > 2:
+        _store_window_band(out_base, acc2, 2, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+    if KC > 3:
+        _store_window_band(out_base, acc3, 3, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+
+
+@triton.jit
+def _tile_columns_ok(units, cls, col0, G: tl.constexpr, S2: tl.constexpr, Wo, W, t, n_tiles):
+    """Which f1 columns of tile t (class units `units`) exist: the tile itself, its output columns and its image
+    columns (a tile outside [0, n_tiles) loads nothing: its mask is all false)."""
+    cols1 = col0 + S2 * units
+    # (a scalar condition joins the vector ones through tl.where: see the tiles kernel)
+    return tl.where((t >= 0) & (t < n_tiles), (cls + G * units < Wo) & (cols1 >= 0) & (cols1 < W), False)
+
+
+@triton.jit
+def _window_dot(f1_ptr, f1lo_ptr, a_offsets, a_mask, bt, bt_lo, acc, PRECISION: tl.constexpr):
+    """acc + (window chunk) @ (f1 tile) for one tile of the window kernel."""
+    a = tl.load(f1_ptr + a_offsets, mask=a_mask, other=0.0)
+    if PRECISION == "presplit":
+        a_lo = tl.load(f1lo_ptr + a_offsets, mask=a_mask, other=0.0)
+        acc = _dot3(bt, bt_lo, a, a_lo, acc)
+    else:
+        acc = _dot(bt, a, acc, PRECISION)
+    return acc
+
+
+@triton.jit
+def _store_window_band(out_base, acc, k: tl.constexpr, w, r, i, p_idx, p_ok, cls, scale, G: tl.constexpr,
+                       D: tl.constexpr, Wo, n_tiles, soc, sow, BLOCK_X: tl.constexpr):
+    """The band part of acc_k (window chunk w against tile t = w - k): o + R = k * BLOCK_X + r - i."""
+    t = w - k
+    x = cls + G * (t * BLOCK_X + i)
+    band = k * BLOCK_X + (r % BLOCK_X)[:, None] - i[None, :]
+    x_ok = tl.where((t >= 0) & (t < n_tiles), x < Wo, False)
+    keep = (band >= 0) & (band < D) & x_ok[None, :] & p_ok[:, None]
+    channel = (p_idx[:, None] * D + band).to(tl.int64)
+    tl.store(out_base + channel * soc + x[None, :] * sow, (acc * scale).to(out_base.dtype.element_ty), mask=keep)
 
 
 @triton.jit
@@ -447,6 +601,14 @@ def _geometry(params: CorrelationParams):
     return dict(KSIZE=k, DISP=d, S1=s1, S2=s2, PAD=pad, R=params.radius, D=params.side), s2 // gcd, s1 // gcd
 
 
+def window_kernel_applies(params: CorrelationParams) -> bool:
+    """Whether _correlation_forward_window_kernel computes this configuration with every candidate block shape:
+    stride1 divides stride2 (tiles and window chunks advance alike) and no tile's band meets more than four
+    chunks of the narrowest candidate's width."""
+    narrowest = min(config.kwargs["BLOCK_X"] for config in WINDOW_CANDIDATES)
+    return params.stride2 % params.stride1 == 0 and params.side <= 3 * narrowest + 1
+
+
 @triton_op(_FORWARD_OP, mutates_args=())
 def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: int, max_displacement: int,
                        stride1: int, stride2: int, padding: int) -> torch.Tensor:
@@ -472,13 +634,22 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     def grid(meta):
         return (batch * out_h, step * triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"]))
 
+    def window_grid(meta):
+        tiles = triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"])
+        chunks_per_tile = (2 * meta["BLOCK_X"] - 2 + params.side) // meta["BLOCK_X"]
+        return (batch * out_h, step * (tiles + chunks_per_tile - 1), triton.cdiv(params.side, meta["BLOCK_P"]))
+
     if not _launches(input1):
         return out
+    args = (input1, input2, low1, low2, target, 1.0 / (kernel_size ** 2 * channels),
+            channels, height, width, out_h, out_w, *input1.stride(), *input2.stride(), *target.stride())
     with _device_guard(input1):
-        wrap_triton(_correlation_forward_kernel)[grid](
-            input1, input2, low1, low2, target, 1.0 / (kernel_size ** 2 * channels),
-            channels, height, width, out_h, out_w, *input1.stride(), *input2.stride(), *target.stride(),
-            G=step, HSTEP=h_step, PRECISION=precision, **geometry)
+        if FORWARD_MODE == "windows" and window_kernel_applies(params):
+            wrap_triton(_correlation_forward_window_kernel)[window_grid](
+                *args, G=step, PRECISION=precision, **geometry)
+        else:
+            wrap_triton(_correlation_forward_kernel)[grid](
+                *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
     return target.contiguous() if target is not out else out
 
 

@@ -143,11 +143,12 @@ def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
-@pytest.mark.parametrize("tile", ["2x3", "2x2", "1x3r168", "2x3r168", "1x3s3"])
+@pytest.mark.parametrize("tile", ["2x3", "2x2", "1x3r168", "2x3r168", "1x3s3", "1x3w", "2x3r168w"])
 def test_other_forward_tiles_match_float64(monkeypatch, tile, dtype, case):
     """DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3 / 2x2 (two output rows per block, three or two displacements),
     1x3r168 (the default tile with 168 registers), 2x3r168 and 1x3s3 (swizzled 64-byte stages: two blocks of the
-    two-row tile, three stages of the one-row tile) give the default 1x3 tile's results within the same bounds."""
+    two-row tile, three stages of the one-row tile), 1x3w and 2x3r168w (the mma roles swapped) give the default 1x3
+    tile's results within the same bounds."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", "sliced")
     ref = corr(input1.double(), input2.double(), config)
@@ -159,7 +160,7 @@ def test_other_forward_tiles_match_float64(monkeypatch, tile, dtype, case):
 def test_forward_tile_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "3x1")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_TILE must be 1x3, 1x3r168, 2x3, 2x2, 2x3r168 or 1x3s3"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_TILE must be 1x3, 1x3r168, 2x3, 2x2, 2x3r168, 1x3s3, 1x3w or 2x3r168w"):
         corr(input1, input2, FLOWNETC)
 
 

@@ -546,7 +546,8 @@ bool knob_selects(const char* name, const char* default_value, const char* other
 // DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3 / 2x2 / 1x3r168 / 2x3r168 / 1x3s3: the channels-last forward with two output
 // rows per block (and three or two displacements), or the default one row and three with room for 168 registers
 // instead of 128, the two-row tile at 168 registers and two blocks per SM, or the one-row tile with three stages
-// (the last two in swizzled 64-byte stages; see ForwardTile in correlation_mma.cuh).
+// (the last two in swizzled 64-byte stages), or, with the mma roles swapped, the default tile (1x3w) or the two-row
+// tile at 168 registers (2x3r168w; see ForwardTile in correlation_mma.cuh).
 ForwardTile forward_tile() {
   const char* value = std::getenv("DISTANCENET_OPS_CUDA_FORWARD_TILE");
   if (value == nullptr || std::strcmp(value, "1x3") == 0) return kForwardTile;
@@ -554,8 +555,10 @@ ForwardTile forward_tile() {
   if (std::strcmp(value, "2x3") == 0) return kForwardTileWide;
   if (std::strcmp(value, "2x3r168") == 0) return kForwardTileWideRoomy;
   if (std::strcmp(value, "1x3s3") == 0) return kForwardTileDeep;
+  if (std::strcmp(value, "1x3w") == 0) return kForwardTileSwapped;
+  if (std::strcmp(value, "2x3r168w") == 0) return kForwardTileWideSwapped;
   TORCH_CHECK(std::strcmp(value, "2x2") == 0, "DISTANCENET_OPS_CUDA_FORWARD_TILE must be 1x3, 1x3r168, 2x3, 2x2, "
-              "2x3r168 or 1x3s3, got '", value, "'");
+              "2x3r168, 1x3s3, 1x3w or 2x3r168w, got '", value, "'");
   return kForwardTileSquare;
 }
 

@@ -47,20 +47,26 @@
 // in flight (three stages keep two in flight) is what these two answer on the device.
 constexpr int kPaddedPitch = 80;
 constexpr int kSwizzledPitch = 64;
+// swap: the mma roles swapped (f2 the A operand; see the kernel), fewer accumulators a pair (16 instead of 20 at
+// FlowNetC), which is what 2 x 3 needs to fit 168 registers: DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3r168w, and the
+// default tile swapped, 1x3w.
 struct ForwardTile {
   int ny, np, maxnreg, stages, pitch;
+  bool swap;
   // Spelled out, not "= default": that is C++20, and setup.py builds as C++17 for torch before 2.14.
   constexpr bool operator==(const ForwardTile& other) const {
     return ny == other.ny && np == other.np && maxnreg == other.maxnreg && stages == other.stages &&
-           pitch == other.pitch;
+           pitch == other.pitch && swap == other.swap;
   }
 };
-constexpr ForwardTile kForwardTile{1, 3, 0, 2, kPaddedPitch};
-constexpr ForwardTile kForwardTileRoomy{1, 3, 168, 2, kPaddedPitch};
-constexpr ForwardTile kForwardTileWide{2, 3, 0, 2, kPaddedPitch};
-constexpr ForwardTile kForwardTileSquare{2, 2, 168, 2, kPaddedPitch};
-constexpr ForwardTile kForwardTileWideRoomy{2, 3, 168, 2, kSwizzledPitch};
-constexpr ForwardTile kForwardTileDeep{1, 3, 0, 3, kSwizzledPitch};
+constexpr ForwardTile kForwardTile{1, 3, 0, 2, kPaddedPitch, false};
+constexpr ForwardTile kForwardTileRoomy{1, 3, 168, 2, kPaddedPitch, false};
+constexpr ForwardTile kForwardTileWide{2, 3, 0, 2, kPaddedPitch, false};
+constexpr ForwardTile kForwardTileSquare{2, 2, 168, 2, kPaddedPitch, false};
+constexpr ForwardTile kForwardTileWideRoomy{2, 3, 168, 2, kSwizzledPitch, false};
+constexpr ForwardTile kForwardTileDeep{1, 3, 0, 3, kSwizzledPitch, false};
+constexpr ForwardTile kForwardTileSwapped{1, 3, 0, 2, kPaddedPitch, true};
+constexpr ForwardTile kForwardTileWideSwapped{2, 3, 168, 2, kSwizzledPitch, true};
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
@@ -285,7 +291,7 @@ struct NhwcMma {
 #else
 #define DISTANCENET_MAXNREG(n)  // older nvcc: the 2 x 2 tile then runs one block per SM, or spills
 #endif
-template <typename scalar_t, int NT, Tf32Split kSplit, int NY, int NP, int MAXNREG, int STAGES, int PITCH>
+template <typename scalar_t, int NT, Tf32Split kSplit, int NY, int NP, int MAXNREG, int STAGES, int PITCH, bool SWAP>
 __global__ void __launch_bounds__(kMaxThreads, MAXNREG == 0 && NY * NP <= 3 ? 2 : 1)
     DISTANCENET_MAXNREG(MAXNREG == 0 ? 255 : MAXNREG)
 correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
@@ -323,10 +329,10 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     const int yb = qy + s2 * yt * NY;
 
     // The staged pixels in shared-memory order: f1 rows (j, class, unit), then f2 rows (m, class, unit), so pixel
-    // `pix` lands at bytes staged_chunk_offset(pix, 0..3) of a stage. Their image offsets (y * W + x, -1 outside the image) are the
-    // same for every stage of this block: worked out once here, so that a stage's copy is a table lookup and one
-    // address add per 16-byte chunk (the per-chunk index arithmetic, runtime divisions included, was most of this
-    // kernel's instructions on the H100).
+    // `pix` lands at bytes staged_chunk_offset(pix, 0..3) of a stage. Their image offsets (y * W + x, -1 outside
+    // the image) are the same for every stage of this block: worked out once here, so that a stage's copy is a
+    // table lookup and one address add per 16-byte chunk (the per-chunk index arithmetic, runtime divisions
+    // included, was most of this kernel's instructions on the H100).
     __syncthreads();  // the previous block's epilogue has left shared memory and its stages the table
     for (int pix = threadIdx.x; pix < t.pixels; pix += blockDim.x) {
       int64_t y, x;
@@ -365,13 +371,19 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
       cp_async_commit();
     };
 
-    float acc[NY][NP][NT][4];
+    // Swapped roles (SWAP, ForwardTile::swap): f2 is the 16-row A operand and f1 the 8-column B, so each 8-unit
+    // n-tile nt of output columns meets only the 8 + 2R window units from its own first one: MT2 m-tiles of 16
+    // (2 at FlowNetC's R = 10) per n-tile, 2 * MT2 = 4 accumulator tiles a (y, p) pair instead of NT = 5, and as
+    // many mma per k-step (66 % of the products useful instead of 52 %), for two more A loads per f2 row.
+    constexpr int MT2 = NT == 3 ? 1 : 2;  // NT = 3 holds R <= 4 (8 + 2R <= 16), NT = 5 R <= 12 (<= 32)
+    constexpr int NACC = SWAP ? 2 * MT2 : NT;
+    float acc[NY][NP][NACC][4];
 #pragma unroll
     for (int j = 0; j < NY; ++j)
 #pragma unroll
       for (int pl = 0; pl < NP; ++pl)
 #pragma unroll
-        for (int n = 0; n < NT; ++n)
+        for (int n = 0; n < NACC; ++n)
 #pragma unroll
           for (int r = 0; r < 4; ++r) acc[j][pl][n][r] = 0.f;
 
@@ -389,35 +401,66 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
         // every staged row starts at a multiple of 8 pixels, so a lane's swizzle depends on its unit alone
         const int a_chunk = staged_chunk_offset<PITCH>(a_unit, 2 * ks + a_byte / 16);
         const int b_chunk = staged_chunk_offset<PITCH>(b_unit, 2 * ks + b_byte / 16);
-        typename Mma::A a[NY];
+        if constexpr (SWAP) {
+          // B: the f1 row's two n-tiles of output units (lanes 16-31 address the second), split once
+          typename Mma::B b1[NY][2];
 #pragma unroll
-        for (int j = 0; j < NY; ++j) {
-          uint32_t raw[4];
-          ldmatrix_x4_bytes(raw, f1s + (size_t(j * s2 + q) * t.u1 + 16 * mt) * PITCH + a_chunk);
-          a[j] = Mma::template split<4>(raw);
-        }
-#pragma unroll
-        for (int m = 0; m < ROWS2; ++m) {
-          const unsigned char* bp = f2s + (size_t(m * s2 + q) * t.u2 + 16 * mt) * PITCH + b_chunk;
-#pragma unroll
-          for (int n = 0; n < NT; n += 2) {
+          for (int j = 0; j < NY; ++j) {
             uint32_t bq[4];
-            if (n + 1 < NT) {
-              ldmatrix_x4_bytes(bq, bp + size_t(8 * n) * PITCH);
-            } else {
-              uint32_t b2[2];
-              ldmatrix_x2_bytes(b2, bp + size_t(8 * n) * PITCH);  // lanes 0-15's addresses: tile n only
-              bq[0] = b2[0];
-              bq[1] = b2[1];
-              bq[2] = bq[3] = 0;
-            }
-            const typename Mma::B b_n = Mma::template split<2>(bq), b_n1 = Mma::template split<2>(bq + 2);
+            ldmatrix_x4_bytes(bq, f1s + (size_t(j * s2 + q) * t.u1 + 16 * mt) * PITCH + b_chunk);
+            b1[j][0] = Mma::template split<2>(bq);
+            b1[j][1] = Mma::template split<2>(bq + 2);
+          }
 #pragma unroll
-            for (int j = 0; j < NY; ++j) {
-              const int pl = m - j;  // f2 row m pairs output row j with displacement p0 + m - j
-              if (pl < 0 || pl >= NP) continue;
-              Mma::mma(acc[j][pl][n], a[j], b_n);
-              if (n + 1 < NT) Mma::mma(acc[j][pl][n + 1], a[j], b_n1);
+          for (int m = 0; m < ROWS2; ++m) {
+            const unsigned char* ap = f2s + (size_t(m * s2 + q) * t.u2 + 16 * mt) * PITCH + a_chunk;
+#pragma unroll
+            for (int nt = 0; nt < 2; ++nt)
+#pragma unroll
+              for (int mi = 0; mi < MT2; ++mi) {
+                // A: window units 16*mt + 8*nt + 16*mi.. (a multiple of 8: the lane's swizzle holds)
+                uint32_t raw[4];
+                ldmatrix_x4_bytes(raw, ap + size_t(8 * nt + 16 * mi) * PITCH);
+                const typename Mma::A a2 = Mma::template split<4>(raw);
+#pragma unroll
+                for (int j = 0; j < NY; ++j) {
+                  const int pl = m - j;
+                  if (pl < 0 || pl >= NP) continue;
+                  Mma::mma(acc[j][pl][nt * MT2 + mi], a2, b1[j][nt]);
+                }
+              }
+          }
+        } else {
+          typename Mma::A a[NY];
+#pragma unroll
+          for (int j = 0; j < NY; ++j) {
+            uint32_t raw[4];
+            ldmatrix_x4_bytes(raw, f1s + (size_t(j * s2 + q) * t.u1 + 16 * mt) * PITCH + a_chunk);
+            a[j] = Mma::template split<4>(raw);
+          }
+#pragma unroll
+          for (int m = 0; m < ROWS2; ++m) {
+            const unsigned char* bp = f2s + (size_t(m * s2 + q) * t.u2 + 16 * mt) * PITCH + b_chunk;
+#pragma unroll
+            for (int n = 0; n < NT; n += 2) {
+              uint32_t bq[4];
+              if (n + 1 < NT) {
+                ldmatrix_x4_bytes(bq, bp + size_t(8 * n) * PITCH);
+              } else {
+                uint32_t b2[2];
+                ldmatrix_x2_bytes(b2, bp + size_t(8 * n) * PITCH);  // lanes 0-15's addresses: tile n only
+                bq[0] = b2[0];
+                bq[1] = b2[1];
+                bq[2] = bq[3] = 0;
+              }
+              const typename Mma::B b_n = Mma::template split<2>(bq), b_n1 = Mma::template split<2>(bq + 2);
+#pragma unroll
+              for (int j = 0; j < NY; ++j) {
+                const int pl = m - j;  // f2 row m pairs output row j with displacement p0 + m - j
+                if (pl < 0 || pl >= NP) continue;
+                Mma::mma(acc[j][pl][n], a[j], b_n);
+                if (n + 1 < NT) Mma::mma(acc[j][pl][n + 1], a[j], b_n1);
+              }
             }
           }
         }
@@ -426,19 +469,23 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     }
 
     // Band to shared memory (rounded once), then contiguous runs along x of one (p, o) output channel per warp.
-    // Fragment element r of lane (gq, tq): unit row 16*mt + gq + 8*(r/2), window unit 16*mt + 8*n + 2*tq + r%2.
+    // Fragment element r of lane (gq, tq) holds row gq + 8*(r/2), column 2*tq + r%2 of its tile: unit row
+    // 16*mt + gq + 8*(r/2) and window unit 16*mt + 8*n + 2*tq + r%2, or, swapped, window unit
+    // 16*mt + 8*nt + 16*mi + gq + 8*(r/2) and unit 16*mt + 8*nt + 2*tq + r%2; oi = window unit - unit.
     const int gq = lane >> 2, tq = lane & 3;
 #pragma unroll
     for (int j = 0; j < NY; ++j)
 #pragma unroll
       for (int pl = 0; pl < NP; ++pl)
 #pragma unroll
-        for (int n = 0; n < NT; ++n)
+        for (int n = 0; n < NACC; ++n)
 #pragma unroll
           for (int r = 0; r < 4; ++r) {
-            const int oi = 8 * n + 2 * tq + (r & 1) - gq - 8 * (r >> 1);
+            const int nt = n / MT2, mi = n % MT2;
+            const int oi = SWAP ? 16 * mi + gq + 8 * (r >> 1) - 2 * tq - (r & 1)
+                                : 8 * n + 2 * tq + (r & 1) - gq - 8 * (r >> 1);
             if (oi < 0 || oi >= g.D) continue;
-            const int col = q + s2 * (16 * mt + gq + 8 * (r >> 1));
+            const int col = q + s2 * (16 * mt + (SWAP ? 8 * nt + 2 * tq + (r & 1) : gq + 8 * (r >> 1)));
             os[((j * NP + pl) * g.D + oi) * t.cols + col] = static_cast<scalar_t>(acc[j][pl][n][r] * scale);
           }
     __syncthreads();
@@ -522,11 +569,12 @@ void with_float32_split(Launch&& launch) {
   launch(std::integral_constant<Tf32Split, Tf32Split::kCvt>{});
 }
 
-template <int NT, int NY, int NP, int MAXNREG, int STAGES, int PITCH, typename scalar_t>
+template <int NT, int NY, int NP, int MAXNREG, int STAGES, int PITCH, bool SWAP, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
   with_float32_split<scalar_t>([&](auto split) {
-    auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, decltype(split)::value, NY, NP, MAXNREG, STAGES, PITCH>;
+    auto kernel =
+        correlation_forward_mma_nhwc<scalar_t, NT, decltype(split)::value, NY, NP, MAXNREG, STAGES, PITCH, SWAP>;
     C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
     kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(),
                                                              f2.const_data_ptr<scalar_t>(),
@@ -540,15 +588,19 @@ template <int NT, typename scalar_t>
 void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                                      const NhwcForwardTiling& t, cudaStream_t stream) {
   constexpr ForwardTile a = kForwardTile, b = kForwardTileRoomy, c = kForwardTileWide, d = kForwardTileSquare,
-                        e = kForwardTileWideRoomy, f = kForwardTileDeep;
-#define DISTANCENET_LAUNCH_TILE(tile) \
-  launch_forward_mma_nhwc<NT, tile.ny, tile.np, tile.maxnreg, tile.stages, tile.pitch, scalar_t>(f1, f2, out, g, t, stream)
+                        e = kForwardTileWideRoomy, f = kForwardTileDeep, h = kForwardTileSwapped,
+                        i = kForwardTileWideSwapped;
+#define DISTANCENET_LAUNCH_TILE(tile)                                                                    \
+  launch_forward_mma_nhwc<NT, tile.ny, tile.np, tile.maxnreg, tile.stages, tile.pitch, tile.swap, scalar_t>( \
+      f1, f2, out, g, t, stream)
   if (t.tile == a) DISTANCENET_LAUNCH_TILE(a);
   else if (t.tile == b) DISTANCENET_LAUNCH_TILE(b);
   else if (t.tile == c) DISTANCENET_LAUNCH_TILE(c);
   else if (t.tile == d) DISTANCENET_LAUNCH_TILE(d);
   else if (t.tile == e) DISTANCENET_LAUNCH_TILE(e);
-  else DISTANCENET_LAUNCH_TILE(f);
+  else if (t.tile == f) DISTANCENET_LAUNCH_TILE(f);
+  else if (t.tile == h) DISTANCENET_LAUNCH_TILE(h);
+  else DISTANCENET_LAUNCH_TILE(i);
 #undef DISTANCENET_LAUNCH_TILE
 }
 

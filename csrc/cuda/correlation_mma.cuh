@@ -587,6 +587,7 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
 template <int NT, typename scalar_t>
 void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                                      const NhwcForwardTiling& t, cudaStream_t stream) {
+  // (one letter a tile, g skipped: it names the Geometry)
   constexpr ForwardTile a = kForwardTile, b = kForwardTileRoomy, c = kForwardTileWide, d = kForwardTileSquare,
                         e = kForwardTileWideRoomy, f = kForwardTileDeep, h = kForwardTileSwapped,
                         i = kForwardTileWideSwapped;
@@ -600,7 +601,8 @@ void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2,
   else if (t.tile == e) DISTANCENET_LAUNCH_TILE(e);
   else if (t.tile == f) DISTANCENET_LAUNCH_TILE(f);
   else if (t.tile == h) DISTANCENET_LAUNCH_TILE(h);
-  else DISTANCENET_LAUNCH_TILE(i);
+  else if (t.tile == i) DISTANCENET_LAUNCH_TILE(i);
+  else TORCH_INTERNAL_ASSERT(false, "forward tile ", t.tile.ny, "x", t.tile.np, " has no instantiation");
 #undef DISTANCENET_LAUNCH_TILE
 }
 

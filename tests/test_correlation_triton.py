@@ -187,12 +187,14 @@ WINDOW_APPLIES = {"flownetc": True, "d40": True, "k1s2s3": False, "k3d2s2s1pad0"
 
 
 @needs_triton_here
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("dtype,f32_mode", [(torch.float32, "tf32x3"), (torch.float32, "presplit"),
+                                            (torch.bfloat16, "tf32x3")], ids=["f32", "f32-presplit", "bf16"])
 @pytest.mark.parametrize("config_name", list(GRAD_CONFIGS))
-def test_window_forward_writes_every_output_of_the_formula(monkeypatch, config_name, dtype):
+def test_window_forward_writes_every_output_of_the_formula(monkeypatch, config_name, dtype, f32_mode):
     """FORWARD_MODE "windows": the window kernel where stride1 divides stride2 (else the tiles kernel), every output
-    element written once (the output starts as NaN here) and equal to the formula's."""
+    element written once (the output starts as NaN here) and equal to the formula's, float32 also presplit."""
     monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "windows")
+    monkeypatch.setattr(triton_correlation, "F32_MODE", f32_mode)
     def new_nan(self, *size, **kwargs):
         shape = size[0] if len(size) == 1 and not isinstance(size[0], int) else size
         return torch.Tensor.new_full(self, tuple(shape), float("nan"), **kwargs)

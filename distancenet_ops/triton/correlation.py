@@ -277,19 +277,12 @@ def _correlation_forward_window_kernel(
             ok2 = row2_ok & (cols2 >= 0) & (cols2 < W)
             b_offsets = f2_offset + (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None] + kk[None, :] * s2c
             # f1 tiles t = w - k: output columns x = cls + G * (t * BLOCK_X + i), image columns col0 + S2 * unit
-            units0 = (w - 0) * BLOCK_X + i
-            units1 = (w - 1) * BLOCK_X + i
-            units2 = (w - 2) * BLOCK_X + i
-            units3 = (w - 3) * BLOCK_X + i
-            ok10 = tl.where(row1_ok, _tile_columns_ok(units0, cls, col0, G, S2, Wo, W, w - 0, n_tiles), False)
-            ok11 = tl.where(row1_ok, _tile_columns_ok(units1, cls, col0, G, S2, Wo, W, w - 1, n_tiles), False)
-            ok12 = tl.where(row1_ok, _tile_columns_ok(units2, cls, col0, G, S2, Wo, W, w - 2, n_tiles), False)
-            ok13 = tl.where(row1_ok, _tile_columns_ok(units3, cls, col0, G, S2, Wo, W, w - 3, n_tiles), False)
-            a_row = f1_offset + row1.to(tl.int64) * s1h + kk[:, None] * s1c
-            a_offsets0 = a_row + ((col0 + S2 * units0) * s1w)[None, :]
-            a_offsets1 = a_row + ((col0 + S2 * units1) * s1w)[None, :]
-            a_offsets2 = a_row + ((col0 + S2 * units2) * s1w)[None, :]
-            a_offsets3 = a_row + ((col0 + S2 * units3) * s1w)[None, :]
+            a_row = f1_offset + row1.to(tl.int64) * s1h
+            a_channels = kk[:, None] * s1c  # the channel block's offsets, advanced with it
+            a_offsets0, ok10 = _window_tile(a_row, row1_ok, w - 0, i, cls, col0, G, S2, Wo, W, n_tiles, s1w, BLOCK_X)
+            a_offsets1, ok11 = _window_tile(a_row, row1_ok, w - 1, i, cls, col0, G, S2, Wo, W, n_tiles, s1w, BLOCK_X)
+            a_offsets2, ok12 = _window_tile(a_row, row1_ok, w - 2, i, cls, col0, G, S2, Wo, W, n_tiles, s1w, BLOCK_X)
+            a_offsets3, ok13 = _window_tile(a_row, row1_ok, w - 3, i, cls, col0, G, S2, Wo, W, n_tiles, s1w, BLOCK_X)
             for c0 in range(0, C, BLOCK_K):
                 c_ok = (c0 + kk) < C
                 b_mask = c_ok[None, :] & ok2[:, None]
@@ -297,22 +290,20 @@ def _correlation_forward_window_kernel(
                 bt_lo = bt
                 if PRECISION == "presplit":
                     bt_lo = tl.load(f2lo_ptr + b_offsets, mask=b_mask, other=0.0)
-                acc0 = _window_dot(f1_ptr, f1lo_ptr, a_offsets0, c_ok[:, None] & ok10[None, :], bt, bt_lo, acc0,
-                                   PRECISION)
+                # (one dot per tile: the KC accumulators are separate tensors, so the loop is spelled out)
+                acc0 = _window_dot(f1_ptr, f1lo_ptr, a_offsets0 + a_channels, c_ok[:, None] & ok10[None, :],
+                                   bt, bt_lo, acc0, PRECISION)
                 if KC > 1:
-                    acc1 = _window_dot(f1_ptr, f1lo_ptr, a_offsets1, c_ok[:, None] & ok11[None, :], bt, bt_lo, acc1,
-                                       PRECISION)
+                    acc1 = _window_dot(f1_ptr, f1lo_ptr, a_offsets1 + a_channels, c_ok[:, None] & ok11[None, :],
+                                       bt, bt_lo, acc1, PRECISION)
                 if KC > 2:
-                    acc2 = _window_dot(f1_ptr, f1lo_ptr, a_offsets2, c_ok[:, None] & ok12[None, :], bt, bt_lo, acc2,
-                                       PRECISION)
+                    acc2 = _window_dot(f1_ptr, f1lo_ptr, a_offsets2 + a_channels, c_ok[:, None] & ok12[None, :],
+                                       bt, bt_lo, acc2, PRECISION)
                 if KC > 3:
-                    acc3 = _window_dot(f1_ptr, f1lo_ptr, a_offsets3, c_ok[:, None] & ok13[None, :], bt, bt_lo, acc3,
-                                       PRECISION)
+                    acc3 = _window_dot(f1_ptr, f1lo_ptr, a_offsets3 + a_channels, c_ok[:, None] & ok13[None, :],
+                                       bt, bt_lo, acc3, PRECISION)
                 b_offsets += BLOCK_K * s2c
-                a_offsets0 += BLOCK_K * s1c
-                a_offsets1 += BLOCK_K * s1c
-                a_offsets2 += BLOCK_K * s1c
-                a_offsets3 += BLOCK_K * s1c
+                a_channels += BLOCK_K * s1c
     out_base = out_ptr + b.to(tl.int64) * sob + y.to(tl.int64) * soh
     _store_window_band(out_base, acc0, 0, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
     if KC > 1:
@@ -324,12 +315,16 @@ def _correlation_forward_window_kernel(
 
 
 @triton.jit
-def _tile_columns_ok(units, cls, col0, G: tl.constexpr, S2: tl.constexpr, Wo, W, t, n_tiles):
-    """Which f1 columns of tile t (class units `units`) exist: the tile itself, its output columns and its image
-    columns (a tile outside [0, n_tiles) loads nothing: its mask is all false)."""
+def _window_tile(a_row, row1_ok, t, i, cls, col0, G: tl.constexpr, S2: tl.constexpr, Wo, W, n_tiles, s1w,
+                 BLOCK_X: tl.constexpr):
+    """(f1 offsets of channel 0 as a row, which columns exist) of tile t of the window kernel: its class units
+    t * BLOCK_X + i at image columns col0 + S2 * unit. A tile outside [0, n_tiles), or a row outside the image,
+    loads nothing."""
+    units = t * BLOCK_X + i
     cols1 = col0 + S2 * units
-    # (a scalar condition joins the vector ones through tl.where: see the tiles kernel)
-    return tl.where((t >= 0) & (t < n_tiles), (cls + G * units < Wo) & (cols1 >= 0) & (cols1 < W), False)
+    # (scalar conditions join the vector ones through tl.where: see the tiles kernel)
+    ok = tl.where(row1_ok & (t >= 0) & (t < n_tiles), (cls + G * units < Wo) & (cols1 >= 0) & (cols1 < W), False)
+    return a_row + (cols1 * s1w)[None, :], ok
 
 
 @triton.jit

@@ -160,7 +160,8 @@ def test_other_forward_tiles_match_float64(monkeypatch, tile, dtype, case):
 def test_forward_tile_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "3x1")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_TILE must be 1x3, 1x3r168, 2x3, 2x2, 2x3r168, 1x3s3, 1x3w or 2x3r168w"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_TILE must be 1x3, 1x3r168, 2x3, 2x2, "
+                                           "2x3r168, 1x3s3, 1x3w or 2x3r168w"):
         corr(input1, input2, FLOWNETC)
 
 

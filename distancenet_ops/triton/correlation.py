@@ -244,7 +244,7 @@ def _correlation_forward_window_kernel(
     # f1 tiles, and runs one dot per tile: acc_k[(pl, r), i] is out[p, o = k*BLOCK_X + r - i - R, x_i(t)], a part of
     # the band no other program computes (deterministic, no atomics). The tiles kernel instead loads every chunk
     # of its window once per tile, KC times in all, and its f1 tile once per chunk and group of p.
-    KC: tl.constexpr = (2 * BLOCK_X - 2 + D) // BLOCK_X  # window chunks one tile's band meets
+    KC: tl.constexpr = (2 * BLOCK_X - 2 + D) // BLOCK_X  # window chunks one tile's band meets (_window_chunks)
     tl.static_assert(KC <= 4, "the window kernel keeps at most four tiles' accumulators")
     n_tiles = ((Wo + G - 1) // G + BLOCK_X - 1) // BLOCK_X  # tiles of one class
     pid_row = tl.program_id(0)
@@ -596,12 +596,17 @@ def _geometry(params: CorrelationParams):
     return dict(KSIZE=k, DISP=d, S1=s1, S2=s2, PAD=pad, R=params.radius, D=params.side), s2 // gcd, s1 // gcd
 
 
+def _window_chunks(block_x: int, side: int) -> int:
+    """The window chunks one tile's band meets in the window kernel (its KC, spelled the same there)."""
+    return (2 * block_x - 2 + side) // block_x
+
+
 def window_kernel_applies(params: CorrelationParams) -> bool:
     """Whether _correlation_forward_window_kernel computes this configuration with every candidate block shape:
-    stride1 divides stride2 (tiles and window chunks advance alike) and no tile's band meets more than four
-    chunks of the narrowest candidate's width."""
+    stride1 divides stride2 (tiles and window chunks advance alike) and no tile's band meets more than the four
+    chunks it keeps accumulators for, at the narrowest candidate's width."""
     narrowest = min(config.kwargs["BLOCK_X"] for config in WINDOW_CANDIDATES)
-    return params.stride2 % params.stride1 == 0 and params.side <= 3 * narrowest + 1
+    return params.stride2 % params.stride1 == 0 and _window_chunks(narrowest, params.side) <= 4
 
 
 @triton_op(_FORWARD_OP, mutates_args=())
@@ -626,13 +631,15 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
         (input1, low1), (input2, low2) = _split_tf32(input1), _split_tf32(input2)
     target = out.contiguous(memory_format=torch.channels_last) if LAYOUT == "nhwc-all" else out
 
+    def tiles(meta):  # column tiles of one class
+        return triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"])
+
     def grid(meta):
-        return (batch * out_h, step * triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"]))
+        return (batch * out_h, step * tiles(meta))
 
     def window_grid(meta):
-        tiles = triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"])
-        chunks_per_tile = (2 * meta["BLOCK_X"] - 2 + params.side) // meta["BLOCK_X"]
-        return (batch * out_h, step * (tiles + chunks_per_tile - 1), triton.cdiv(params.side, meta["BLOCK_P"]))
+        chunks = tiles(meta) + _window_chunks(meta["BLOCK_X"], params.side) - 1
+        return (batch * out_h, step * chunks, triton.cdiv(params.side, meta["BLOCK_P"]))
 
     if not _launches(input1):
         return out

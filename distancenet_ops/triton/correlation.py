@@ -219,12 +219,8 @@ def _correlation_forward_kernel(
                             acc = _dot(bt, a, acc, PRECISION)
                         a_offsets += BLOCK_K * s1c
                         b_offsets += BLOCK_K * s2c
-            # keep the band: o + R = m - h*i in [0, D), channel p_idx * D + (m - h*i)
-            band = m[:, None] - HSTEP * i[None, :]
-            keep = (band >= 0) & (band < D) & x_ok[None, :] & p_ok[:, None]
-            channel = (p_idx[:, None] * D + band).to(tl.int64)
-            tl.store(out_base + channel * soc + x[None, :] * sow, (acc * scale).to(out_ptr.dtype.element_ty),
-                     mask=keep)
+            # keep the band: o + R = m - h*i in [0, D)
+            _store_band(out_base, acc, m[:, None] - HSTEP * i[None, :], x, x_ok, p_idx, p_ok, scale, D, soc, sow)
 
 
 @triton.autotune(configs=_WINDOW_CONFIGS, key=_TUNE_KEY)
@@ -345,8 +341,16 @@ def _store_window_band(out_base, acc, k: tl.constexpr, w, r, i, p_idx, p_ok, cls
     """The band part of acc_k (window chunk w against tile t = w - k): o + R = k * BLOCK_X + r - i."""
     t = w - k
     x = cls + G * (t * BLOCK_X + i)
-    band = k * BLOCK_X + (r % BLOCK_X)[:, None] - i[None, :]
     x_ok = tl.where((t >= 0) & (t < n_tiles), x < Wo, False)
+    _store_band(out_base, acc, k * BLOCK_X + (r % BLOCK_X)[:, None] - i[None, :], x, x_ok, p_idx, p_ok, scale, D,
+                soc, sow)
+
+
+@triton.jit
+def _store_band(out_base, acc, band, x, x_ok, p_idx, p_ok, scale, D: tl.constexpr, soc, sow):
+    """Stores the entries of acc[(p_idx, .), x] whose horizontal displacement index band (o + R) lies in [0, D)
+    to output channel p_idx * D + band of columns x: both forward kernels compute more of the GEMM than the band
+    and keep only this part."""
     keep = (band >= 0) & (band < D) & x_ok[None, :] & p_ok[:, None]
     channel = (p_idx[:, None] * D + band).to(tl.int64)
     tl.store(out_base + channel * soc + x[None, :] * sow, (acc * scale).to(out_base.dtype.element_ty), mask=keep)

@@ -181,15 +181,17 @@ def use_variant(backend):
         for part in filter(None, (variant or "").split("+")):  # e.g. cuda[fwd2x3+bwd64]
             if part in ("nchw", "nhwc"):
                 os.environ["DISTANCENET_OPS_CUDA_LAYOUT"] = part
-            elif part in ("fwd2x3", "fwd2x2", "fwd1x3r168", "fwd2x3r168", "fwd1x3s3", "fwd1x3w", "fwd2x3r168w"):
+            elif part in ("fwd1x3", "fwd2x3", "fwd2x2", "fwd1x3r168", "fwd2x3r168", "fwd1x3s3", "fwd1x3w",
+                          "fwd2x3r168w"):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = part[3:]
             elif part == "bwd64":
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "64"
             elif part in ("f32mask", "f32cvt"):
                 os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = part[3:]
             else:
-                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd2x3, fwd2x2, fwd1x3r168, "
-                         f"fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, f32mask, f32cvt, joined by +)")
+                sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
+                         f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, f32mask, f32cvt, "
+                         f"joined by +)")
 
 
 def report_autotune():

@@ -143,18 +143,50 @@ def test_channels_last_kernels_match_float64_and_nchw_kernels(monkeypatch, dtype
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
-@pytest.mark.parametrize("tile", ["2x3", "2x2", "1x3r168", "2x3r168", "1x3s3", "1x3w", "2x3r168w"])
+@pytest.mark.parametrize("tile", ["1x3", "2x3", "2x2", "1x3r168", "2x3r168", "1x3s3", "1x3w", "2x3r168w"])
 def test_other_forward_tiles_match_float64(monkeypatch, tile, dtype, case):
-    """DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3 / 2x2 (two output rows per block, three or two displacements),
-    1x3r168 (the default tile with 168 registers), 2x3r168 and 1x3s3 (swizzled 64-byte stages: two blocks of the
-    two-row tile, three stages of the one-row tile), 1x3w and 2x3r168w (the mma roles swapped) give the default 1x3
-    tile's results within the same bounds."""
+    """DISTANCENET_OPS_CUDA_FORWARD_TILE=1x3 (one output row and three displacements a block, the default where
+    2x3r168w does not fit two blocks an SM), 2x3 / 2x2 (two output rows per block, three or two displacements),
+    1x3r168 (the one-row tile with 168 registers), 2x3r168 and 1x3s3 (swizzled 64-byte stages: two blocks of the
+    two-row tile, three stages of the one-row tile), 1x3w and 2x3r168w (the mma roles swapped) give the default
+    tiling's results within the same bounds."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", "sliced")
     ref = corr(input1.double(), input2.double(), config)
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", tile)
     out = corr(input1, input2, config)
     assert out.dtype == dtype and out.is_contiguous() and max_error(out, ref) <= dtype_bound(ref, dtype)
+
+
+def forward_kernel_names(input1, input2, config):
+    """The names of the CUDA kernels one forward call launches, from the profiler (demangled, with the template
+    arguments of the channels-last kernel: scalar type, NT, split, NY, NP, MAXNREG, STAGES, PITCH, SWAP)."""
+    from torch.profiler import ProfilerActivity, profile
+    corr(input1, input2, config)  # loads the module and sets the kernels' attributes outside the profile
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        corr(input1, input2, config)
+        torch.cuda.synchronize()
+    return [event.name for event in prof.events() if event.device_type == torch.autograd.DeviceType.CUDA]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
+def test_default_forward_tile_is_the_two_row_swapped_tile_where_two_blocks_fit(monkeypatch, dtype):
+    """Unset, DISTANCENET_OPS_CUDA_FORWARD_TILE means 2x3r168w (NY 2, NP 3, 168 registers, 2 stages of 64-byte
+    pixels, roles swapped) where two of its blocks fit one SM, as on sm_90 at FlowNetC (2 x 101 KB of shared
+    memory, 2 x 192 threads x 168 registers), and 1x3 (NY 1, NP 3, no register cap, 80-byte pixels) elsewhere:
+    sm_80 has 164 KB a SM, sm_86/89 99 KB a block."""
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
+    input1, input2 = make_inputs((1, 64, 32, 96), dtype, "cuda", "channels_last")
+    prop = torch.cuda.get_device_properties(input1.device)
+    names = [name for name in forward_kernel_names(input1, input2, FLOWNETC)
+             if "correlation_forward_mma_nhwc" in name]
+    assert len(names) == 1, names
+    # sm_90 (H100 / H200): 228 KB of shared memory a SM; the registers fit any GPU from sm_75 on
+    if prop.major == 9:
+        assert "2, 3, 168, 2, 64, true>" in names[0], names[0]
+    else:
+        assert "1, 3, 0, 2, 80, false>" in names[0], names[0]
 
 
 def test_forward_tile_knob_rejects_unknown_values(monkeypatch):

@@ -31,6 +31,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <optional>
 #include <tuple>
 #include <type_traits>
 
@@ -543,14 +544,16 @@ bool knob_selects(const char* name, const char* default_value, const char* other
   return true;
 }
 
-// DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3 / 2x2 / 1x3r168 / 2x3r168 / 1x3s3: the channels-last forward with two output
-// rows per block (and three or two displacements), or the default one row and three with room for 168 registers
-// instead of 128, the two-row tile at 168 registers and two blocks per SM, or the one-row tile with three stages
-// (the last two in swizzled 64-byte stages), or, with the mma roles swapped, the default tile (1x3w) or the two-row
-// tile at 168 registers (2x3r168w; see ForwardTile in correlation_mma.cuh).
-ForwardTile forward_tile() {
+// DISTANCENET_OPS_CUDA_FORWARD_TILE picks the channels-last forward's tile (see ForwardTile in correlation_mma.cuh):
+// 1x3 (one output row and three displacements a block), 1x3r168 (the same with room for 168 registers instead of
+// 128), 2x3 / 2x2 (two output rows, three or two displacements), 2x3r168 (two rows at 168 registers, two blocks per
+// SM), 1x3s3 (the one-row tile with three stages; these two in swizzled 64-byte stages) and, with the mma roles
+// swapped, 1x3w and 2x3r168w. Unset, the call takes 2x3r168w where two of its blocks fit one SM and 1x3 elsewhere
+// (default_forward_tiling). nullopt: unset.
+std::optional<ForwardTile> forward_tile_knob() {
   const char* value = std::getenv("DISTANCENET_OPS_CUDA_FORWARD_TILE");
-  if (value == nullptr || std::strcmp(value, "1x3") == 0) return kForwardTile;
+  if (value == nullptr) return std::nullopt;
+  if (std::strcmp(value, "1x3") == 0) return kForwardTile;
   if (std::strcmp(value, "1x3r168") == 0) return kForwardTileRoomy;
   if (std::strcmp(value, "2x3") == 0) return kForwardTileWide;
   if (std::strcmp(value, "2x3r168") == 0) return kForwardTileWideRoomy;
@@ -560,6 +563,29 @@ ForwardTile forward_tile() {
   TORCH_CHECK(std::strcmp(value, "2x2") == 0, "DISTANCENET_OPS_CUDA_FORWARD_TILE must be 1x3, 1x3r168, 2x3, 2x2, "
               "2x3r168, 1x3s3, 1x3w or 2x3r168w, got '", value, "'");
   return kForwardTileSquare;
+}
+
+// Whether two blocks of a planned forward fit one SM, in shared memory and in registers (a 168-register tile
+// is only worth its 27 % fewer staged bytes a pair at two blocks per SM: one block of 2 x 3 was slower than two
+// of 1 x 3 on the H100).
+bool two_blocks_per_sm(const at::Tensor& t, const NhwcForwardTiling& tiling) {
+  const cudaDeviceProp* prop = at::cuda::getDeviceProperties(t.device().index());
+  const size_t smem = tiling.smem + prop->reservedSharedMemPerBlock;
+  const int64_t registers = int64_t(tiling.tile.maxnreg) * tiling.threads;
+  return 2 * smem <= prop->sharedMemPerMultiprocessor && 2 * registers <= prop->regsPerMultiprocessor;
+}
+
+// The default forward tiling: 2x3r168w where two of its blocks fit one SM (sm_90: 2 x 101 KB at FlowNetC; on the
+// H200 at FlowNetC, batch 36, float32 1.62 vs 1.78 ms and bfloat16 0.853 vs 0.907 ms for 1x3, notes v3.7), else
+// 1x3 (sm_80's 164 KB a SM and sm_86/89's 99 KB a block hold one block of 2x3r168w at most).
+bool default_forward_tiling(const Geometry& g, int NT, size_t element_size, const at::Tensor& input1,
+                            NhwcForwardTiling& t) {
+  const size_t smem_limit = block_smem_limit(input1);
+  if (plan_forward_mma_nhwc(g, NT, kForwardTileWideSwapped, element_size, smem_limit, t) &&
+      two_blocks_per_sm(input1, t)) {
+    return true;
+  }
+  return plan_forward_mma_nhwc(g, NT, kForwardTile, element_size, smem_limit, t);
 }
 
 // DISTANCENET_OPS_CUDA_BACKWARD_CB=64: the channels-last backward with 64 gradient channels and two input rows per
@@ -579,9 +605,10 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   if (!nhwc_applies(input1, g)) return false;
   const int NT = mma_forward_nt(g);
   NhwcForwardTiling t;
-  if (!plan_forward_mma_nhwc(g, NT, forward_tile(), input1.element_size(), block_smem_limit(input1), t)) {
-    return false;
-  }
+  const std::optional<ForwardTile> tile = forward_tile_knob();
+  const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, input1.element_size(), block_smem_limit(input1), t)
+                            : default_forward_tiling(g, NT, input1.element_size(), input1, t);
+  if (!planned) return false;
   // one transposing copy for NCHW inputs (a no-op for channels-last ones)
   const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);
   const auto f2 = input2.contiguous(at::MemoryFormat::ChannelsLast);

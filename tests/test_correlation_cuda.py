@@ -179,10 +179,13 @@ def test_default_forward_tile_is_the_two_row_swapped_tile_where_two_blocks_fit(m
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
     input1, input2 = make_inputs((1, 64, 32, 96), dtype, "cuda", "channels_last")
     prop = torch.cuda.get_device_properties(input1.device)
+    if prop.major not in (8, 9):
+        pytest.skip(f"sm_{prop.major}{prop.minor}: the tensor-core kernels need sm_80+, and the tile this rule "
+                    "gives beyond sm_90 has not been pinned down")
     names = [name for name in forward_kernel_names(input1, input2, FLOWNETC)
              if "correlation_forward_mma_nhwc" in name]
     assert len(names) == 1, names
-    # sm_90 (H100 / H200): 228 KB of shared memory a SM; the registers fit any GPU from sm_75 on
+    # sm_90 (H100 / H200): 228 KB of shared memory a SM; sm_80-89 at most 164 KB
     if prop.major == 9:
         assert "2, 3, 168, 2, 64, true>" in names[0], names[0]
     else:

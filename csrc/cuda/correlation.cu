@@ -565,10 +565,11 @@ std::optional<ForwardTile> forward_tile_knob() {
   return kForwardTileSquare;
 }
 
-// Whether two blocks of a planned forward fit one SM, in shared memory and in registers (a 168-register tile
-// is only worth its 27 % fewer staged bytes a pair at two blocks per SM: one block of 2 x 3 was slower than two
-// of 1 x 3 on the H100).
+// Whether two blocks of a planned forward with a register cap fit one SM, in shared memory and in registers (a
+// 168-register tile is only worth its 27 % fewer staged bytes a pair at two blocks per SM: one block of 2 x 3 was
+// slower than two of 1 x 3 on the H100).
 bool two_blocks_per_sm(const at::Tensor& t, const NhwcForwardTiling& tiling) {
+  TORCH_INTERNAL_ASSERT(tiling.tile.maxnreg > 0, "two_blocks_per_sm counts the registers of a capped tile");
   const cudaDeviceProp* prop = at::cuda::getDeviceProperties(t.device().index());
   const size_t smem = tiling.smem + prop->reservedSharedMemPerBlock;
   const int64_t registers = int64_t(tiling.tile.maxnreg) * tiling.threads;

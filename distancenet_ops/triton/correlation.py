@@ -192,10 +192,7 @@ def _correlation_forward_kernel(
             m = n0 + r % BLOCK_N
             acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_X), dtype=tl.float32)
             for j in range(KSIZE):
-                row1 = y * S1 + DISP + j - PAD
-                row1_ok = (row1 >= 0) & (row1 < H)
-                row2 = row1 + (p_idx - R) * S2
-                row2_ok = p_ok & (row2 >= 0) & (row2 < H)
+                row1, row1_ok, row2, row2_ok = _patch_rows(y, j, p_idx, p_ok, H, S1, S2, DISP, PAD, R)
                 for ii in range(KSIZE):
                     col1 = S1 * first_x + DISP + ii - PAD  # f1 column of i = 0
                     cols1 = col1 + S1 * G * i
@@ -263,10 +260,7 @@ def _correlation_forward_window_kernel(
     acc2 = tl.zeros((BLOCK_P * BLOCK_X, BLOCK_X), dtype=tl.float32)
     acc3 = tl.zeros((BLOCK_P * BLOCK_X, BLOCK_X), dtype=tl.float32)
     for j in range(KSIZE):
-        row1 = y * S1 + DISP + j - PAD
-        row1_ok = (row1 >= 0) & (row1 < H)
-        row2 = row1 + (p_idx - R) * S2
-        row2_ok = p_ok & (row2 >= 0) & (row2 < H)
+        row1, row1_ok, row2, row2_ok = _patch_rows(y, j, p_idx, p_ok, H, S1, S2, DISP, PAD, R)
         for ii in range(KSIZE):
             col0 = S1 * cls + DISP + ii - PAD  # image column of class unit 0 of f1 (and f2 before the shift)
             cols2 = col0 + S2 * (unit2 - R)
@@ -308,6 +302,16 @@ def _correlation_forward_window_kernel(
         _store_window_band(out_base, acc2, 2, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
     if KC > 3:
         _store_window_band(out_base, acc3, 3, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+
+
+@triton.jit
+def _patch_rows(y, j, p_idx, p_ok, H, S1: tl.constexpr, S2: tl.constexpr, DISP: tl.constexpr, PAD: tl.constexpr,
+                R: tl.constexpr):
+    """(f1 row, inside the image, f2 rows, inside the image) of patch row j for output row y and the
+    displacements p_idx - R (both forward kernels)."""
+    row1 = y * S1 + DISP + j - PAD
+    row2 = row1 + (p_idx - R) * S2
+    return row1, (row1 >= 0) & (row1 < H), row2, p_ok & (row2 >= 0) & (row2 < H)
 
 
 @triton.jit

@@ -579,9 +579,8 @@ bool two_blocks_per_sm(const at::Tensor& t, const NhwcForwardTiling& tiling) {
 // The default forward tiling: 2x3r168w where two of its blocks fit one SM (sm_90: 2 x 101 KB at FlowNetC; on the
 // H200 at FlowNetC, batch 36, float32 1.62 vs 1.78 ms and bfloat16 0.853 vs 0.907 ms for 1x3, notes v3.7), else
 // 1x3 (sm_80's 164 KB a SM and sm_86/89's 99 KB a block hold one block of 2x3r168w at most).
-bool default_forward_tiling(const Geometry& g, int NT, size_t element_size, const at::Tensor& input1,
-                            NhwcForwardTiling& t) {
-  const size_t smem_limit = block_smem_limit(input1);
+bool default_forward_tiling(const Geometry& g, int NT, const at::Tensor& input1, NhwcForwardTiling& t) {
+  const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
   if (plan_forward_mma_nhwc(g, NT, kForwardTileWideSwapped, element_size, smem_limit, t) &&
       two_blocks_per_sm(input1, t)) {
     return true;
@@ -608,7 +607,7 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   NhwcForwardTiling t;
   const std::optional<ForwardTile> tile = forward_tile_knob();
   const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, input1.element_size(), block_smem_limit(input1), t)
-                            : default_forward_tiling(g, NT, input1.element_size(), input1, t);
+                            : default_forward_tiling(g, NT, input1, t);
   if (!planned) return false;
   // one transposing copy for NCHW inputs (a no-op for channels-last ones)
   const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);

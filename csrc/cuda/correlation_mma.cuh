@@ -42,9 +42,9 @@
 // phase reads fall on distinct bank groups), or 64 bytes with the 16-byte chunks of each pixel XOR-swizzled by bits
 // 1-2 of its row (kSwizzledPitch: the same distinct bank groups, 20 % less shared memory a stage). The swizzle is
 // what lets two blocks of 2 x 3 (2 x 49 KB of stages at FlowNetC, 168 registers) or three stages of 1 x 3 (3 x 34
-// KB) fit one SM with a second block: DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3r168 / 1x3s3. Whether the kernels are
-// bound by the L2 -> SM bytes of the staged rows (2 x 3 stages 27 % fewer per pair than 1 x 3) or by the copies
-// in flight (three stages keep two in flight) is what these two answer on the device.
+// KB) fit one SM with a second block: DISTANCENET_OPS_CUDA_FORWARD_TILE=2x3r168 / 1x3s3. On the H200 (notes
+// v3.7) neither the staged bytes alone (2 x 3 stages 27 % fewer per pair than 1 x 3: 2x3r168w 9 % faster) nor the
+// copies in flight (three stages: 2-3 % faster) bound the forward.
 constexpr int kPaddedPitch = 80;
 constexpr int kSwizzledPitch = 64;
 // swap: the mma roles swapped (f2 the A operand; see the kernel), fewer accumulators a pair (16 instead of 20 at

@@ -53,8 +53,9 @@ try:
     from distancenet_ops.triton.correlation import F32_MODE as DEFAULT_TRITON_F32
     from distancenet_ops.triton.correlation import FORWARD_MODE as DEFAULT_TRITON_FORWARD
     from distancenet_ops.triton.correlation import LAYOUT as DEFAULT_TRITON_LAYOUT
+    from distancenet_ops.triton.correlation import TRANSPOSE as DEFAULT_TRITON_TRANSPOSE
 except ImportError:  # no triton installed
-    DEFAULT_TRITON_LAYOUT = DEFAULT_TRITON_F32 = DEFAULT_TRITON_FORWARD = None
+    DEFAULT_TRITON_LAYOUT = DEFAULT_TRITON_F32 = DEFAULT_TRITON_FORWARD = DEFAULT_TRITON_TRANSPOSE = None
 
 
 def parse_args(argv=None):
@@ -154,7 +155,7 @@ def split_variant(backend):
 
 # the extension's environment knobs (csrc/cuda/correlation.cu), read on every call
 CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE", "DISTANCENET_OPS_CUDA_BACKWARD_CB",
-              "DISTANCENET_OPS_CUDA_F32_SPLIT")
+              "DISTANCENET_OPS_CUDA_F32_SPLIT", "DISTANCENET_OPS_CUDA_TRANSPOSE")
 
 
 def use_variant(backend):
@@ -163,7 +164,7 @@ def use_variant(backend):
     if name == "triton":  # e.g. triton[given], triton[presplit], triton[given+presplit]
         from distancenet_ops.triton import correlation as triton_correlation
         triton_correlation.LAYOUT, triton_correlation.F32_MODE = DEFAULT_TRITON_LAYOUT, DEFAULT_TRITON_F32
-        triton_correlation.FORWARD_MODE = DEFAULT_TRITON_FORWARD
+        triton_correlation.FORWARD_MODE, triton_correlation.TRANSPOSE = DEFAULT_TRITON_FORWARD, DEFAULT_TRITON_TRANSPOSE
         for part in filter(None, (variant or "").split("+")):
             if part in triton_correlation.LAYOUTS:
                 triton_correlation.LAYOUT = part
@@ -171,10 +172,13 @@ def use_variant(backend):
                 triton_correlation.F32_MODE = part
             elif part in triton_correlation.FORWARD_MODES:
                 triton_correlation.FORWARD_MODE = part
+            elif part in triton_correlation.TRANSPOSES:
+                triton_correlation.TRANSPOSE = part
             else:
                 sys.exit(f"--variants: unknown triton variant {part!r} (a layout of {triton_correlation.LAYOUTS}, "
-                         f"a float32 mode of {triton_correlation.F32_MODES} or a forward of "
-                         f"{triton_correlation.FORWARD_MODES}, joined by +)")
+                         f"a float32 mode of {triton_correlation.F32_MODES}, a forward of "
+                         f"{triton_correlation.FORWARD_MODES} or a transpose of {triton_correlation.TRANSPOSES}, "
+                         f"joined by +)")
     if name == "cuda":  # the extension reads these on every call
         for knob in CUDA_KNOBS:
             os.environ.pop(knob, None)
@@ -188,9 +192,11 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "64"
             elif part in ("f32mask", "f32cvt"):
                 os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = part[3:]
+            elif part == "aten":
+                os.environ["DISTANCENET_OPS_CUDA_TRANSPOSE"] = "aten"
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
-                         f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, f32mask, f32cvt, "
+                         f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, f32mask, f32cvt, aten, "
                          f"joined by +)")
 
 

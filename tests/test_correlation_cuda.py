@@ -5,6 +5,8 @@ range and tolerance, strided grad_output, determinism and CUDA-graph capture of 
 skipped without a GPU.
 """
 
+import math
+
 import pytest
 import torch
 
@@ -259,6 +261,59 @@ def test_split_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.float32, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "round")
     with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_F32_SPLIT must be mask or cvt"):
+        corr(input1, input2, FLOWNETC)
+
+
+def misaligned_nchw(shape, dtype, seed):
+    """An NCHW-contiguous tensor one element into its storage (not 16-byte aligned)."""
+    generator = torch.Generator(device="cuda").manual_seed(seed)
+    storage = torch.randn(math.prod(shape) + 1, device="cuda", generator=generator).to(dtype)
+    return storage[1:].view(shape)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
+@pytest.mark.parametrize("case", ["flownetc", "xtiles_ctail", "s2_1", "misaligned"])
+def test_tiled_channels_last_copy_gives_atens_results_bit_for_bit(monkeypatch, dtype, case):
+    """The tensor-core path's tiled NCHW -> channels-last copy (correlation_layout.cuh) against ATen's
+    (DISTANCENET_OPS_CUDA_TRANSPOSE=aten): a copy moves bits, so the output and both gradients must be identical,
+    with 16-byte reads and writes (FlowNetC), single-element reads (odd pixel counts; a misaligned input) and
+    single-element writes (grad_out's D*D channels)."""
+    if case == "misaligned":
+        shape, config = NHWC_CASES["flownetc"]
+        shape = (1, *shape[1:])
+        input1, input2 = misaligned_nchw(shape, dtype, 0), misaligned_nchw(shape, dtype, 1)
+        assert input1.is_contiguous() and input1.data_ptr() % 16 != 0
+    else:
+        shape, config = NHWC_CASES[case]
+        input1, input2 = make_inputs(shape, dtype, "cuda", "contiguous")
+    results = {}
+    for transpose in ("tiled", "aten"):
+        monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", transpose)
+        out = corr(input1, input2, config)
+        grad = torch.randn(out.shape, device="cuda", generator=torch.Generator(device="cuda").manual_seed(2))
+        results[transpose] = (out, *grads(input1, input2, config, grad.to(dtype)))
+    for tiled, aten in zip(results["tiled"], results["aten"]):
+        assert torch.equal(tiled, aten)
+
+
+def test_nchw_inputs_take_the_tiled_copy(monkeypatch):
+    """A forward of NCHW inputs on the tensor-core path launches the tiled copy once for each input (not ATen's
+    copy kernels), and none under DISTANCENET_OPS_CUDA_TRANSPOSE=aten or for channels-last inputs."""
+    input1, input2 = make_inputs((1, 64, 32, 96), torch.float32, "cuda", "contiguous")
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_TRANSPOSE", raising=False)
+    names = forward_kernel_names(input1, input2, FLOWNETC)
+    assert sum("correlation_channels_last_copy" in name for name in names) == 2, names
+    assert len(names) == 3, names  # the two copies and the correlation kernel, nothing else
+    last1, last2 = (t.contiguous(memory_format=torch.channels_last) for t in (input1, input2))
+    assert not any("channels_last_copy" in name for name in forward_kernel_names(last1, last2, FLOWNETC))
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", "aten")
+    assert not any("channels_last_copy" in name for name in forward_kernel_names(input1, input2, FLOWNETC))
+
+
+def test_transpose_knob_rejects_unknown_values(monkeypatch):
+    input1, input2 = make_inputs((1, 16, 8, 12), torch.float32, "cuda")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", "shuffle")
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_TRANSPOSE must be tiled or aten"):
         corr(input1, input2, FLOWNETC)
 
 

@@ -141,6 +141,35 @@ def test_split_tf32_parts_add_up_and_the_high_part_is_tf32():
     assert (low.abs() <= x.abs() * 2.0 ** -11).all()  # rounded to nearest, not truncated
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
+@pytest.mark.parametrize("shape", [(2, 5, 3, 7), (3, 70, 9, 10), (1, 441, 4, 24), (2, 64, 8, 8)],
+                         ids=["small", "partial_tiles", "grad_out_channels", "whole_tiles"])
+def test_channels_last_copy_is_torchs(shape, dtype):
+    """The tiled transpose (TRANSPOSE "tiled") gives torch's channels-last copy bit for bit, across partial tiles
+    of channels and pixels, a grad_out-like channel count and several images; already channels-last or sliced
+    tensors are left to torch."""
+    if not RUNS_HERE:
+        pytest.skip("the copy kernel needs a GPU or TRITON_INTERPRET=1")
+    x = torch.randn(shape, device=DEVICE).to(dtype)
+    copy = triton_correlation._channels_last(x)
+    assert copy.is_contiguous(memory_format=torch.channels_last) and copy.shape == x.shape
+    bits = torch.int32 if dtype == torch.float32 else torch.int16  # compared as bits: a copy moves them unchanged
+    assert torch.equal(copy.view(bits), x.contiguous(memory_format=torch.channels_last).view(bits))
+    already = x.contiguous(memory_format=torch.channels_last)
+    assert triton_correlation._channels_last(already) is already
+    sliced = x[:, :, :, 1:]
+    assert torch.equal(triton_correlation._channels_last(sliced), sliced)
+
+
+def test_transpose_knob_rejects_unknown_values():
+    import subprocess
+    import sys
+    result = subprocess.run([sys.executable, "-c", "import distancenet_ops.triton.correlation"],
+                            env={**os.environ, "DISTANCENET_OPS_TRITON_TRANSPOSE": "shuffle"}, capture_output=True,
+                            text=True)
+    assert result.returncode != 0 and "DISTANCENET_OPS_TRITON_TRANSPOSE must be one of" in result.stderr
+
+
 def test_f32_knob_rejects_unknown_values():
     import subprocess
     import sys

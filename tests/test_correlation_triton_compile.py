@@ -132,6 +132,22 @@ def test_presplit_split_kernel_compiles_to_16_byte_accesses(arch):
     assert "ld.global.b32 " not in ptx and "st.global.b32 " not in ptx
 
 
+@pytest.mark.parametrize("element", ["fp32", "bf16"])
+@pytest.mark.parametrize("arch", [90, 80])
+def test_channels_last_copy_compiles_to_16_byte_accesses_through_shared_memory(arch, element):
+    # the NCHW -> channels-last copy of FlowNetC's inputs (C = 256, 32 x 96 pixels) is bandwidth-bound: loads along
+    # pixels and stores along channels 16 bytes at a time, the transpose between them in shared memory
+    kernel = triton_correlation._channels_last_kernel
+    signature = {"x_ptr": f"*{element}", "y_ptr": f"*{element}", "C": "i32", "HW": "i32", "BLOCK_C": "constexpr",
+                 "BLOCK_P": "constexpr"}
+    attrs = {(index,): [["tt.divisibility", 16]] for index in range(4)}  # aligned pointers; 256 and 3072
+    block = triton_correlation._TRANSPOSE_BLOCK
+    compiled = lower(ASTSource(kernel, signature, {(4,): block, (5,): block}, attrs), arch, num_warps=4)
+    ptx = compiled.asm["ptx"]
+    assert "ld.global.v4" in ptx and "st.global.v4" in ptx
+    assert compiled.metadata.shared > 0
+
+
 def split_kernel_source():
     kernel = triton_correlation._split_kernel  # a plain JIT function (the correlation kernels are autotuned)
     signature = {"x_ptr": "*fp32", "high_ptr": "*fp32", "low_ptr": "*fp32", "n": "i32", "BLOCK": "constexpr"}

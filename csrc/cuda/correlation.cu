@@ -3,10 +3,10 @@
 // Paths, chosen on the host:
 //  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 12
 //    (backward R <= 16), C a multiple of 16 bytes, the tiling within the block's shared memory: tensor-core band
-//    GEMMs on channels-last tensors (one transposing copy for NCHW ones), cp.async staging, mma.sync m16n8k16 for
-//    16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32
-//    matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose
-//    comments state the tiling.
+//    GEMMs on channels-last tensors (one tiled transposing copy for NCHW ones, correlation_layout.cuh), cp.async
+//    staging, mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only
+//    where the caller allowed TF32 matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc,
+//    correlation_backward_mma_nhwc), whose comments state the tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
@@ -506,6 +506,9 @@ bool plan_backward(const Geometry& g, int TO, BackwardTiling& t) {
 // ---- tensor-core path (channels-last, sm_80+) -------------------------------------------------------------------
 #include "correlation_mma.cuh"
 
+// ---- channels-last copy of NCHW inputs for that path ----------------------------------------------------------
+#include "correlation_layout.cuh"
+
 // ---- host ----------------------------------------------------------------------------------------------------
 
 template <int TO, typename scalar_t>
@@ -594,6 +597,47 @@ int backward_channels_per_block() {
   return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_CB", "128", "64") ? kNhwcBwdCBNarrow : kNhwcBwdCB;
 }
 
+// DISTANCENET_OPS_CUDA_TRANSPOSE=aten: ATen's contiguous(ChannelsLast) for the channels-last copies of NCHW inputs
+// instead of correlation_layout.cuh's tiled copy, to time the two side by side.
+bool aten_transpose() { return knob_selects("DISTANCENET_OPS_CUDA_TRANSPOSE", "tiled", "aten"); }
+
+template <typename T, int VEC_IN, int VEC_OUT>
+void launch_channels_last_copy(const at::Tensor& x, at::Tensor& out, int64_t c_tiles, int64_t p_tiles,
+                               cudaStream_t stream) {
+  const int64_t tiles = x.size(0) * c_tiles * p_tiles;
+  correlation_channels_last_copy<T, VEC_IN, VEC_OUT><<<grid_for(tiles), kLayoutThreads, 0, stream>>>(
+      static_cast<const T*>(x.const_data_ptr()), static_cast<T*>(out.mutable_data_ptr()), x.size(1),
+      x.size(2) * x.size(3), c_tiles, p_tiles, tiles);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <typename T>
+void channels_last_copy_as(const at::Tensor& x, at::Tensor& out, cudaStream_t stream) {
+  constexpr int kVec = 16 / sizeof(T);
+  const int64_t C = x.size(1), HW = x.size(2) * x.size(3);
+  const int64_t c_tiles = ceil_div(C, kLayoutTile), p_tiles = ceil_div(HW, kLayoutTile);
+  const bool vector_reads = HW % kVec == 0 && reinterpret_cast<uintptr_t>(x.const_data_ptr()) % 16 == 0;
+  const bool vector_writes = C % kVec == 0;
+  if (vector_reads && vector_writes) launch_channels_last_copy<T, kVec, kVec>(x, out, c_tiles, p_tiles, stream);
+  else if (vector_reads) launch_channels_last_copy<T, kVec, 1>(x, out, c_tiles, p_tiles, stream);
+  else if (vector_writes) launch_channels_last_copy<T, 1, kVec>(x, out, c_tiles, p_tiles, stream);
+  else launch_channels_last_copy<T, 1, 1>(x, out, c_tiles, p_tiles, stream);
+}
+
+// x in channels-last layout, as the tensor-core kernels read it: x itself where it already is, the tiled copy of
+// an NCHW-contiguous x of 16- or 32-bit elements, ATen's copy of anything else (slices, other strides).
+at::Tensor channels_last(const at::Tensor& x, cudaStream_t stream) {
+  if (x.is_contiguous(at::MemoryFormat::ChannelsLast)) return x;
+  const size_t element_size = x.element_size();
+  if (!x.is_contiguous() || (element_size != 2 && element_size != 4) || aten_transpose()) {
+    return x.contiguous(at::MemoryFormat::ChannelsLast);
+  }
+  auto out = at::empty_like(x, at::MemoryFormat::ChannelsLast);
+  if (element_size == 2) channels_last_copy_as<uint16_t>(x, out, stream);
+  else channels_last_copy_as<uint32_t>(x, out, stream);
+  return out;
+}
+
 // Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit).
 bool nhwc_applies(const at::Tensor& input1, const Geometry& g) {
   return g.k == 1 && g.s1 == 1 && input1.scalar_type() != at::kDouble && device_has_mma(input1) && nhwc_enabled();
@@ -609,9 +653,9 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, input1.element_size(), block_smem_limit(input1), t)
                             : default_forward_tiling(g, NT, input1, t);
   if (!planned) return false;
-  // one transposing copy for NCHW inputs (a no-op for channels-last ones)
-  const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);
-  const auto f2 = input2.contiguous(at::MemoryFormat::ChannelsLast);
+  // one transposing copy for NCHW inputs (none for channels-last ones)
+  const auto f1 = channels_last(input1, stream);
+  const auto f2 = channels_last(input2, stream);
   if (!nhwc_chunks_fit(f1, f2, g)) return false;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
@@ -632,11 +676,11 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
                               t)) {
     return false;
   }
-  const auto f1 = input1.contiguous(at::MemoryFormat::ChannelsLast);
-  const auto f2 = input2.contiguous(at::MemoryFormat::ChannelsLast);
+  const auto f1 = channels_last(input1, stream);
+  const auto f2 = channels_last(input2, stream);
   if (!nhwc_chunks_fit(f1, f2, g)) return false;
   // the D*D displacements of one output pixel contiguous: the band gathers read runs of D values
-  const auto grad = grad_output.contiguous(at::MemoryFormat::ChannelsLast);
+  const auto grad = channels_last(grad_output, stream);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (KS == 2) launch_backward_mma_nhwc_planned<2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);

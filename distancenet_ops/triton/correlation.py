@@ -161,6 +161,15 @@ FORWARD_MODES = ("tiles", "windows")
 FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "tiles")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
+# How an NCHW tensor becomes the channels-last copy the kernels read (layouts "nhwc" and "nhwc-all"):
+#   "tiled" (default): _channels_last_kernel, one program per 64 x 64 tile of an image's channels x pixels;
+#   "aten": tensor.contiguous(memory_format=torch.channels_last). On the H200 at FlowNetC, batch 36, the two input
+#       copies of a forward took ~0.37 ms (float32) and ~0.33 ms (bfloat16) this way: the call's median against the
+#       autotuner's kernel-only time (notes v3.8), about 1.2 and 0.7 TB/s against the 4.2 TB/s the device copies at.
+TRANSPOSES = ("tiled", "aten")
+TRANSPOSE = os.environ.get("DISTANCENET_OPS_TRITON_TRANSPOSE", "tiled")
+if TRANSPOSE not in TRANSPOSES:
+    raise ValueError(f"DISTANCENET_OPS_TRITON_TRANSPOSE must be one of {TRANSPOSES}, got {TRANSPOSE!r}")
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
 _TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2", "PRECISION"]
 _SIZE_ARGS = ["H", "W", "Ho", "Wo"]
@@ -358,6 +367,23 @@ def _store_band(out_base, acc, band, x, x_ok, p_idx, p_ok, scale, D: tl.constexp
     keep = (band >= 0) & (band < D) & x_ok[None, :] & p_ok[:, None]
     channel = (p_idx[:, None] * D + band).to(tl.int64)
     tl.store(out_base + channel * soc + x[None, :] * sow, (acc * scale).to(out_base.dtype.element_ty), mask=keep)
+
+
+@triton.jit
+def _channels_last_kernel(x_ptr, y_ptr, C, HW, BLOCK_C: tl.constexpr, BLOCK_P: tl.constexpr):
+    """y[b, p, c] = x[b, c, p] for an NCHW-contiguous x and its channels-last copy y (H and W flattened to p): a
+    BLOCK_C x BLOCK_P tile of one image per program, which Triton moves through shared memory so that the loads
+    run along p and the stores along c, both coalesced. Programs are (b, channel tile, pixel tile) flattened onto
+    axis 0, which has no 65535 limit."""
+    pid = tl.program_id(0)
+    p_tiles = tl.cdiv(HW, BLOCK_P)
+    c_tiles = tl.cdiv(C, BLOCK_C)
+    p = (pid % p_tiles) * BLOCK_P + tl.arange(0, BLOCK_P)
+    c = (pid // p_tiles % c_tiles) * BLOCK_C + tl.arange(0, BLOCK_C)
+    image = (pid // p_tiles // c_tiles).to(tl.int64) * C * HW
+    ok = (c < C)[:, None] & (p < HW)[None, :]
+    tile = tl.load(x_ptr + image + c[:, None].to(tl.int64) * HW + p[None, :], mask=ok)
+    tl.store(y_ptr + image + p[None, :].to(tl.int64) * C + c[:, None], tile, mask=ok)
 
 
 @triton.jit
@@ -594,8 +620,24 @@ def _is_channels_last(tensor: torch.Tensor) -> bool:
     return tensor.is_contiguous(memory_format=torch.channels_last) and not tensor.is_contiguous()
 
 
+_TRANSPOSE_BLOCK = 64
+
+
 def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
-    return tensor.contiguous(memory_format=torch.channels_last)
+    """The tensor in channels-last layout: itself where it already is, _channels_last_kernel's copy of an
+    NCHW-contiguous one (TRANSPOSE "tiled"), torch's copy of any other."""
+    if (tensor.is_contiguous(memory_format=torch.channels_last) or not tensor.is_contiguous()
+            or TRANSPOSE == "aten"):
+        return tensor.contiguous(memory_format=torch.channels_last)
+    out = torch.empty_like(tensor, memory_format=torch.channels_last)
+    batch, channels, height, width = tensor.shape
+    pixels = height * width
+    if out.numel() and _launches(tensor):
+        tiles = batch * triton.cdiv(channels, _TRANSPOSE_BLOCK) * triton.cdiv(pixels, _TRANSPOSE_BLOCK)
+        with _device_guard(tensor):
+            wrap_triton(_channels_last_kernel)[(tiles,)](tensor, out, channels, pixels, BLOCK_C=_TRANSPOSE_BLOCK,
+                                                        BLOCK_P=_TRANSPOSE_BLOCK)
+    return out
 
 
 def _geometry(params: CorrelationParams):

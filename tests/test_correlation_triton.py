@@ -13,6 +13,7 @@ import torch
 import distancenet_ops
 from distancenet_ops import _backends
 from distancenet_ops._params import check_params
+import test_correlation
 from test_correlation import loop_reference, make_inputs
 
 triton_correlation = pytest.importorskip("distancenet_ops.triton.correlation")
@@ -144,12 +145,13 @@ def test_split_tf32_parts_add_up_and_the_high_part_is_tf32():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 @pytest.mark.parametrize("shape", [(2, 5, 3, 7), (3, 70, 9, 10), (1, 441, 4, 24), (2, 64, 8, 8)],
                          ids=["small", "partial_tiles", "grad_out_channels", "whole_tiles"])
-def test_channels_last_copy_is_torchs(shape, dtype):
+def test_channels_last_copy_is_torchs(monkeypatch, shape, dtype):
     """The tiled transpose (TRANSPOSE "tiled") gives torch's channels-last copy bit for bit, across partial tiles
     of channels and pixels, a grad_out-like channel count and several images; already channels-last or sliced
     tensors are left to torch."""
     if not RUNS_HERE:
         pytest.skip("the copy kernel needs a GPU or TRITON_INTERPRET=1")
+    monkeypatch.setattr(triton_correlation, "TRANSPOSE", "tiled")
     x = torch.randn(shape, device=DEVICE).to(dtype)
     copy = triton_correlation._channels_last(x)
     assert copy.is_contiguous(memory_format=torch.channels_last) and copy.shape == x.shape
@@ -159,6 +161,18 @@ def test_channels_last_copy_is_torchs(shape, dtype):
     assert triton_correlation._channels_last(already) is already
     sliced = x[:, :, :, 1:]
     assert torch.equal(triton_correlation._channels_last(sliced), sliced)
+
+
+@needs_triton_here
+def test_tiled_transpose_passes_opcheck_and_torch_compile(monkeypatch):
+    """The tiled copy's launch is inside the triton_op, so fake-tensor tracing (opcheck) and, on a GPU,
+    torch.compile see it."""
+    monkeypatch.setattr(triton_correlation, "TRANSPOSE", "tiled")
+    for config in [(1, 3, 1, 1, 3), (3, 2, 2, 2, 2)]:
+        input1, input2 = make_inputs((2, 3, 8, 9), torch.float32, DEVICE, requires_grad=True)
+        torch.library.opcheck(torch.ops.distancenet_ops.correlation_triton, (input1, input2, *config))
+    if not INTERPRETED:
+        test_correlation.test_torch_compile_fullgraph("triton", DEVICE)
 
 
 def test_transpose_knob_rejects_unknown_values():
@@ -269,12 +283,15 @@ def test_forward_knob_rejects_unknown_values():
 
 
 @needs_triton_here
+@pytest.mark.parametrize("transpose", triton_correlation.TRANSPOSES)
 @pytest.mark.parametrize("layout", triton_correlation.LAYOUTS)
 @pytest.mark.parametrize("memory_format", ["contiguous", "channels_last"])
-def test_every_layout_gives_the_formula_and_the_callers_memory_format(monkeypatch, layout, memory_format):
-    """The wrappers may hand the kernels channels-last copies (LAYOUT, for speed): same values either way, the
-    output contiguous and each gradient in its input's memory format."""
+def test_every_layout_gives_the_formula_and_the_callers_memory_format(monkeypatch, layout, memory_format,
+                                                                        transpose):
+    """The wrappers may hand the kernels channels-last copies (LAYOUT, for speed; made by TRANSPOSE): same values
+    either way, the output contiguous and each gradient in its input's memory format."""
     monkeypatch.setattr(triton_correlation, "LAYOUT", layout)
+    monkeypatch.setattr(triton_correlation, "TRANSPOSE", transpose)
     input1, input2 = make_inputs((1, 4, 5, 9), torch.float32, DEVICE, memory_format, requires_grad=True)
     out, ref, got, want = triton_and_formula(input1, input2, GRAD_CONFIGS["flownetc"])
     assert out.is_contiguous() and (out.double() - ref).abs().max().item() <= 2e-6 * ref.abs().max().item()

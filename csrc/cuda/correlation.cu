@@ -597,9 +597,9 @@ int backward_channels_per_block() {
   return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_CB", "128", "64") ? kNhwcBwdCBNarrow : kNhwcBwdCB;
 }
 
-// DISTANCENET_OPS_CUDA_TRANSPOSE=aten: ATen's contiguous(ChannelsLast) for the channels-last copies of NCHW inputs
-// instead of correlation_layout.cuh's tiled copy, to time the two side by side.
-bool aten_transpose() { return knob_selects("DISTANCENET_OPS_CUDA_TRANSPOSE", "tiled", "aten"); }
+// DISTANCENET_OPS_CUDA_TRANSPOSE=tiled: correlation_layout.cuh's tiled copy for the channels-last copies of NCHW
+// inputs instead of ATen's contiguous(ChannelsLast), opt-in until a GPU has run and timed it (notes v3.8).
+bool tiled_transpose() { return knob_selects("DISTANCENET_OPS_CUDA_TRANSPOSE", "aten", "tiled"); }
 
 template <typename T, int VEC_IN, int VEC_OUT>
 void launch_channels_last_copy(const at::Tensor& x, at::Tensor& out, int64_t c_tiles, int64_t p_tiles,
@@ -625,11 +625,12 @@ void channels_last_copy_as(const at::Tensor& x, at::Tensor& out, cudaStream_t st
 }
 
 // x in channels-last layout, as the tensor-core kernels read it: x itself where it already is, the tiled copy of
-// an NCHW-contiguous x of 16- or 32-bit elements, ATen's copy of anything else (slices, other strides).
+// a non-empty NCHW-contiguous x of 16- or 32-bit elements where DISTANCENET_OPS_CUDA_TRANSPOSE=tiled, ATen's copy
+// of anything else (slices, other strides).
 at::Tensor channels_last(const at::Tensor& x, cudaStream_t stream) {
   if (x.is_contiguous(at::MemoryFormat::ChannelsLast)) return x;
   const size_t element_size = x.element_size();
-  if (!x.is_contiguous() || (element_size != 2 && element_size != 4) || aten_transpose()) {
+  if (!tiled_transpose() || !x.is_contiguous() || x.numel() == 0 || (element_size != 2 && element_size != 4)) {
     return x.contiguous(at::MemoryFormat::ChannelsLast);
   }
   auto out = at::empty_like(x, at::MemoryFormat::ChannelsLast);

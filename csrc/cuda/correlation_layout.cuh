@@ -1,7 +1,8 @@
 // The channels-last copy that the tensor-core kernels of correlation_mma.cuh read NCHW inputs (and grad_out)
 // through: a transpose of each image's C x (H*W) matrix into (H*W) x C.
 //
-// Why not ATen's contiguous(ChannelsLast): on the H200 at FlowNetC, batch 36, the two input copies took ~0.37 ms
+// Opt-in (DISTANCENET_OPS_CUDA_TRANSPOSE=tiled) until a GPU has run and timed it. Why not ATen's
+// contiguous(ChannelsLast): on the H200 at FlowNetC, batch 36, the two input copies took ~0.37 ms
 // of the 1.61 ms float32 forward call and ~0.33 ms of the 0.85 ms bfloat16 one (the call's median against the
 // kernel's duration under ncu and the Triton autotuner's kernel-only time, which share the copies; notes v3.8).
 // Nearly the same time for half the bytes, so not memory-bound: ~1.2 TB/s in float32 and ~0.7 TB/s in bfloat16

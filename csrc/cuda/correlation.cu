@@ -3,10 +3,11 @@
 // Paths, chosen on the host:
 //  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 12
 //    (backward R <= 16), C a multiple of 16 bytes, the tiling within the block's shared memory: tensor-core band
-//    GEMMs on channels-last tensors (one tiled transposing copy for NCHW ones, correlation_layout.cuh), cp.async
-//    staging, mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only
-//    where the caller allowed TF32 matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc,
-//    correlation_backward_mma_nhwc), whose comments state the tiling.
+//    GEMMs on channels-last tensors (one transposing copy for NCHW ones: ATen's, or correlation_layout.cuh's tiled
+//    one under DISTANCENET_OPS_CUDA_TRANSPOSE=tiled), cp.async staging, mma.sync m16n8k16 for 16-bit, 3xTF32
+//    m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in
+//    correlation_mma.cuh (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the
+//    tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).

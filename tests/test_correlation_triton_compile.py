@@ -137,7 +137,7 @@ def test_presplit_split_kernel_compiles_to_16_byte_accesses(arch):
 def test_channels_last_copy_compiles_to_16_byte_accesses_through_shared_memory(arch, element):
     # the NCHW -> channels-last copy of FlowNetC's inputs (C = 256, 32 x 96 pixels) is bandwidth-bound: loads along
     # pixels and stores along channels 16 bytes at a time, the transpose between them in shared memory
-    kernel = triton_correlation._channels_last_kernel
+    kernel = triton_correlation._correlation_channels_last_kernel
     signature = {"x_ptr": f"*{element}", "y_ptr": f"*{element}", "C": "i32", "HW": "i32", "BLOCK_C": "constexpr",
                  "BLOCK_P": "constexpr"}
     attrs = {(index,): [["tt.divisibility", 16]] for index in range(4)}  # aligned pointers; 256 and 3072

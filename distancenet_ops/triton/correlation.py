@@ -166,8 +166,9 @@ if FORWARD_MODE not in FORWARD_MODES:
 #       two input copies of a forward took ~0.37 ms (float32) and ~0.33 ms (bfloat16) this way: the call's median
 #       against the autotuner's kernel-only time (notes v3.8), about 1.2 and 0.7 TB/s against the 4.2 TB/s the
 #       device copies at;
-#   "tiled": _channels_last_kernel, one program per 64 x 64 tile of an image's channels x pixels; opt-in until a
-#       GPU has run and timed it (the interpreter tests check its values, the compile tests its 16-byte accesses).
+#   "tiled": _correlation_channels_last_kernel, one program per 64 x 64 tile of an image's channels x pixels;
+#       opt-in until a GPU has run and timed it (the interpreter tests check its values, the compile tests its
+#       16-byte accesses).
 TRANSPOSES = ("aten", "tiled")
 TRANSPOSE = os.environ.get("DISTANCENET_OPS_TRITON_TRANSPOSE", "aten")
 if TRANSPOSE not in TRANSPOSES:
@@ -372,11 +373,12 @@ def _store_band(out_base, acc, band, x, x_ok, p_idx, p_ok, scale, D: tl.constexp
 
 
 @triton.jit
-def _channels_last_kernel(x_ptr, y_ptr, C, HW, BLOCK_C: tl.constexpr, BLOCK_P: tl.constexpr):
+def _correlation_channels_last_kernel(x_ptr, y_ptr, C, HW, BLOCK_C: tl.constexpr, BLOCK_P: tl.constexpr):
     """y[b, p, c] = x[b, c, p] for an NCHW-contiguous x and its channels-last copy y (H and W flattened to p): a
     BLOCK_C x BLOCK_P tile of one image per program, which Triton moves through shared memory so that the loads
     run along p and the stores along c, both coalesced. Programs are (b, channel tile, pixel tile) flattened onto
-    axis 0, which has no 65535 limit."""
+    axis 0, which has no 65535 limit. (The name carries "_correlation" so that device_run.sh's ncu filter sees
+    it.)"""
     pid = tl.program_id(0)
     p_tiles = tl.cdiv(HW, BLOCK_P)
     c_tiles = tl.cdiv(C, BLOCK_C)
@@ -626,8 +628,8 @@ _TRANSPOSE_BLOCK = 64
 
 
 def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
-    """The tensor in channels-last layout: itself where it already is, _channels_last_kernel's copy of an
-    NCHW-contiguous one under TRANSPOSE "tiled", torch's copy otherwise."""
+    """The tensor in channels-last layout: itself where it already is, _correlation_channels_last_kernel's copy
+    of an NCHW-contiguous one under TRANSPOSE "tiled", torch's copy otherwise."""
     if (TRANSPOSE == "aten" or tensor.is_contiguous(memory_format=torch.channels_last)
             or not tensor.is_contiguous()):
         return tensor.contiguous(memory_format=torch.channels_last)
@@ -637,8 +639,8 @@ def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
     if out.numel() and _launches(tensor):
         tiles = batch * triton.cdiv(channels, _TRANSPOSE_BLOCK) * triton.cdiv(pixels, _TRANSPOSE_BLOCK)
         with _device_guard(tensor):
-            wrap_triton(_channels_last_kernel)[(tiles,)](tensor, out, channels, pixels, BLOCK_C=_TRANSPOSE_BLOCK,
-                                                        BLOCK_P=_TRANSPOSE_BLOCK)
+            wrap_triton(_correlation_channels_last_kernel)[(tiles,)](
+                tensor, out, channels, pixels, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
     return out
 
 

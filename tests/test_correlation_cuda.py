@@ -275,9 +275,9 @@ def misaligned_nchw(shape, dtype, seed):
 @pytest.mark.parametrize("case", ["flownetc", "xtiles_ctail", "s2_1", "misaligned"])
 def test_tiled_channels_last_copy_gives_atens_results_bit_for_bit(monkeypatch, dtype, case):
     """The tensor-core path's tiled NCHW -> channels-last copy (correlation_layout.cuh,
-    DISTANCENET_OPS_CUDA_TRANSPOSE=tiled) against ATen's (=aten, the default): a copy moves bits, so the output and both gradients must be identical,
-    with 16-byte reads and writes (FlowNetC), single-element reads (odd pixel counts; a misaligned input) and
-    single-element writes (grad_out's D*D channels)."""
+    DISTANCENET_OPS_CUDA_TRANSPOSE=tiled) against ATen's (=aten, the default): a copy moves bits, so the output and
+    both gradients must be identical, with 16-byte reads and writes (FlowNetC), single-element reads (odd pixel
+    counts; a misaligned input) and single-element writes (grad_out's D*D channels)."""
     if case == "misaligned":
         shape, config = NHWC_CASES["flownetc"]
         shape = (1, *shape[1:])

@@ -175,21 +175,16 @@ def test_tiled_transpose_passes_opcheck_and_torch_compile(monkeypatch):
         test_correlation.test_torch_compile_fullgraph("triton", DEVICE)
 
 
-def test_transpose_knob_rejects_unknown_values():
+@pytest.mark.parametrize("knob,value", [("DISTANCENET_OPS_TRITON_F32", "tf32x9"),
+                                        ("DISTANCENET_OPS_TRITON_FORWARD", "rows"),
+                                        ("DISTANCENET_OPS_TRITON_LAYOUT", "nhcw"),
+                                        ("DISTANCENET_OPS_TRITON_TRANSPOSE", "shuffle")])
+def test_knob_rejects_unknown_values(knob, value):
     import subprocess
     import sys
     result = subprocess.run([sys.executable, "-c", "import distancenet_ops.triton.correlation"],
-                            env={**os.environ, "DISTANCENET_OPS_TRITON_TRANSPOSE": "shuffle"}, capture_output=True,
-                            text=True)
-    assert result.returncode != 0 and "DISTANCENET_OPS_TRITON_TRANSPOSE must be one of" in result.stderr
-
-
-def test_f32_knob_rejects_unknown_values():
-    import subprocess
-    import sys
-    result = subprocess.run([sys.executable, "-c", "import distancenet_ops.triton.correlation"],
-                            env={**os.environ, "DISTANCENET_OPS_TRITON_F32": "tf32x9"}, capture_output=True, text=True)
-    assert result.returncode != 0 and "DISTANCENET_OPS_TRITON_F32 must be one of" in result.stderr
+                            env={**os.environ, knob: value}, capture_output=True, text=True)
+    assert result.returncode != 0 and f"{knob} must be one of" in result.stderr
 
 
 @pytest.mark.parametrize("triton_version, numpy_version, refused", [
@@ -273,15 +268,6 @@ def test_every_window_candidate_gives_the_formula(monkeypatch, candidate, dtype)
     assert (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
 
 
-def test_forward_knob_rejects_unknown_values():
-    import subprocess
-    import sys
-    result = subprocess.run([sys.executable, "-c", "import distancenet_ops.triton.correlation"],
-                            env={**os.environ, "DISTANCENET_OPS_TRITON_FORWARD": "rows"}, capture_output=True,
-                            text=True)
-    assert result.returncode != 0 and "DISTANCENET_OPS_TRITON_FORWARD must be one of" in result.stderr
-
-
 @needs_triton_here
 @pytest.mark.parametrize("transpose", triton_correlation.TRANSPOSES)
 @pytest.mark.parametrize("layout", triton_correlation.LAYOUTS)
@@ -299,14 +285,6 @@ def test_every_layout_gives_the_formula_and_the_callers_memory_format(monkeypatc
     for g, w in zip(got, want):
         assert g.is_contiguous(memory_format=wanted_format)
         assert (g.double() - w).abs().max().item() <= 2e-6 * w.abs().max().item()
-
-
-def test_layout_knob_rejects_unknown_values():
-    import subprocess
-    import sys
-    result = subprocess.run([sys.executable, "-c", "import distancenet_ops.triton.correlation"],
-                            env={**os.environ, "DISTANCENET_OPS_TRITON_LAYOUT": "nhcw"}, capture_output=True, text=True)
-    assert result.returncode != 0 and "DISTANCENET_OPS_TRITON_LAYOUT must be one of" in result.stderr
 
 
 @needs_triton_here

@@ -602,27 +602,34 @@ int backward_channels_per_block() {
 // inputs instead of ATen's contiguous(ChannelsLast), opt-in until a GPU has run and timed it (notes v3.8).
 bool tiled_transpose() { return knob_selects("DISTANCENET_OPS_CUDA_TRANSPOSE", "aten", "tiled"); }
 
+// The tiles of x's images as the copy kernel walks them: C channels and HW pixels an image.
+struct LayoutTiles {
+  int64_t C, HW, c_tiles, p_tiles, tiles;
+};
+
 template <typename T, int VEC_IN, int VEC_OUT>
-void launch_channels_last_copy(const at::Tensor& x, at::Tensor& out, int64_t c_tiles, int64_t p_tiles,
-                               cudaStream_t stream) {
-  const int64_t tiles = x.size(0) * c_tiles * p_tiles;
-  correlation_channels_last_copy<T, VEC_IN, VEC_OUT><<<grid_for(tiles), kLayoutThreads, 0, stream>>>(
-      static_cast<const T*>(x.const_data_ptr()), static_cast<T*>(out.mutable_data_ptr()), x.size(1),
-      x.size(2) * x.size(3), c_tiles, p_tiles, tiles);
+void launch_channels_last_copy(const at::Tensor& x, at::Tensor& out, const LayoutTiles& t, cudaStream_t stream) {
+  correlation_channels_last_copy<T, VEC_IN, VEC_OUT><<<grid_for(t.tiles), kLayoutThreads, 0, stream>>>(
+      static_cast<const T*>(x.const_data_ptr()), static_cast<T*>(out.mutable_data_ptr()), t.C, t.HW, t.c_tiles,
+      t.p_tiles, t.tiles);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
 template <typename T>
 void channels_last_copy_as(const at::Tensor& x, at::Tensor& out, cudaStream_t stream) {
   constexpr int kVec = 16 / sizeof(T);
-  const int64_t C = x.size(1), HW = x.size(2) * x.size(3);
-  const int64_t c_tiles = ceil_div(C, kLayoutTile), p_tiles = ceil_div(HW, kLayoutTile);
-  const bool vector_reads = HW % kVec == 0 && reinterpret_cast<uintptr_t>(x.const_data_ptr()) % 16 == 0;
-  const bool vector_writes = C % kVec == 0;
-  if (vector_reads && vector_writes) launch_channels_last_copy<T, kVec, kVec>(x, out, c_tiles, p_tiles, stream);
-  else if (vector_reads) launch_channels_last_copy<T, kVec, 1>(x, out, c_tiles, p_tiles, stream);
-  else if (vector_writes) launch_channels_last_copy<T, 1, kVec>(x, out, c_tiles, p_tiles, stream);
-  else launch_channels_last_copy<T, 1, 1>(x, out, c_tiles, p_tiles, stream);
+  LayoutTiles t;
+  t.C = x.size(1);
+  t.HW = x.size(2) * x.size(3);
+  t.c_tiles = ceil_div(t.C, kLayoutTile);
+  t.p_tiles = ceil_div(t.HW, kLayoutTile);
+  t.tiles = x.size(0) * t.c_tiles * t.p_tiles;
+  const bool vector_reads = t.HW % kVec == 0 && reinterpret_cast<uintptr_t>(x.const_data_ptr()) % 16 == 0;
+  const bool vector_writes = t.C % kVec == 0;
+  if (vector_reads && vector_writes) launch_channels_last_copy<T, kVec, kVec>(x, out, t, stream);
+  else if (vector_reads) launch_channels_last_copy<T, kVec, 1>(x, out, t, stream);
+  else if (vector_writes) launch_channels_last_copy<T, 1, kVec>(x, out, t, stream);
+  else launch_channels_last_copy<T, 1, 1>(x, out, t, stream);
 }
 
 // x in channels-last layout, as the tensor-core kernels read it: x itself where it already is, the tiled copy of

@@ -24,7 +24,7 @@ CUDA_KNOBS = bench_correlation.CUDA_KNOBS
     ("cuda[fwd1x3s3]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3s3"}),
     ("cuda[fwd2x3r168w]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x3r168w"}),
     ("cuda[f32cvt]", {"DISTANCENET_OPS_CUDA_F32_SPLIT": "cvt"}),
-    ("cuda[tiled]", {"DISTANCENET_OPS_CUDA_TRANSPOSE": "tiled"}),
+    ("cuda[aten]", {"DISTANCENET_OPS_CUDA_TRANSPOSE": "aten"}),
     ("cuda[f32mask+fwd1x3r168]", {"DISTANCENET_OPS_CUDA_F32_SPLIT": "mask",
                                   "DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3r168"}),
 ])
@@ -73,10 +73,10 @@ def test_triton_variants_set_layout_and_float32_mode(monkeypatch):
     assert (triton_correlation.LAYOUT, triton_correlation.F32_MODE) == ("given", "presplit")
     bench_correlation.use_variant("triton")
     assert (triton_correlation.LAYOUT, triton_correlation.F32_MODE) == ("nhwc", "tf32x3")
-    bench_correlation.use_variant("triton[tiled]")
-    assert triton_correlation.TRANSPOSE == "tiled"
-    bench_correlation.use_variant("triton")
+    bench_correlation.use_variant("triton[aten]")
     assert triton_correlation.TRANSPOSE == "aten"
+    bench_correlation.use_variant("triton")
+    assert triton_correlation.TRANSPOSE == "tiled"
     with pytest.raises(SystemExit, match="unknown triton variant 'nchw'"):
         bench_correlation.use_variant("triton[nchw]")
 

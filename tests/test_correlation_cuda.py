@@ -274,10 +274,10 @@ def misaligned_nchw(shape, dtype, seed):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 @pytest.mark.parametrize("case", ["flownetc", "xtiles_ctail", "s2_1", "misaligned"])
 def test_tiled_channels_last_copy_gives_atens_results_bit_for_bit(monkeypatch, dtype, case):
-    """The tensor-core path's tiled NCHW -> channels-last copy (correlation_layout.cuh,
-    DISTANCENET_OPS_CUDA_TRANSPOSE=tiled) against ATen's (=aten, the default): a copy moves bits, so the output and
-    both gradients must be identical, with 16-byte reads and writes (FlowNetC), single-element reads (odd pixel
-    counts; a misaligned input) and single-element writes (grad_out's D*D channels)."""
+    """The tensor-core path's tiled NCHW -> channels-last copy (correlation_layout.cuh, the default) against
+    ATen's (DISTANCENET_OPS_CUDA_TRANSPOSE=aten): a copy moves bits, so the output and both gradients must be
+    identical, with 16-byte reads and writes (FlowNetC), single-element reads (odd pixel counts; a misaligned
+    input) and single-element writes (grad_out's D*D channels)."""
     if case == "misaligned":
         shape, config = NHWC_CASES["flownetc"]
         shape = (1, *shape[1:])
@@ -296,25 +296,28 @@ def test_tiled_channels_last_copy_gives_atens_results_bit_for_bit(monkeypatch, d
         assert torch.equal(tiled, aten)
 
 
-def test_nchw_inputs_take_the_tiled_copy_where_asked(monkeypatch):
-    """Under DISTANCENET_OPS_CUDA_TRANSPOSE=tiled a forward of NCHW inputs on the tensor-core path launches the
-    tiled copy once for each input (not ATen's copy kernels); channels-last inputs need no copy, and unset (ATen's
-    copy, the default until timed) launches none."""
+def test_nchw_inputs_take_the_tiled_copy_by_default(monkeypatch):
+    """A forward of NCHW inputs on the tensor-core path launches the tiled copy once for each input (not ATen's
+    copy kernels), unset or under DISTANCENET_OPS_CUDA_TRANSPOSE=tiled; channels-last inputs need no copy, and
+    =aten (ATen's copy) launches none."""
     input1, input2 = make_inputs((1, 64, 32, 96), torch.float32, "cuda", "contiguous")
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_TRANSPOSE", raising=False)
+    names = forward_kernel_names(input1, input2, FLOWNETC)
+    assert sum("correlation_channels_last_copy" in name for name in names) == 2, names
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", "tiled")
     names = forward_kernel_names(input1, input2, FLOWNETC)
     assert sum("correlation_channels_last_copy" in name for name in names) == 2, names
     assert len(names) == 3, names  # the two copies and the correlation kernel, nothing else
     last1, last2 = (t.contiguous(memory_format=torch.channels_last) for t in (input1, input2))
     assert not any("channels_last_copy" in name for name in forward_kernel_names(last1, last2, FLOWNETC))
-    monkeypatch.delenv("DISTANCENET_OPS_CUDA_TRANSPOSE")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", "aten")
     assert not any("channels_last_copy" in name for name in forward_kernel_names(input1, input2, FLOWNETC))
 
 
 def test_transpose_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.float32, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", "shuffle")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_TRANSPOSE must be aten or tiled"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_TRANSPOSE must be tiled or aten"):
         corr(input1, input2, FLOWNETC)
 
 

@@ -3,8 +3,8 @@
 // Paths, chosen on the host:
 //  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 12
 //    (backward R <= 16), C a multiple of 16 bytes, the tiling within the block's shared memory: tensor-core band
-//    GEMMs on channels-last tensors (one transposing copy for NCHW ones: ATen's, or correlation_layout.cuh's tiled
-//    one under DISTANCENET_OPS_CUDA_TRANSPOSE=tiled), cp.async staging, mma.sync m16n8k16 for 16-bit, 3xTF32
+//    GEMMs on channels-last tensors (one transposing copy for NCHW ones: correlation_layout.cuh's tiled one, or
+//    ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging, mma.sync m16n8k16 for 16-bit, 3xTF32
 //    m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in
 //    correlation_mma.cuh (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the
 //    tiling.
@@ -598,9 +598,9 @@ int backward_channels_per_block() {
   return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_CB", "128", "64") ? kNhwcBwdCBNarrow : kNhwcBwdCB;
 }
 
-// DISTANCENET_OPS_CUDA_TRANSPOSE=tiled: correlation_layout.cuh's tiled copy for the channels-last copies of NCHW
-// inputs instead of ATen's contiguous(ChannelsLast), opt-in until a GPU has run and timed it (notes v3.8).
-bool tiled_transpose() { return knob_selects("DISTANCENET_OPS_CUDA_TRANSPOSE", "aten", "tiled"); }
+// The channels-last copies of NCHW inputs: correlation_layout.cuh's tiled copy (the default since the H200 timed
+// it, notes v3.9), or ATen's contiguous(ChannelsLast) under DISTANCENET_OPS_CUDA_TRANSPOSE=aten.
+bool tiled_transpose() { return !knob_selects("DISTANCENET_OPS_CUDA_TRANSPOSE", "tiled", "aten"); }
 
 // The tiles of x's images as the copy kernel walks them: C channels and HW pixels an image.
 struct LayoutTiles {
@@ -633,8 +633,8 @@ void channels_last_copy_as(const at::Tensor& x, at::Tensor& out, cudaStream_t st
 }
 
 // x in channels-last layout, as the tensor-core kernels read it: x itself where it already is, the tiled copy of
-// a non-empty NCHW-contiguous x of 16- or 32-bit elements where DISTANCENET_OPS_CUDA_TRANSPOSE=tiled, ATen's copy
-// of anything else (slices, other strides).
+// a non-empty NCHW-contiguous x of 16- or 32-bit elements (unless DISTANCENET_OPS_CUDA_TRANSPOSE=aten), ATen's
+// copy of anything else (slices, other strides).
 at::Tensor channels_last(const at::Tensor& x, cudaStream_t stream) {
   if (x.is_contiguous(at::MemoryFormat::ChannelsLast)) return x;
   const size_t element_size = x.element_size();

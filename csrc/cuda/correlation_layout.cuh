@@ -1,12 +1,12 @@
 // The channels-last copy that the tensor-core kernels of correlation_mma.cuh read NCHW inputs (and grad_out)
 // through: a transpose of each image's C x (H*W) matrix into (H*W) x C.
 //
-// Opt-in (DISTANCENET_OPS_CUDA_TRANSPOSE=tiled) until a GPU has run and timed it. Why not ATen's
-// contiguous(ChannelsLast): on the H200 at FlowNetC, batch 36, the two input copies took ~0.37 ms
-// of the 1.61 ms float32 forward call and ~0.33 ms of the 0.85 ms bfloat16 one (the call's median against the
-// kernel's duration under ncu and the Triton autotuner's kernel-only time, which share the copies; notes v3.8).
-// Nearly the same time for half the bytes, so not memory-bound: ~1.2 TB/s in float32 and ~0.7 TB/s in bfloat16
-// (bytes read and written) against the 4.2 TB/s the device copies at.
+// The default; DISTANCENET_OPS_CUDA_TRANSPOSE=aten takes ATen's contiguous(ChannelsLast) instead. Why not ATen's:
+// on the H200 at FlowNetC, batch 36, its two input copies took ~0.37 ms of the 1.61 ms float32 forward call and
+// ~0.33 ms of the 0.85 ms bfloat16 one (notes v3.8): nearly the same time for half the bytes, ~1.2 TB/s in
+// float32 and ~0.7 TB/s in bfloat16 (bytes read and written) against the 4.2 TB/s the device copies at. This one
+// copies a float32 input in 53 us under ncu (~3.8 TB/s), and the calls went from 1.619 to 1.343 ms (float32) and
+// 0.853 to 0.584 ms (bfloat16) forward, 5.558 to 5.069 and 2.403 to 1.892 ms backward (same run, notes v3.9).
 //
 // This copy moves a tile of 64 channels x 64 pixels of one image through shared memory, so that the reads run
 // along pixels and the writes along channels, both coalesced; it moves 16 bytes an access where the pixel count

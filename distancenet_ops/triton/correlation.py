@@ -162,15 +162,15 @@ FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "tiles")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
 # How an NCHW tensor becomes the channels-last copy the kernels read (layouts "nhwc" and "nhwc-all"):
-#   "aten" (default): tensor.contiguous(memory_format=torch.channels_last). On the H200 at FlowNetC, batch 36, the
-#       two input copies of a forward took ~0.37 ms (float32) and ~0.33 ms (bfloat16) this way: the call's median
-#       against the autotuner's kernel-only time (notes v3.8), about 1.2 and 0.7 TB/s against the 4.2 TB/s the
-#       device copies at;
-#   "tiled": _correlation_channels_last_kernel, one program per 64 x 64 tile of an image's channels x pixels;
-#       opt-in until a GPU has run and timed it (the interpreter tests check its values, the compile tests its
-#       16-byte accesses).
-TRANSPOSES = ("aten", "tiled")
-TRANSPOSE = os.environ.get("DISTANCENET_OPS_TRITON_TRANSPOSE", "aten")
+#   "tiled" (default): _correlation_channels_last_kernel, one program per 64 x 64 tile of an image's channels x
+#       pixels. On the H200 at FlowNetC, batch 36, it copies a float32 input in ~55 us under ncu (~3.6 TB/s), and
+#       the calls went from 2.942 to 2.676 ms (float32) and 1.488 to 1.223 ms (bfloat16) forward, 7.065 to 6.601
+#       and 2.559 to 2.062 ms backward (same run, notes v3.9);
+#   "aten": tensor.contiguous(memory_format=torch.channels_last), whose two input copies of that forward took
+#       ~0.37 ms (float32) and ~0.33 ms (bfloat16): the call's median against the autotuner's kernel-only time
+#       (notes v3.8), about 1.2 and 0.7 TB/s against the 4.2 TB/s the device copies at.
+TRANSPOSES = ("tiled", "aten")
+TRANSPOSE = os.environ.get("DISTANCENET_OPS_TRITON_TRANSPOSE", "tiled")
 if TRANSPOSE not in TRANSPOSES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_TRANSPOSE must be one of {TRANSPOSES}, got {TRANSPOSE!r}")
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
@@ -629,7 +629,7 @@ _TRANSPOSE_BLOCK = 64
 
 def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
     """The tensor in channels-last layout: itself where it already is, _correlation_channels_last_kernel's copy
-    of an NCHW-contiguous one under TRANSPOSE "tiled", torch's copy otherwise."""
+    of an NCHW-contiguous one (TRANSPOSE "tiled"), torch's copy otherwise."""
     if (TRANSPOSE == "aten" or tensor.is_contiguous(memory_format=torch.channels_last)
             or not tensor.is_contiguous()):
         return tensor.contiguous(memory_format=torch.channels_last)

@@ -25,6 +25,7 @@ CUDA_KNOBS = bench_correlation.CUDA_KNOBS
     ("cuda[fwd2x3r168w]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x3r168w"}),
     ("cuda[f32cvt]", {"DISTANCENET_OPS_CUDA_F32_SPLIT": "cvt"}),
     ("cuda[aten]", {"DISTANCENET_OPS_CUDA_TRANSPOSE": "aten"}),
+    ("cuda[tiled]", {"DISTANCENET_OPS_CUDA_TRANSPOSE": "tiled"}),
     ("cuda[f32mask+fwd1x3r168]", {"DISTANCENET_OPS_CUDA_F32_SPLIT": "mask",
                                   "DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3r168"}),
 ])

@@ -169,14 +169,19 @@ struct NhwcForwardTiling {
   size_t stage_bytes, table_offset, smem;  // the pixel table follows the stages (and the epilogue's band)
 };
 
-__device__ __forceinline__ void cp_async_16(void* smem_dst, const void* src, bool valid) {
+// smem_dst: a shared-memory address (smem_address), so that a loop can step it with one 32-bit add
+__device__ __forceinline__ void cp_async_16(uint32_t smem_dst, const void* src, bool valid) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
   // src-size 0 zero-fills the 16 bytes (borders, channel tail) without reading memory
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n"
                :
-               : "r"(smem_address(smem_dst)), "l"(src), "r"(valid ? 16 : 0)
+               : "r"(smem_dst), "l"(src), "r"(valid ? 16 : 0)
                : "memory");
 #endif
+}
+
+__device__ __forceinline__ void cp_async_16(void* smem_dst, const void* src, bool valid) {
+  cp_async_16(smem_address(smem_dst), src, valid);
 }
 
 __device__ __forceinline__ void cp_async_commit() {
@@ -329,10 +334,10 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     const int yb = qy + s2 * yt * NY;
 
     // The staged pixels in shared-memory order: f1 rows (j, class, unit), then f2 rows (m, class, unit), so pixel
-    // `pix` lands at bytes staged_chunk_offset(pix, 0..3) of a stage. Their image offsets (y * W + x, -1 outside
-    // the image) are the same for every stage of this block: worked out once here, so that a stage's copy is a
-    // table lookup and one address add per 16-byte chunk (the per-chunk index arithmetic, runtime divisions
-    // included, was most of this kernel's instructions on the H100).
+    // `pix` lands at bytes staged_chunk_offset(pix, 0..3) of a stage. Where their channels start in the image, in
+    // 16-byte chunks ((y * W + x) * C / EPC, -1 outside the image), is the same for every stage of this block:
+    // worked out once here, so that a stage's copy is a table lookup and one address add per 16-byte chunk (the
+    // per-chunk index arithmetic, runtime divisions included, was most of this kernel's instructions on the H100).
     __syncthreads();  // the previous block's epilogue has left shared memory and its stages the table
     for (int pix = threadIdx.x; pix < t.pixels; pix += blockDim.x) {
       int64_t y, x;
@@ -345,7 +350,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
         y = yb + e + int64_t(s2) * (p0 + row / s2);
         x = int64_t(x0) + e - int64_t(s2) * g.R + row % s2 + int64_t(s2) * unit;
       }
-      pixel_table[pix] = (y >= 0 && y < g.H && x >= 0 && x < g.W) ? int(y * g.W + x) : -1;
+      pixel_table[pix] = (y >= 0 && y < g.H && x >= 0 && x < g.W) ? int((y * g.W + x) * (g.C / EPC)) : -1;
     }
     __syncthreads();
     const scalar_t* f1_image = f1 + b * g.H * g.W * g.C;
@@ -353,20 +358,33 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
 
     // Stage s into buffer s % STAGES: 16-byte part `part` (fixed per thread: blockDim is a multiple of 4) of each
     // pixel; one commit group per call, empty past the last stage, so that the wait below counts groups exactly.
+    // A thread's pixels are `step` apart, a multiple of 8, so their swizzle is the same and its destination moves
+    // by a constant; f1's pixels and f2's get a loop each (pix and dst run on from one into the other).
+    // Per chunk that leaves a table load, a clamp, a wide multiply-add and the copy: the loop with a 64-bit
+    // multiply, a pointer select and the swizzle per chunk was ~34 instructions, ~40 % of the float32 forward's
+    // (2x3r168w at FlowNetC, sm_90 SASS; ~16 chunks a thread a stage).
+    const int part = threadIdx.x & 3, step = blockDim.x >> 2;
+    const uint32_t dst_first = smem_address(smem_bytes) + staged_chunk_offset<PITCH>(threadIdx.x >> 2, part);
+    const uint32_t dst_step = uint32_t(step) * PITCH;
     auto issue = [&](int s) {
       if (s >= n_stages) {
         cp_async_commit();
         return;
       }
-      unsigned char* buf = smem_bytes + size_t(s % STAGES) * t.stage_bytes;
-      const int part = threadIdx.x & 3;
       const int64_t c = int64_t(s) * CC + part * EPC;
       const bool c_ok = c < g.C;
-      for (int pix = threadIdx.x >> 2; pix < t.pixels; pix += blockDim.x >> 2) {
+      // this thread's chunk of the stage's channels at pixel 0 of each image; the table adds the pixel's chunks
+      const uint4* f1_chunks = reinterpret_cast<const uint4*>(f1_image + (c_ok ? c : 0));
+      const uint4* f2_chunks = reinterpret_cast<const uint4*>(f2_image + (c_ok ? c : 0));
+      uint32_t dst = dst_first + uint32_t(s % STAGES) * uint32_t(t.stage_bytes);
+      int pix = threadIdx.x >> 2;
+      for (; pix < t.pixels1; pix += step, dst += dst_step) {
         const int at = pixel_table[pix];
-        const bool valid = c_ok && at >= 0;
-        const scalar_t* image = pix < t.pixels1 ? f1_image : f2_image;
-        cp_async_16(buf + staged_chunk_offset<PITCH>(pix, part), valid ? image + int64_t(at) * g.C + c : image, valid);
+        cp_async_16(dst, f1_chunks + max(at, 0), c_ok && at >= 0);
+      }
+      for (; pix < t.pixels; pix += step, dst += dst_step) {
+        const int at = pixel_table[pix];
+        cp_async_16(dst, f2_chunks + max(at, 0), c_ok && at >= 0);
       }
       cp_async_commit();
     };
@@ -526,8 +544,8 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t e
   t.u2 = 16 * (t.mt - 1) + 8 * NT;
   t.cols = g.s2 * t.u1;
   t.threads = 32 * g.s2 * t.mt;
-  // the pixel table holds offsets y * W + x within one image as int
-  if (g.H * g.W > INT_MAX) return false;
+  // the pixel table holds offsets within one image in 16-byte chunks as int (an image below 32 GiB)
+  if (g.H * g.W * (g.C * int64_t(element_size) / 16) > INT_MAX) return false;
   t.pixels1 = g.s2 * NY * t.u1;
   t.pixels = t.pixels1 + g.s2 * (NY + NP - 1) * t.u2;
   t.stage_bytes = size_t(t.pixels) * tile.pitch;

@@ -301,17 +301,33 @@ def test_nchw_inputs_take_the_tiled_copy_by_default(monkeypatch):
     copy kernels), unset or under DISTANCENET_OPS_CUDA_TRANSPOSE=tiled; channels-last inputs need no copy, and
     =aten (ATen's copy) launches none."""
     input1, input2 = make_inputs((1, 64, 32, 96), torch.float32, "cuda", "contiguous")
-    monkeypatch.delenv("DISTANCENET_OPS_CUDA_TRANSPOSE", raising=False)
-    names = forward_kernel_names(input1, input2, FLOWNETC)
-    assert sum("correlation_channels_last_copy" in name for name in names) == 2, names
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", "tiled")
-    names = forward_kernel_names(input1, input2, FLOWNETC)
-    assert sum("correlation_channels_last_copy" in name for name in names) == 2, names
-    assert len(names) == 3, names  # the two copies and the correlation kernel, nothing else
+    for knob in (None, "tiled"):
+        if knob is None:
+            monkeypatch.delenv("DISTANCENET_OPS_CUDA_TRANSPOSE", raising=False)
+        else:
+            monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", knob)
+        names = forward_kernel_names(input1, input2, FLOWNETC)
+        assert sum("correlation_channels_last_copy" in name for name in names) == 2, (knob, names)
+        assert len(names) == 3, (knob, names)  # the two copies and the correlation kernel, nothing else
     last1, last2 = (t.contiguous(memory_format=torch.channels_last) for t in (input1, input2))
     assert not any("channels_last_copy" in name for name in forward_kernel_names(last1, last2, FLOWNETC))
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", "aten")
     assert not any("channels_last_copy" in name for name in forward_kernel_names(input1, input2, FLOWNETC))
+
+
+def test_channels_off_the_16_byte_chunk_make_no_channels_last_copy(monkeypatch):
+    """C=20 in bfloat16 is 40 bytes a pixel, not whole 16-byte chunks: the forward and backward take the generic
+    kernels straight away, with no channels-last copy made and thrown away, and still give the right answer."""
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_TRANSPOSE", raising=False)
+    input1, input2 = make_inputs((2, 20, 16, 24), torch.bfloat16, "cuda", "contiguous", requires_grad=True)
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+        out = corr(input1, input2, FLOWNETC)
+        out.backward(torch.ones_like(out))
+        torch.cuda.synchronize()
+    names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+    assert not any("channels_last_copy" in name for name in names), names
+    ref = corr(input1.detach().double(), input2.detach().double(), FLOWNETC)
+    assert max_error(out.detach(), ref) <= rounding_bound(ref, torch.bfloat16)
 
 
 def test_transpose_knob_rejects_unknown_values(monkeypatch):

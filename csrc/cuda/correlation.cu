@@ -647,9 +647,11 @@ at::Tensor channels_last(const at::Tensor& x, cudaStream_t stream) {
   return out;
 }
 
-// Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit).
+// Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit). C must be
+// whole 16-byte chunks, checked here so that no channels-last copy is made only to be thrown away.
 bool nhwc_applies(const at::Tensor& input1, const Geometry& g) {
-  return g.k == 1 && g.s1 == 1 && input1.scalar_type() != at::kDouble && device_has_mma(input1) && nhwc_enabled();
+  return g.k == 1 && g.s1 == 1 && input1.scalar_type() != at::kDouble &&
+         g.C % (16 / static_cast<int64_t>(input1.element_size())) == 0 && device_has_mma(input1) && nhwc_enabled();
 }
 
 // The channels-last tensor-core forward, if it takes this call.

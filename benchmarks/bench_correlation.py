@@ -190,14 +190,13 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = part[3:]
             elif part == "bwd64":
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "64"
-            elif part in ("f32mask", "f32cvt", "f32presplit"):
+            elif part in ("f32mask", "f32cvt"):
                 os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = part[3:]
             elif part in ("tiled", "aten"):  # tiled: the default, named so that earlier runs' commands still run
                 os.environ["DISTANCENET_OPS_CUDA_TRANSPOSE"] = part
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
-                         f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, f32mask, f32cvt, "
-                         f"f32presplit, tiled, "
+                         f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, f32mask, f32cvt, tiled, "
                          f"aten, joined by +)")
 
 

@@ -24,7 +24,6 @@ CUDA_KNOBS = bench_correlation.CUDA_KNOBS
     ("cuda[fwd1x3s3]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3s3"}),
     ("cuda[fwd2x3r168w]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x3r168w"}),
     ("cuda[f32cvt]", {"DISTANCENET_OPS_CUDA_F32_SPLIT": "cvt"}),
-    ("cuda[f32presplit]", {"DISTANCENET_OPS_CUDA_F32_SPLIT": "presplit"}),
     ("cuda[aten]", {"DISTANCENET_OPS_CUDA_TRANSPOSE": "aten"}),
     ("cuda[tiled]", {"DISTANCENET_OPS_CUDA_TRANSPOSE": "tiled"}),
     ("cuda[f32mask+fwd1x3r168]", {"DISTANCENET_OPS_CUDA_F32_SPLIT": "mask",

@@ -226,10 +226,9 @@ def test_backward_tile_knob_rejects_unknown_values(monkeypatch):
 
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_mask_split_matches_float64(monkeypatch, case):
-    """The mask split (DISTANCENET_OPS_CUDA_F32_SPLIT=mask: TF32 parts by an integer add and masks instead of
-    cvt.rna; Tf32Split in correlation_mma.cuh): output and both gradients within the float32 bound, no less accurate
-    than the cvt split beyond the accumulation's own noise, and the default's bit for bit (the default presplits the
-    same parts for the forward, and the backward runs the mask split)."""
+    """The default float32 split (DISTANCENET_OPS_CUDA_F32_SPLIT=mask: TF32 parts by an integer add and masks instead
+    of cvt.rna; Tf32Split in correlation_mma.cuh): output and both gradients within the float32 bound, and no less
+    accurate than the cvt split beyond the accumulation's own noise."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, torch.float32, "cuda", "channels_last")
     grad = torch.randn(corr(input1, input2, config).shape, device="cuda")
@@ -242,7 +241,7 @@ def test_mask_split_matches_float64(monkeypatch, case):
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_F32_SPLIT")
     default = (corr(input1, input2, config), *grads(input1, input2, config, grad))
     for got, same in zip(masked, default):
-        assert torch.equal(got, same)
+        assert torch.equal(got, same)  # the mask split is the default
     for got, cvt, ref in zip(masked, converted, want):
         scale = ref.abs().max().item()
         assert max_error(got, ref) <= 1e-5 * scale
@@ -261,88 +260,8 @@ def test_mask_split_never_loses_a_nonfinite_input(monkeypatch, value, which):
 def test_split_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.float32, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "round")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_F32_SPLIT must be presplit, mask or cvt"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_F32_SPLIT must be mask or cvt"):
         corr(input1, input2, FLOWNETC)
-
-
-def cuda_kernel_names(fn):
-    """The CUDA kernels fn() launches, from the profiler (after a first call outside the profile)."""
-    from torch.profiler import ProfilerActivity, profile
-    fn()
-    torch.cuda.synchronize()
-    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
-        fn()
-        torch.cuda.synchronize()
-    return [event.name for event in prof.events() if event.device_type == torch.autograd.DeviceType.CUDA]
-
-
-@pytest.mark.parametrize("tile", ["2x3r168w", "1x3w"])
-@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
-@pytest.mark.parametrize("case", ["flownetc", "xtiles_ctail", "s2_1", "s2_3", "pad_gt_d"])
-def test_presplit_forward_is_the_mask_split_bit_for_bit(monkeypatch, case, layout, tile):
-    """DISTANCENET_OPS_CUDA_F32_SPLIT=presplit (the default): the copies split the inputs into TF32 hi and lo parts
-    once and the swapped tiles stage them, for the mask split's operands in the same mma order, so the forward equals the default
-    split's bit for bit, whatever the layout (NCHW through the splitting tiled copy, channels-last and sliced inputs
-    through the elementwise split); the profiler shows the presplit copies ran (no silent fallback), and the
-    backward, which has no presplit path, runs the mask split."""
-    shape, config = NHWC_CASES[case]
-    input1, input2 = make_inputs(shape, torch.float32, "cuda", layout)
-    grad = torch.randn(corr(input1, input2, config).shape, device="cuda")
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", tile)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "mask")
-    masked = corr(input1, input2, config)
-    masked_grads = grads(input1, input2, config, grad)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "presplit")
-    names = cuda_kernel_names(lambda: corr(input1, input2, config))
-    copy = "correlation_channels_last_copy" if layout == "contiguous" else "correlation_presplit_channels_last"
-    assert sum(copy in name for name in names) == 2, names
-    assert sum("correlation_forward_mma_nhwc" in name for name in names) == 1, names
-    presplit = corr(input1, input2, config)
-    assert torch.equal(presplit, masked)
-    for got, want in zip(grads(input1, input2, config, grad), masked_grads):
-        assert torch.equal(got, want)
-    ref = corr(input1.double(), input2.double(), config)
-    assert max_error(presplit, ref) <= 1e-5 * ref.abs().max().item()
-
-
-def test_presplit_of_a_misaligned_channels_last_input(monkeypatch):
-    """The elementwise split reads 16 bytes at a time: a channels-last float32 view 4 bytes into its storage is
-    realigned first, and the forward equals the mask split's of an aligned copy bit for bit (the misaligned view
-    itself takes the FFMA kernels under the mask split: cp.async needs 16-byte aligned pixels)."""
-    shape, config = NHWC_CASES["flownetc"]
-    b, c, h, w = shape
-    views = []
-    for _ in range(2):
-        storage = torch.randn(b * c * h * w + 1, device="cuda")
-        views.append(storage[1:].view(b, h, w, c).permute(0, 3, 1, 2))
-    assert views[0].is_contiguous(memory_format=torch.channels_last) and views[0].data_ptr() % 16 != 0
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "mask")
-    want = corr(*(v.clone(memory_format=torch.channels_last) for v in views), config)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "presplit")
-    names = cuda_kernel_names(lambda: corr(views[0], views[1], config))
-    assert sum("correlation_presplit_channels_last" in name for name in names) == 2, names
-    assert torch.equal(corr(views[0], views[1], config), want)
-
-
-def test_presplit_leaves_the_other_cases_to_the_mask_split(monkeypatch):
-    """presplit needs whole groups of 8 channels, float32 and no TF32 opt-in: C = 20 (whole 16-byte chunks, not
-    groups of 8), bfloat16 and TF32 run what they run without it, with no presplit copy launched."""
-    monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
-    cases = [((2, 20, 16, 24), torch.float32, "highest"), ((2, 64, 16, 24), torch.bfloat16, "highest"),
-             ((2, 64, 16, 24), torch.float32, "high")]
-    previous = torch.get_float32_matmul_precision()
-    try:
-        for shape, dtype, precision in cases:
-            torch.set_float32_matmul_precision(precision)
-            input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
-            monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "mask")
-            want = corr(input1, input2, FLOWNETC)
-            monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "presplit")
-            names = cuda_kernel_names(lambda: corr(input1, input2, FLOWNETC))
-            assert not any("presplit" in name for name in names), (shape, dtype, precision, names)
-            assert torch.equal(corr(input1, input2, FLOWNETC), want), (shape, dtype, precision)
-    finally:
-        torch.set_float32_matmul_precision(previous)
 
 
 def misaligned_nchw(shape, dtype, seed):
@@ -380,9 +299,7 @@ def test_tiled_channels_last_copy_gives_atens_results_bit_for_bit(monkeypatch, d
 def test_nchw_inputs_take_the_tiled_copy_by_default(monkeypatch):
     """A forward of NCHW inputs on the tensor-core path launches the tiled copy once for each input (not ATen's
     copy kernels), unset or under DISTANCENET_OPS_CUDA_TRANSPOSE=tiled; channels-last inputs need no copy, and
-    =aten (ATen's copy) launches none. (Under the mask split: the default float32 forward's presplitting copies have
-    their own test.)"""
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_F32_SPLIT", "mask")
+    =aten (ATen's copy) launches none."""
     input1, input2 = make_inputs((1, 64, 32, 96), torch.float32, "cuda", "contiguous")
     for knob in (None, "tiled"):
         if knob is None:

@@ -647,42 +647,6 @@ at::Tensor channels_last(const at::Tensor& x, cudaStream_t stream) {
   return out;
 }
 
-// The presplit copy of a float32 input (DISTANCENET_OPS_CUDA_F32_SPLIT=presplit): (B, H, W, 2C) floats, each 8
-// channels' TF32 hi parts then their lo parts (correlation_layout.cuh). NCHW-contiguous inputs go through the tiled
-// copy in one pass; others (and every input under DISTANCENET_OPS_CUDA_TRANSPOSE=aten) are made channels-last first
-// (a view where they already are) and split elementwise.
-at::Tensor presplit_channels_last(const at::Tensor& x, cudaStream_t stream) {
-  const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
-  auto out = at::empty({B, H, W, 2 * C}, x.options());
-  if (x.numel() == 0) return out;
-  if (tiled_transpose() && x.is_contiguous() && !x.is_contiguous(at::MemoryFormat::ChannelsLast)) {
-    LayoutTiles t;
-    t.C = C;
-    t.HW = H * W;
-    t.c_tiles = ceil_div(t.C, kLayoutTile);
-    t.p_tiles = ceil_div(t.HW, kLayoutTile);
-    t.tiles = B * t.c_tiles * t.p_tiles;
-    const uint32_t* in = static_cast<const uint32_t*>(x.const_data_ptr());
-    uint32_t* dst = static_cast<uint32_t*>(out.mutable_data_ptr());
-    if (t.HW % 4 == 0 && reinterpret_cast<uintptr_t>(in) % 16 == 0) {
-      correlation_channels_last_copy<uint32_t, 4, 4, true><<<grid_for(t.tiles), kLayoutThreads, 0, stream>>>(
-          in, dst, t.C, t.HW, t.c_tiles, t.p_tiles, t.tiles);
-    } else {
-      correlation_channels_last_copy<uint32_t, 1, 4, true><<<grid_for(t.tiles), kLayoutThreads, 0, stream>>>(
-          in, dst, t.C, t.HW, t.c_tiles, t.p_tiles, t.tiles);
-    }
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-    return out;
-  }
-  auto last = x.contiguous(at::MemoryFormat::ChannelsLast);
-  if (reinterpret_cast<uintptr_t>(last.const_data_ptr()) % 16 != 0) last = last.clone(at::MemoryFormat::ChannelsLast);
-  const int64_t n4 = last.numel() / 4;
-  correlation_presplit_channels_last<<<grid_for(ceil_div(n4, kLayoutThreads)), kLayoutThreads, 0, stream>>>(
-      static_cast<const uint4*>(last.const_data_ptr()), static_cast<uint32_t*>(out.mutable_data_ptr()), C, n4);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-  return out;
-}
-
 // Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit). C must be
 // whole 16-byte chunks, checked here so that no channels-last copy is made only to be thrown away.
 bool nhwc_applies(const at::Tensor& input1, const Geometry& g) {
@@ -700,21 +664,6 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, input1.element_size(), block_smem_limit(input1), t)
                             : default_forward_tiling(g, NT, input1, t);
   if (!planned) return false;
-  // float32 on a swapped tile (the default on sm_90), C whole groups of 8 channels, unless
-  // DISTANCENET_OPS_CUDA_F32_SPLIT=mask / cvt: the copies split, the kernel stages 2C floats a pixel (g2.C; the 1/C
-  // scale stays)
-  if (input1.scalar_type() == at::kFloat && g.C % 8 == 0 && t.tile.swap && forward_presplit()) {
-    Geometry g2 = g;
-    g2.C = 2 * g.C;
-    NhwcForwardTiling t2;
-    if (plan_forward_mma_nhwc(g2, NT, t.tile, input1.element_size(), block_smem_limit(input1), t2)) {
-      const auto f1 = presplit_channels_last(input1, stream);
-      const auto f2 = presplit_channels_last(input2, stream);
-      if (NT == 3) launch_forward_presplit<3>(f1, f2, out, g2, t2, stream);
-      else launch_forward_presplit<5>(f1, f2, out, g2, t2, stream);
-      return true;
-    }
-  }
   // one transposing copy for NCHW inputs (none for channels-last ones)
   const auto f1 = channels_last(input1, stream);
   const auto f2 = channels_last(input2, stream);

@@ -13,10 +13,6 @@
 // (reads) or the channel count (writes) is a multiple of 16 bytes and the input is 16-byte aligned, single
 // elements otherwise. The copy only moves bits, so it runs on unsigned integers of the element's size.
 // Included by correlation.cu inside its anonymous namespace, as correlation_mma.cuh is.
-//
-// SPLIT (float32 only, DISTANCENET_OPS_CUDA_F32_SPLIT=presplit): instead of the channels, each pixel gets for every
-// 8 channels their TF32 hi parts, then their lo parts (kMask's, see Tf32Split): 2C floats a pixel, which the
-// forward stages 64 bytes (one k-step of 8 channels) at a time.
 
 constexpr int kLayoutTile = 64;  // channels and pixels of one tile
 constexpr int kLayoutThreads = 256;
@@ -29,16 +25,6 @@ union LayoutPack {
   std::conditional_t<N == 1, T, uint4> word;
   T v[N];
 };
-
-// kMask's split of the float32 bits x: hi = x rounded to TF32, lo = (x - hi) truncated to TF32.
-__device__ __forceinline__ void tf32_split_bits(uint32_t x, uint32_t& hi, uint32_t& lo) {
-  constexpr uint32_t kTf32Bits = 0xffffe000u;
-  hi = (x + 0x1000u) & kTf32Bits;
-  lo = __float_as_uint(__uint_as_float(x) - __uint_as_float(hi)) & kTf32Bits;
-}
-
-// Where channel c of a pixel goes in its 2C presplit floats (the hi part; the lo part is 8 further).
-__device__ __forceinline__ int64_t presplit_channel(int64_t c) { return (c / 8) * 16 + c % 8; }
 
 // The 32 bits of the elements from e on (one of 32 bits, two of 16).
 template <typename T>
@@ -67,12 +53,10 @@ __device__ __forceinline__ void layout_store(T* dst, const T (&v)[N]) {
 // needs C % VEC_OUT == 0 (`out` is a fresh allocation), so a vector is either wholly inside the tensor or outside.
 // A thread reads one pixel column of the tile (VEC_IN wide) in kReads channels kChannelsPerPass apart, and writes
 // one channel column (VEC_OUT wide) of kWrites pixels kPixelsPerPass apart.
-// SPLIT: out holds 2C presplit floats a pixel (T = uint32_t, VEC_OUT = 4, C % 8 == 0).
-template <typename T, int VEC_IN, int VEC_OUT, bool SPLIT = false>
+template <typename T, int VEC_IN, int VEC_OUT>
 __global__ void __launch_bounds__(kLayoutThreads, kLayoutBlocksPerSm)
     correlation_channels_last_copy(const T* __restrict__ in, T* __restrict__ out, int64_t C, int64_t HW,
                                    int64_t c_tiles, int64_t p_tiles, int64_t tiles) {
-  static_assert(!SPLIT || (sizeof(T) == 4 && VEC_OUT == 4), "the presplit copy writes float32 in 16-byte runs");
   // [pixel][channel]; the one-element pad puts the column a read phase writes on more banks
   __shared__ T staged[kLayoutTile][kLayoutTile + 1];
   constexpr int kReadsPerChannel = kLayoutTile / VEC_IN, kWritesPerPixel = kLayoutTile / VEC_OUT;
@@ -104,10 +88,7 @@ __global__ void __launch_bounds__(kLayoutThreads, kLayoutBlocksPerSm)
     }
     __syncthreads();
     // (the staged entries outside the tensor hold garbage and are never written out)
-    // (SPLIT: a pixel is 2C floats, and 4 channels from a multiple of 4 stay within their group of 8)
-    constexpr int64_t kPixelFloats = SPLIT ? 2 : 1;
-    T* dst = out + (b * HW + p0 + write_p) * kPixelFloats * C + (SPLIT ? presplit_channel(c0 + write_c)
-                                                                       : c0 + write_c);
+    T* dst = out + (b * HW + p0 + write_p) * C + c0 + write_c;
     const bool write_c_ok = c0 + write_c < C;
 #pragma unroll
     for (int w = 0; w < kWrites; ++w) {
@@ -115,37 +96,9 @@ __global__ void __launch_bounds__(kLayoutThreads, kLayoutBlocksPerSm)
         T values[VEC_OUT];
 #pragma unroll
         for (int k = 0; k < VEC_OUT; ++k) values[k] = staged[write_p + w * kPixelsPerPass][write_c + k];
-        T* pixel_dst = dst + w * kPixelsPerPass * kPixelFloats * C;
-        if constexpr (SPLIT) {
-          T hi[VEC_OUT], lo[VEC_OUT];
-#pragma unroll
-          for (int k = 0; k < VEC_OUT; ++k) tf32_split_bits(values[k], hi[k], lo[k]);
-          layout_store(pixel_dst, hi);
-          layout_store(pixel_dst + 8, lo);
-        } else {
-          layout_store(pixel_dst, values);
-        }
+        layout_store(dst + w * kPixelsPerPass * C, values);
       }
     }
     __syncthreads();  // the next tile's reads overwrite `staged`
-  }
-}
-
-// The presplit copy of a channels-last float32 input (16-byte aligned, C % 8 == 0): out[pixel][presplit_channel(c)]
-// = hi, 8 further lo, four channels a thread in a grid-stride loop (n4 = pixels * C / 4).
-__global__ void __launch_bounds__(kLayoutThreads)
-    correlation_presplit_channels_last(const uint4* __restrict__ in, uint32_t* __restrict__ out, int64_t C,
-                                       int64_t n4) {
-  for (int64_t i = blockIdx.x * int64_t(blockDim.x) + threadIdx.x; i < n4; i += int64_t(gridDim.x) * blockDim.x) {
-    const uint4 v = in[i];
-    const int64_t pixel = i * 4 / C, c = i * 4 % C;
-    uint32_t hi[4], lo[4];
-    tf32_split_bits(v.x, hi[0], lo[0]);
-    tf32_split_bits(v.y, hi[1], lo[1]);
-    tf32_split_bits(v.z, hi[2], lo[2]);
-    tf32_split_bits(v.w, hi[3], lo[3]);
-    uint32_t* dst = out + pixel * 2 * C + presplit_channel(c);
-    layout_store(dst, hi);
-    layout_store(dst + 8, lo);
   }
 }

@@ -233,7 +233,7 @@ __device__ __forceinline__ void mma_1688_tf32(float (&d)[4], const uint32_t (&a)
 //        the default until the H200 timed kMask. On sm_90 each cvt.rna is three instructions or more (VIADD,
 //        FSETP, SEL: it guards Inf and NaN), ~7 an element for hi and lo, most of the float32 forward's non-mma
 //        instructions (device_cuda_notes.md).
-//  kMask three products, the same hi by integer rounding, hi = (bits(x) + 0x1000) & 0xffffe000
+//  kMask the default: three products, the same hi by integer rounding, hi = (bits(x) + 0x1000) & 0xffffe000
 //        (round half away, what cvt.rna gives for finite x), and lo = x - hi, which is exact, truncated to TF32 by the same mask:
 //        3 instructions an element (VIADD, LOP3, FADD: ptxas drops the masks of values that only feed the TF32
 //        mma, which ignores the low 13 bits). Truncating lo instead of rounding it costs at most 2^-21 |x|
@@ -243,15 +243,7 @@ __device__ __forceinline__ void mma_1688_tf32(float (&d)[4], const uint32_t (&a)
 //        gives NaN as kCvt does. On the H200 at FlowNetC, batch 36: forward 1.77 vs 2.18 ms, backward 5.56 vs
 //        6.03 ms (benchmarks/results/correlation_gpu_h200_v35.log).
 //  kNone one TF32 product, only where the caller allowed TF32 matmuls.
-//  kPresplit  the default for the forward of the swapped tiles (DISTANCENET_OPS_CUDA_F32_SPLIT=presplit; kMask
-//        runs the backward, the other tiles and every forward under =mask): kMask's hi and lo,
-//        worked out once per input element by the copy that makes the channels-last inputs (correlation_layout.cuh)
-//        instead of once per fragment load (at FlowNetC each f2 element is loaded ~4 times a stage: overlapping A
-//        tiles and warps). A staged pixel then holds 8 channels' hi and lo instead of 16 channels, so the same
-//        shared memory stages half the channels, with twice the copies a channel; the split's ~400 instructions a
-//        16-channel stage (VIADD, LOP3, FADD against 144 HMMA, sm_90 SASS of 2x3r168w) go. Same operands, same
-//        mma order: the output is kMask's bit for bit.
-enum class Tf32Split { kCvt, kMask, kNone, kPresplit };
+enum class Tf32Split { kCvt, kMask, kNone };
 
 // One k-step (32 bytes of channels) of one 16x8 tile: 16-bit mma, or float32 as one or three TF32 mmas.
 template <typename scalar_t, Tf32Split kSplit>
@@ -281,17 +273,6 @@ struct NhwcMma {
       } else {
         f.hi[r] = raw[r];
       }
-    }
-    return f;
-  }
-  // kPresplit: the hi and lo parts as staged
-  template <int N>
-  __device__ __forceinline__ static Fragment<N> presplit(const uint32_t* hi, const uint32_t* lo) {
-    Fragment<N> f;
-#pragma unroll
-    for (int r = 0; r < N; ++r) {
-      f.hi[r] = hi[r];
-      f.lo[r] = lo[r];
     }
     return f;
   }
@@ -340,11 +321,6 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
   // bytes; B rows = units of n-tile n (lanes 0-15) or n+1 (16-31), lanes 8-15 / 24-31 the second 16 bytes.
   const int a_unit = (lane & 7) + 8 * ((lane >> 3) & 1), a_byte = 16 * (lane >> 4);
   const int b_unit = (lane & 7) + 8 * (lane >> 4), b_byte = 16 * ((lane >> 3) & 1);
-  // kPresplit: a staged pixel is 8 channels' hi (its first 32 bytes) and lo (the next 32), one k-step a stage;
-  // g.C counts the staged channels (2C), g.inv_C is still 1/C
-  constexpr bool kPre = kSplit == Tf32Split::kPresplit;
-  static_assert(!kPre || (SWAP && std::is_same_v<scalar_t, float>), "presplit: float32, swapped tiles");
-  constexpr int KSTEPS = kPre ? 1 : kNhwcStageBytes / 32;
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
     int64_t r2 = bid;
@@ -439,7 +415,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
       const unsigned char* f1s = smem_bytes + size_t(s % STAGES) * t.stage_bytes;
       const unsigned char* f2s = f1s + f2_offset;
 #pragma unroll
-      for (int ks = 0; ks < KSTEPS; ++ks) {
+      for (int ks = 0; ks < kNhwcStageBytes / 32; ++ks) {
         // every staged row starts at a multiple of 8 pixels, so a lane's swizzle depends on its unit alone
         const int a_chunk = staged_chunk_offset<PITCH>(a_unit, 2 * ks + a_byte / 16);
         const int b_chunk = staged_chunk_offset<PITCH>(b_unit, 2 * ks + b_byte / 16);
@@ -450,17 +426,8 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
           for (int j = 0; j < NY; ++j) {
             uint32_t bq[4];
             ldmatrix_x4_bytes(bq, f1s + (size_t(j * s2 + q) * t.u1 + 16 * mt) * PITCH + b_chunk);
-            if constexpr (kPre) {
-              // the lo parts of the same k-step: 16-byte chunks 2 and 3 of the pixel
-              uint32_t bq_lo[4];
-              ldmatrix_x4_bytes(bq_lo, f1s + (size_t(j * s2 + q) * t.u1 + 16 * mt) * PITCH +
-                                           staged_chunk_offset<PITCH>(b_unit, 2 + b_byte / 16));
-              b1[j][0] = Mma::template presplit<2>(bq, bq_lo);
-              b1[j][1] = Mma::template presplit<2>(bq + 2, bq_lo + 2);
-            } else {
-              b1[j][0] = Mma::template split<2>(bq);
-              b1[j][1] = Mma::template split<2>(bq + 2);
-            }
+            b1[j][0] = Mma::template split<2>(bq);
+            b1[j][1] = Mma::template split<2>(bq + 2);
           }
 #pragma unroll
           for (int m = 0; m < ROWS2; ++m) {
@@ -472,16 +439,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
                 // A: window units 16*mt + 8*nt + 16*mi.. (a multiple of 8: the lane's swizzle holds)
                 uint32_t raw[4];
                 ldmatrix_x4_bytes(raw, ap + size_t(8 * nt + 16 * mi) * PITCH);
-                const typename Mma::A a2 = [&] {
-                  if constexpr (kPre) {
-                    uint32_t raw_lo[4];
-                    ldmatrix_x4_bytes(raw_lo, f2s + (size_t(m * s2 + q) * t.u2 + 16 * mt + 8 * nt + 16 * mi) * PITCH +
-                                                  staged_chunk_offset<PITCH>(a_unit, 2 + a_byte / 16));
-                    return Mma::template presplit<4>(raw, raw_lo);
-                  } else {
-                    return Mma::template split<4>(raw);
-                  }
-                }();
+                const typename Mma::A a2 = Mma::template split<4>(raw);
 #pragma unroll
                 for (int j = 0; j < NY; ++j) {
                   const int pl = m - j;
@@ -608,26 +566,13 @@ bool tf32_allowed() {
   return at::globalContext().float32MatmulPrecision() != at::Float32MatmulPrecision::HIGHEST;
 }
 
-// DISTANCENET_OPS_CUDA_F32_SPLIT: presplit (the default), mask or cvt (read on every call, so one process can time
-// each), checked even where unused (TF32 allowed, 16-bit inputs).
-const char* float32_split_knob() {
-  const char* value = std::getenv("DISTANCENET_OPS_CUDA_F32_SPLIT");
-  if (value == nullptr) return "presplit";
-  TORCH_CHECK(std::strcmp(value, "presplit") == 0 || std::strcmp(value, "mask") == 0 || std::strcmp(value, "cvt") == 0,
-              "DISTANCENET_OPS_CUDA_F32_SPLIT must be presplit, mask or cvt, got '", value, "'");
-  return value;
-}
+bool knob_selects(const char* name, const char* default_value, const char* other);  // correlation.cu
 
-// The float32 split the kernels run this call in registers; presplit (forward_presplit) is kMask's elsewhere.
+// The float32 split the kernels run this call (read on every call, so one process can time both).
 Tf32Split float32_split() {
-  const bool cvt = std::strcmp(float32_split_knob(), "cvt") == 0;
+  const bool cvt = knob_selects("DISTANCENET_OPS_CUDA_F32_SPLIT", "mask", "cvt");  // checked even when unused
   if (tf32_allowed()) return Tf32Split::kNone;
   return cvt ? Tf32Split::kCvt : Tf32Split::kMask;
-}
-
-// Whether a float32 forward of a swapped tile takes its hi and lo parts presplit by the channels-last copy.
-bool forward_presplit() {
-  return std::strcmp(float32_split_knob(), "presplit") == 0 && !tf32_allowed();
 }
 
 // Calls launch(split) with this call's split as a compile-time constant (a std::integral_constant): float32_split()
@@ -654,27 +599,6 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
                                                              out.mutable_data_ptr<scalar_t>(), g, t);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
-}
-
-// The presplit forward (f1, f2: the (B, H, W, 2C) hi / lo copies of correlation_layout.cuh; g2: g with C doubled)
-// of the two swapped tiles, the only ones it is built for.
-template <int NT>
-void launch_forward_presplit(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g2,
-                             const NhwcForwardTiling& t, cudaStream_t stream) {
-  auto launch = [&](auto kernel) {
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-    kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<float>(), f2.const_data_ptr<float>(),
-                                                             out.mutable_data_ptr<float>(), g2, t);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  };
-  constexpr ForwardTile h = kForwardTileSwapped, i = kForwardTileWideSwapped;
-  constexpr Tf32Split kPre = Tf32Split::kPresplit;
-  if (t.tile == h) {
-    launch(correlation_forward_mma_nhwc<float, NT, kPre, h.ny, h.np, h.maxnreg, h.stages, h.pitch, h.swap>);
-  } else {
-    TORCH_INTERNAL_ASSERT(t.tile == i, "the presplit forward is built for the swapped tiles only");
-    launch(correlation_forward_mma_nhwc<float, NT, kPre, i.ny, i.np, i.maxnreg, i.stages, i.pitch, i.swap>);
-  }
 }
 
 // The instantiation a forward tiling names: NT from the band, NY x NP from the knob.

@@ -144,6 +144,8 @@ if LAYOUT not in LAYOUTS:
 #   "presplit": one pass over each input writes its TF32 high part and the float32 rest (channels-last, 2x the
 #       input's bytes, freed after the call), and the kernels load both and run three plain TF32 dots, so the
 #       operands go straight from memory to the tensor cores; the gathered grad_out band is split in registers.
+#       Slower on the H100 at FlowNetC, batch 36: forward 2.776 vs 2.622 ms, backward 11.57 vs 6.43 ms
+#       (benchmarks/results/correlation_gpu_h100_v43.log), so tf32x3 stays the default.
 # (The precision is in the autotune key: presplit stages twice the bytes per tile, so a block shape tuned for tf32x3
 # may not even fit its shared memory, and plain tf32 is limited elsewhere than tf32x3; each precision tunes its own.)
 F32_MODES = ("tf32x3", "presplit")

@@ -30,10 +30,11 @@ build: $(VENV)/.build-ready
 info: build
 	$(BIN)/python -m distancenet_ops.info
 
+# The Triton interpreter runs on one core: a pytest worker per core (-n auto) halves its suite on a 2-core machine.
 test: build
 	$(BIN)/python -m distancenet_ops.info
 	$(BIN)/python -m pytest -q tests
-	TRITON_INTERPRET=1 $(BIN)/python -m pytest -q tests/test_correlation.py tests/test_correlation_triton.py -k triton
+	TRITON_INTERPRET=1 $(BIN)/python -m pytest -q -n auto tests/test_correlation.py tests/test_correlation_triton.py -k triton
 	$(MAKE) cuda-check
 
 # The CUDA build where no GPU runs it: a second environment with a CUDA build of torch (CUDA_TORCH_SPEC, its CUDA

@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 import distancenet_ops
+from distancenet_ops.info import KNOBS
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CSV = ROOT / "benchmarks" / "results" / "correlation.csv"
@@ -77,7 +78,8 @@ def parse_args(argv=None):
                         "forward tile and the 64-channel two-row backward tile: the earlier defaults), cuda[fwd2x2] "
                         "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers), "
                         "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), "
-                        "cuda[f32mask] (the default split, named)")
+                        "cuda[f32mask] (the default split, named), cuda[cpasync] (the forward's stages copied by "
+                        "cp.async, not the sm_90 tensor copy engine)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -154,8 +156,7 @@ def split_variant(backend):
 
 
 # the extension's environment knobs (csrc/cuda/correlation.cu), read on every call
-CUDA_KNOBS = ("DISTANCENET_OPS_CUDA_LAYOUT", "DISTANCENET_OPS_CUDA_FORWARD_TILE", "DISTANCENET_OPS_CUDA_BACKWARD_CB",
-              "DISTANCENET_OPS_CUDA_F32_SPLIT", "DISTANCENET_OPS_CUDA_TRANSPOSE")
+CUDA_KNOBS = tuple(knob for knob in KNOBS if knob.startswith("DISTANCENET_OPS_CUDA_"))
 
 
 def use_variant(backend):
@@ -194,10 +195,12 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = part[3:]
             elif part in ("tiled", "aten"):  # tiled: the default, named so that earlier runs' commands still run
                 os.environ["DISTANCENET_OPS_CUDA_TRANSPOSE"] = part
+            elif part in ("tma", "cpasync"):  # the forward's stage copies (tma: the default on sm_90)
+                os.environ["DISTANCENET_OPS_CUDA_FORWARD_COPY"] = "cp.async" if part == "cpasync" else part
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
                          f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, f32mask, f32cvt, tiled, "
-                         f"aten, joined by +)")
+                         f"aten, tma, cpasync, joined by +)")
 
 
 def report_autotune():

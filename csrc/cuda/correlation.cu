@@ -4,8 +4,8 @@
 //  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 12
 //    (backward R <= 16), C a multiple of 16 bytes, the tiling within the block's shared memory: tensor-core band
 //    GEMMs on channels-last tensors (one transposing copy for NCHW ones: correlation_layout.cuh's tiled one, or
-//    ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging, mma.sync m16n8k16 for 16-bit, 3xTF32
-//    m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in
+//    ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the forward's by the tensor copy engine
+//    on sm_90), mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in
 //    correlation_mma.cuh (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the
 //    tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
@@ -25,6 +25,7 @@
 #include <ATen/cuda/CUDAContext.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
+#include <cuda.h>  // CUtensorMap and its enums (types only: the driver's encoder is looked up at run time)
 #include <torch/library.h>
 
 #include <algorithm>
@@ -583,13 +584,22 @@ bool two_blocks_per_sm(const at::Tensor& t, const NhwcForwardTiling& tiling) {
 // The default forward tiling: 2x3r168w where two of its blocks fit one SM (sm_90: 2 x 101 KB at FlowNetC; on the
 // H200 at FlowNetC, batch 36, float32 1.62 vs 1.78 ms and bfloat16 0.853 vs 0.907 ms for 1x3, notes v3.7), else
 // 1x3 (sm_80's 164 KB a SM and sm_86/89's 99 KB a block hold one block of 2x3r168w at most).
-bool default_forward_tiling(const Geometry& g, int NT, const at::Tensor& input1, NhwcForwardTiling& t) {
+bool default_forward_tiling(const Geometry& g, int NT, const at::Tensor& input1, bool tma, NhwcForwardTiling& t) {
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
-  if (plan_forward_mma_nhwc(g, NT, kForwardTileWideSwapped, element_size, smem_limit, t) &&
+  if (plan_forward_mma_nhwc(g, NT, kForwardTileWideSwapped, element_size, smem_limit, tma, t) &&
       two_blocks_per_sm(input1, t)) {
     return true;
   }
-  return plan_forward_mma_nhwc(g, NT, kForwardTile, element_size, smem_limit, t);
+  return plan_forward_mma_nhwc(g, NT, kForwardTile, element_size, smem_limit, tma, t);
+}
+
+// DISTANCENET_OPS_CUDA_FORWARD_COPY: how the channels-last forward stages its inputs on sm_90+ (tiles with 64-byte
+// swizzled stages, 2x3r168w by default): "tma" (the default), the tensor copy engine, one copy a staged row, or
+// "cp.async", a 16-byte copy a chunk from every thread through the pixel table (what sm_80-89 run). Read on every
+// call, so one process can time both.
+bool forward_copy_tma(const at::Tensor& input1) {
+  const bool cp_async = knob_selects("DISTANCENET_OPS_CUDA_FORWARD_COPY", "tma", "cp.async");
+  return !cp_async && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
 }
 
 // DISTANCENET_OPS_CUDA_BACKWARD_CB=64: the channels-last backward with 64 gradient channels and two input rows per
@@ -661,8 +671,10 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   const int NT = mma_forward_nt(g);
   NhwcForwardTiling t;
   const std::optional<ForwardTile> tile = forward_tile_knob();
-  const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, input1.element_size(), block_smem_limit(input1), t)
-                            : default_forward_tiling(g, NT, input1, t);
+  const bool tma = forward_copy_tma(input1);
+  const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, input1.element_size(), block_smem_limit(input1),
+                                                    tma, t)
+                            : default_forward_tiling(g, NT, input1, tma, t);
   if (!planned) return false;
   // one transposing copy for NCHW inputs (none for channels-last ones)
   const auto f1 = channels_last(input1, stream);

@@ -163,11 +163,79 @@ __device__ __forceinline__ int staged_chunk_offset(int pix, int chunk) {
 
 struct NhwcForwardTiling {
   ForwardTile tile;  // the instantiation to launch
+  bool tma;  // stages copied by the tensor copy engine (sm_90; see StageMaps), else by cp.async
   int mt, u1, u2, cols, threads;  // u1, u2 (and so every staged row) are multiples of 8 pixels
   int pixels1, pixels;  // staged pixels of f1 (NY rows), of f1 and f2 together (NY + NP - 1 f2 rows)
   int64_t n_xtiles, n_ptiles, n_ytiles, blocks;
-  size_t stage_bytes, table_offset, smem;  // the pixel table follows the stages (and the epilogue's band)
+  // the pixel table (with tma: the row table) follows the stages (and the epilogue's band), the stage barriers
+  // (tma) the table
+  size_t stage_bytes, table_offset, barrier_offset, smem;
 };
+
+// ---- stage copies by the tensor copy engine (TMA, sm_90) -----------------------------------------------------
+// One cp.async.bulk.tensor a staged row and class (FlowNetC, 2 x 3: 12 a stage, issued by one thread) instead of
+// a cp.async a 16-byte chunk from every thread (16 a thread a stage, 14 instructions each with the pixel table
+// lookup and the loop: in the sm_90 SASS of the 2x3r168w tile about half the bfloat16 stage loop's instructions,
+// a fifth of float32's), and no pixel table: each row's box is a run of units at stride s2 in x (the map's element
+// stride), zero-filled where it leaves the image or the channels. The maps see an NHWC tensor as 4-D (C, W, H, B),
+// boxes of (64 bytes of channels, units, 1, 1) with the copy engine's 64-byte swizzle, which is the kSwizzledPitch
+// layout (16-byte chunk k of staged pixel p at 16 * (k ^ ((p >> 1) & 3))) when each staged row starts on a
+// 512-byte boundary (it does: rows are multiples of 8 pixels of 64 bytes). Completion: an mbarrier per stage
+// buffer, armed with the stage's bytes by the issuing thread, waited on by all (no __syncthreads before the mma).
+// The maps are CUtensorMap's 128 opaque bytes (cuda.h), held as plain bytes so that the kernels build with any CUDA.
+struct alignas(64) TensorMapBytes {
+  unsigned long long opaque[16];
+};
+struct StageMaps {
+  TensorMapBytes f1, f2;
+};
+
+__device__ __forceinline__ void mbarrier_init(uint32_t bar, uint32_t count) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;\n" ::"r"(bar), "r"(count) : "memory");
+  // the copy engine (the async proxy) completes transactions on it: make the initialisation visible to it
+  asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+#endif
+}
+
+__device__ __forceinline__ void mbarrier_expect_bytes(uint32_t bar, uint32_t bytes) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(bar), "r"(bytes) : "memory");
+#endif
+}
+
+__device__ __forceinline__ void mbarrier_wait(uint32_t bar, uint32_t parity) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  uint32_t done = 0;
+  do {
+    asm volatile(
+        "{\n .reg .pred ready;\n mbarrier.try_wait.parity.shared::cta.b64 ready, [%1], %2;\n"
+        " selp.u32 %0, 1, 0, ready;\n}\n"
+        : "=r"(done)
+        : "r"(bar), "r"(parity)
+        : "memory");
+  } while (!done);
+#endif
+}
+
+// box (c, x, y, b) of `map` (coordinates may lie outside the tensor: zero-filled) into shared memory at dst
+__device__ __forceinline__ void tma_load_4d(uint32_t dst, const TensorMapBytes& map, int c, int x, int y, int b,
+                                            uint32_t bar) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile(
+      "cp.async.bulk.tensor.4d.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1, {%2, %3, %4, %5}], "
+      "[%6];\n" ::"r"(dst),
+      "l"(reinterpret_cast<uint64_t>(&map)), "r"(c), "r"(x), "r"(y), "r"(b), "r"(bar)
+      : "memory");
+#endif
+}
+
+// orders this thread's ordinary shared-memory accesses before later copy-engine writes to the same bytes
+__device__ __forceinline__ void fence_proxy_async_shared() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory");
+#endif
+}
 
 // smem_dst: a shared-memory address (smem_address), so that a loop can step it with one 32-bit add
 __device__ __forceinline__ void cp_async_16(uint32_t smem_dst, const void* src, bool valid) {
@@ -296,17 +364,23 @@ struct NhwcMma {
 #else
 #define DISTANCENET_MAXNREG(n)  // older nvcc: the 2 x 2 tile then runs one block per SM, or spills
 #endif
-template <typename scalar_t, int NT, Tf32Split kSplit, int NY, int NP, int MAXNREG, int STAGES, int PITCH, bool SWAP>
+template <typename scalar_t, int NT, Tf32Split kSplit, int NY, int NP, int MAXNREG, int STAGES, int PITCH, bool SWAP,
+          bool TMA>
 __global__ void __launch_bounds__(kMaxThreads, MAXNREG == 0 && NY * NP <= 3 ? 2 : 1)
     DISTANCENET_MAXNREG(MAXNREG == 0 ? 255 : MAXNREG)
 correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
-                             scalar_t* __restrict__ out, Geometry g, NhwcForwardTiling t) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+                             scalar_t* __restrict__ out, Geometry g, NhwcForwardTiling t,
+                             const __grid_constant__ StageMaps maps) {
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900 || (__CUDA_ARCH__ >= 800 && !TMA))
+  static_assert(!TMA || PITCH == kSwizzledPitch, "the copy engine writes the 64-byte swizzled stage layout");
   using Mma = NhwcMma<scalar_t, kSplit>;
   constexpr int ROWS2 = NY + NP - 1;
   constexpr int EPC = 16 / sizeof(scalar_t);           // elements per 16-byte chunk
   constexpr int CC = kNhwcStageBytes / sizeof(scalar_t);  // channels per stage
-  extern __shared__ __align__(16) unsigned char smem_bytes[];
+  // (1024: the copy engine's swizzle is a function of the shared-memory address, so the stages must start on a
+  // 512-byte boundary; the dynamic shared memory of a kernel with no static shared memory starts the block's window)
+  extern __shared__ __align__(1024) unsigned char forward_smem[];
+  unsigned char* const smem_bytes = forward_smem;
   scalar_t* os = reinterpret_cast<scalar_t*>(smem_bytes);  // epilogue: [NY][NP][D][cols], after the last stage
   const int s2 = g.s2, e = g.d - g.P;
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
@@ -321,6 +395,17 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
   // bytes; B rows = units of n-tile n (lanes 0-15) or n+1 (16-31), lanes 8-15 / 24-31 the second 16 bytes.
   const int a_unit = (lane & 7) + 8 * ((lane >> 3) & 1), a_byte = 16 * (lane >> 4);
   const int b_unit = (lane & 7) + 8 * (lane >> 4), b_byte = 16 * ((lane >> 3) & 1);
+  // TMA: one barrier a stage buffer; bit i of `phases` is the parity buffer i's next completion will have (every
+  // thread waits on every stage, so all keep the same bits)
+  const uint32_t barriers = smem_address(smem_bytes + t.barrier_offset);
+  uint32_t phases = 0;
+  if constexpr (TMA) {
+    if (smem_address(smem_bytes) % 512 != 0) __trap();  // the layout the copy engine writes would not be the mma's
+    if (threadIdx.x == 0) {
+      for (int i = 0; i < STAGES; ++i) mbarrier_init(barriers + 8 * i, 1);
+    }
+    // (the __syncthreads opening the block loop publishes them)
+  }
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
     int64_t r2 = bid;
@@ -333,24 +418,41 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     const int p0 = -g.R + pt * NP;
     const int yb = qy + s2 * yt * NY;
 
-    // The staged pixels in shared-memory order: f1 rows (j, class, unit), then f2 rows (m, class, unit), so pixel
-    // `pix` lands at bytes staged_chunk_offset(pix, 0..3) of a stage. Where their channels start in the image, in
-    // 16-byte chunks ((y * W + x) * C / EPC, -1 outside the image), is the same for every stage of this block:
-    // worked out once here, so that a stage's copy is a table lookup and one address add per 16-byte chunk (the
-    // per-chunk index arithmetic, runtime divisions included, was most of this kernel's instructions on the H100).
+    // the previous block's epilogue wrote and read the band where the copy engine writes next
+    if constexpr (TMA) fence_proxy_async_shared();
     __syncthreads();  // the previous block's epilogue has left shared memory and its stages the table
-    for (int pix = threadIdx.x; pix < t.pixels; pix += blockDim.x) {
-      int64_t y, x;
-      if (pix < t.pixels1) {
-        const int row = pix / t.u1, unit = pix % t.u1;  // row = j * s2 + class
-        y = yb + int64_t(s2) * (row / s2) + e;
-        x = int64_t(x0) + e + row % s2 + int64_t(s2) * unit;
-      } else {
-        const int row = (pix - t.pixels1) / t.u2, unit = (pix - t.pixels1) % t.u2;  // row = m * s2 + class
-        y = yb + e + int64_t(s2) * (p0 + row / s2);
-        x = int64_t(x0) + e - int64_t(s2) * g.R + row % s2 + int64_t(s2) * unit;
+    const int rows1 = NY * s2, rows = rows1 + ROWS2 * s2;  // staged rows (of one class each) of f1, of both
+    int4* row_table = reinterpret_cast<int4*>(smem_bytes + t.table_offset);
+    if constexpr (TMA) {
+      // The staged rows in shared-memory order, f1 rows (j, class) then f2 rows (m, class), each as (byte offset
+      // in the stage, x and y of its box, 1 for f2): a stage's copies are then a table lookup and one copy a row.
+      for (int row = threadIdx.x; row < rows; row += blockDim.x) {
+        const bool second = row >= rows1;
+        const int r = second ? row - rows1 : row;  // j (or m) * s2 + class
+        row_table[row] = second ? make_int4(int(t.pixels1 + r * t.u2) * PITCH, x0 + e - s2 * g.R + r % s2,
+                                            yb + e + s2 * (p0 + r / s2), 1)
+                                : make_int4(r * t.u1 * PITCH, x0 + e + r % s2, yb + s2 * (r / s2) + e, 0);
       }
-      pixel_table[pix] = (y >= 0 && y < g.H && x >= 0 && x < g.W) ? int((y * g.W + x) * (g.C / EPC)) : -1;
+    } else {
+      // The staged pixels in shared-memory order: f1 rows (j, class, unit), then f2 rows (m, class, unit), so
+      // pixel `pix` lands at bytes staged_chunk_offset(pix, 0..3) of a stage. Where their channels start in the
+      // image, in 16-byte chunks ((y * W + x) * C / EPC, -1 outside the image), is the same for every stage of
+      // this block: worked out once here, so that a stage's copy is a table lookup and one address add per
+      // 16-byte chunk (the per-chunk index arithmetic, runtime divisions included, was most of this kernel's
+      // instructions on the H100).
+      for (int pix = threadIdx.x; pix < t.pixels; pix += blockDim.x) {
+        int64_t y, x;
+        if (pix < t.pixels1) {
+          const int row = pix / t.u1, unit = pix % t.u1;  // row = j * s2 + class
+          y = yb + int64_t(s2) * (row / s2) + e;
+          x = int64_t(x0) + e + row % s2 + int64_t(s2) * unit;
+        } else {
+          const int row = (pix - t.pixels1) / t.u2, unit = (pix - t.pixels1) % t.u2;  // row = m * s2 + class
+          y = yb + e + int64_t(s2) * (p0 + row / s2);
+          x = int64_t(x0) + e - int64_t(s2) * g.R + row % s2 + int64_t(s2) * unit;
+        }
+        pixel_table[pix] = (y >= 0 && y < g.H && x >= 0 && x < g.W) ? int((y * g.W + x) * (g.C / EPC)) : -1;
+      }
     }
     __syncthreads();
     const scalar_t* f1_image = f1 + b * g.H * g.W * g.C;
@@ -367,6 +469,22 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     const uint32_t dst_first = smem_address(smem_bytes) + staged_chunk_offset<PITCH>(threadIdx.x >> 2, part);
     const uint32_t dst_step = uint32_t(step) * PITCH;
     auto issue = [&](int s) {
+      if constexpr (TMA) {
+        // lane 0 of warp w copies rows w, w + nwarps, ... (FlowNetC, 2 x 3: two each); warp 0 arms the barrier
+        // with the whole stage's bytes (copies landing before it only take the byte count below zero: the phase
+        // cannot complete before its one arrival)
+        if (lane != 0 || s >= n_stages) return;
+        const int buffer = s % STAGES;
+        const uint32_t bar = barriers + 8 * buffer;
+        const uint32_t stage = smem_address(smem_bytes) + uint32_t(buffer) * uint32_t(t.stage_bytes);
+        if (warp == 0) mbarrier_expect_bytes(bar, uint32_t(t.stage_bytes));
+#pragma unroll 1
+        for (int row = warp; row < rows; row += nwarps) {
+          const int4 r = row_table[row];
+          tma_load_4d(stage + uint32_t(r.x), r.w ? maps.f2 : maps.f1, s * CC, r.y, r.z, int(b), bar);
+        }
+        return;
+      }
       if (s >= n_stages) {
         cp_async_commit();
         return;
@@ -410,8 +528,14 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     for (int s = 0; s < n_stages; ++s) {
       // into the buffer stage s - 1 used (the __syncthreads closing iteration s - 1 saw it consumed)
       issue(s + STAGES - 1);
-      cp_async_wait<STAGES - 1>();  // groups 0..s have landed for this thread
-      __syncthreads();  // stage s landed for every thread
+      if constexpr (TMA) {
+        const int buffer = s % STAGES;
+        mbarrier_wait(barriers + 8 * buffer, (phases >> buffer) & 1u);  // stage s landed, visible to this thread
+        phases ^= 1u << buffer;
+      } else {
+        cp_async_wait<STAGES - 1>();  // groups 0..s have landed for this thread
+        __syncthreads();  // stage s landed for every thread
+      }
       const unsigned char* f1s = smem_bytes + size_t(s % STAGES) * t.stage_bytes;
       const unsigned char* f2s = f1s + f2_offset;
 #pragma unroll
@@ -522,7 +646,9 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     }
   }
 #elif defined(__CUDA_ARCH__)
-  __trap();  // built only for pre-sm_80 code yet run on an sm_80+ GPU (JIT from old PTX): fail loudly, not silently
+  // built only for pre-sm_80 code yet run on an sm_80+ GPU (JIT from old PTX), or the TMA kernel built below sm_90
+  // (the host launches it only where its PTX is sm_90's: forward_tma_compiled): fail loudly, not silently
+  __trap();
 #endif
 }
 
@@ -533,8 +659,10 @@ bool nhwc_chunks_fit(const at::Tensor& f1, const at::Tensor& f2, const Geometry&
          reinterpret_cast<uintptr_t>(f2.const_data_ptr()) % 16 == 0;
 }
 
+// tma: stage by the copy engine where this tiling allows it (t.tma says whether it does; the layout is the cp.async
+// one plus the barriers, so the cp.async kernel can still take a tiling planned with tma)
 bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t element_size, size_t smem_limit,
-                           NhwcForwardTiling& t) {
+                           bool tma, NhwcForwardTiling& t) {
   if (NT == 0 || g.s2 > 8) return false;
   const int NY = tile.ny, NP = tile.np;
   t.tile = tile;
@@ -551,13 +679,101 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t e
   t.stage_bytes = size_t(t.pixels) * tile.pitch;
   const size_t band = size_t(NY) * NP * g.D * t.cols * element_size;
   t.table_offset = std::max(tile.stages * t.stage_bytes, (band + 15) / 16 * 16);
-  t.smem = t.table_offset + sizeof(int) * size_t(t.pixels);
+  t.barrier_offset = (t.table_offset + sizeof(int) * size_t(t.pixels) + 7) / 8 * 8;
+  t.smem = t.barrier_offset;
   if (t.smem > smem_limit) return false;
   t.n_xtiles = ceil_div(g.Wo, t.cols);
   t.n_ptiles = ceil_div(g.D, NP);
   t.n_ytiles = ceil_div(class_h, NY);
   t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
+  // The copy engine: 64-byte swizzled stages, a box of at most 256 columns (units at stride s2), and every box
+  // coordinate an int (the farthest: x0 + e + s2 * units and yb + e + s2 * (p0 + NP + NY) past the image's far
+  // edge, each term below kMaxParam * 8)
+  const int64_t reach = int64_t(kMaxParam) * 64;
+  t.tma = tma && tile.pitch == kSwizzledPitch && g.s2 * int64_t(t.u2) <= 256 && g.s2 * int64_t(t.u1) <= 256 &&
+          g.W + reach <= INT_MAX && g.H + reach <= INT_MAX && g.B <= INT_MAX && g.C <= INT_MAX &&
+          t.smem + 8 * tile.stages <= smem_limit;
+  if (t.tma) t.smem += 8 * tile.stages;  // the barriers
   return true;
+}
+
+// ---- host side of the copy-engine stages: tensor maps ---------------------------------------------------------
+// cuTensorMapEncodeTiled, from the driver through the runtime (no link against libcuda); nullptr where this CUDA
+// or driver has none.
+#if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
+using EncodeTiledFn = CUresult (*)(CUtensorMap*, CUtensorMapDataType, cuuint32_t, void*, const cuuint64_t*,
+                                   const cuuint64_t*, const cuuint32_t*, const cuuint32_t*, CUtensorMapInterleave,
+                                   CUtensorMapSwizzle, CUtensorMapL2promotion, CUtensorMapFloatOOBfill);
+EncodeTiledFn encode_tiled_fn() {
+  static const EncodeTiledFn fn = [] {
+    void* entry = nullptr;
+    cudaDriverEntryPointQueryResult found = cudaDriverEntryPointSymbolNotFound;
+#if CUDART_VERSION >= 12050
+    const cudaError_t status =
+        cudaGetDriverEntryPointByVersion("cuTensorMapEncodeTiled", &entry, 12000, cudaEnableDefault, &found);
+#else
+    const cudaError_t status = cudaGetDriverEntryPoint("cuTensorMapEncodeTiled", &entry, cudaEnableDefault, &found);
+#endif
+    if (status != cudaSuccess || found != cudaDriverEntryPointSuccess) {
+      (void)cudaGetLastError();  // not an error of this call: the cp.async stages take it
+      entry = nullptr;
+    }
+    return reinterpret_cast<EncodeTiledFn>(entry);
+  }();
+  return fn;
+}
+#endif
+
+bool tensor_maps_available() {
+#if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
+  return encode_tiled_fn() != nullptr;
+#else
+  return false;
+#endif
+}
+
+// The map of NHWC tensor x (dense, 16-byte aligned, C a whole number of 16-byte chunks: nhwc_chunks_fit) whose
+// box is one stage's 64 bytes of channels of `units` pixels s2 apart in one row of one image; false where the
+// driver refuses it (the cp.async stages then take the call).
+bool encode_stage_map(const at::Tensor& x, const Geometry& g, int units, TensorMapBytes& map) {
+#if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
+  static_assert(sizeof(CUtensorMap) == sizeof(TensorMapBytes), "CUtensorMap is 128 opaque bytes");
+  const EncodeTiledFn encode = encode_tiled_fn();
+  if (encode == nullptr) return false;
+  const cuuint64_t es = x.element_size();
+  // (C, W, H, B), innermost first; byte strides of W, H and B
+  const cuuint64_t dims[4] = {cuuint64_t(g.C), cuuint64_t(g.W), cuuint64_t(g.H), cuuint64_t(g.B)};
+  const cuuint64_t strides[3] = {g.C * es, g.W * g.C * es, g.H * g.W * g.C * es};
+  const cuuint32_t box[4] = {cuuint32_t(kNhwcStageBytes / es), cuuint32_t(units * g.s2), 1, 1};
+  const cuuint32_t element_strides[4] = {1, cuuint32_t(g.s2), 1, 1};
+  CUtensorMap encoded;
+  // element types only for their size: the copy moves bits, out-of-bounds elements are zero bits
+  const CUresult status = encode(&encoded, es == 4 ? CU_TENSOR_MAP_DATA_TYPE_UINT32 : CU_TENSOR_MAP_DATA_TYPE_UINT16,
+                                 4, const_cast<void*>(x.const_data_ptr()), dims, strides, box, element_strides,
+                                 CU_TENSOR_MAP_INTERLEAVE_NONE, CU_TENSOR_MAP_SWIZZLE_64B,
+                                 CU_TENSOR_MAP_L2_PROMOTION_L2_128B, CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE);
+  if (status != CUDA_SUCCESS) return false;
+  std::memcpy(&map, &encoded, sizeof(map));
+  return true;
+#else
+  (void)x, (void)g, (void)units, (void)map;
+  return false;
+#endif
+}
+
+// Whether this instantiation of the TMA kernel carries sm_90 code: built from sm_90 PTX (not JIT-compiled from an
+// older PTX, in which the copy-engine body is compiled out and the kernel traps).
+template <typename Kernel>
+bool forward_tma_compiled(Kernel kernel) {
+  static const bool compiled = [&] {
+    cudaFuncAttributes attributes;
+    if (cudaFuncGetAttributes(&attributes, kernel) != cudaSuccess) {
+      (void)cudaGetLastError();
+      return false;
+    }
+    return attributes.ptxVersion >= 90 && attributes.binaryVersion >= 90;
+  }();
+  return compiled;
 }
 
 // float32 runs one TF32 product instead of three only where the caller allowed TF32 matmuls: the switch
@@ -587,17 +803,31 @@ void with_float32_split(Launch&& launch) {
   launch(std::integral_constant<Tf32Split, Tf32Split::kCvt>{});
 }
 
+template <typename Kernel, typename scalar_t>
+void launch_forward_kernel(Kernel kernel, const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out,
+                           const Geometry& g, const NhwcForwardTiling& t, const StageMaps& maps, cudaStream_t stream) {
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(),
+                                                           f2.const_data_ptr<scalar_t>(),
+                                                           out.mutable_data_ptr<scalar_t>(), g, t, maps);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
 template <int NT, int NY, int NP, int MAXNREG, int STAGES, int PITCH, bool SWAP, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
   with_float32_split<scalar_t>([&](auto split) {
-    auto kernel =
-        correlation_forward_mma_nhwc<scalar_t, NT, decltype(split)::value, NY, NP, MAXNREG, STAGES, PITCH, SWAP>;
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-    kernel<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(f1.const_data_ptr<scalar_t>(),
-                                                             f2.const_data_ptr<scalar_t>(),
-                                                             out.mutable_data_ptr<scalar_t>(), g, t);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    constexpr Tf32Split kSplit = decltype(split)::value;
+    StageMaps maps{};
+    if constexpr (PITCH == kSwizzledPitch) {
+      auto tma_kernel = correlation_forward_mma_nhwc<scalar_t, NT, kSplit, NY, NP, MAXNREG, STAGES, PITCH, SWAP, true>;
+      if (t.tma && forward_tma_compiled(tma_kernel) && encode_stage_map(f1, g, t.u1, maps.f1) &&
+          encode_stage_map(f2, g, t.u2, maps.f2)) {
+        return launch_forward_kernel<decltype(tma_kernel), scalar_t>(tma_kernel, f1, f2, out, g, t, maps, stream);
+      }
+    }
+    auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, kSplit, NY, NP, MAXNREG, STAGES, PITCH, SWAP, false>;
+    launch_forward_kernel<decltype(kernel), scalar_t>(kernel, f1, f2, out, g, t, maps, stream);
   });
 }
 

@@ -679,7 +679,7 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   // one transposing copy for NCHW inputs (none for channels-last ones)
   const auto f1 = channels_last(input1, stream);
   const auto f2 = channels_last(input2, stream);
-  if (!nhwc_chunks_fit(f1, f2, g)) return false;
+  if (!nhwc_chunks_aligned(f1, f2)) return false;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (NT == 3) launch_forward_mma_nhwc_planned<3, scalar_t>(f1, f2, out, g, t, stream);
@@ -701,7 +701,7 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   }
   const auto f1 = channels_last(input1, stream);
   const auto f2 = channels_last(input2, stream);
-  if (!nhwc_chunks_fit(f1, f2, g)) return false;
+  if (!nhwc_chunks_aligned(f1, f2)) return false;
   // the D*D displacements of one output pixel contiguous: the band gathers read runs of D values
   const auto grad = channels_last(grad_output, stream);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {

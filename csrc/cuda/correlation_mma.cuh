@@ -652,10 +652,10 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
 #endif
 }
 
-// The channels-last path needs whole 16-byte chunks: C a multiple of the chunk and 16-byte aligned data.
-bool nhwc_chunks_fit(const at::Tensor& f1, const at::Tensor& f2, const Geometry& g) {
-  const int64_t epc = 16 / f1.element_size();
-  return g.C % epc == 0 && reinterpret_cast<uintptr_t>(f1.const_data_ptr()) % 16 == 0 &&
+// The channels-last path copies whole 16-byte chunks: 16-byte aligned data (C a whole number of chunks is
+// nhwc_applies's check, made before the channels-last copies).
+bool nhwc_chunks_aligned(const at::Tensor& f1, const at::Tensor& f2) {
+  return reinterpret_cast<uintptr_t>(f1.const_data_ptr()) % 16 == 0 &&
          reinterpret_cast<uintptr_t>(f2.const_data_ptr()) % 16 == 0;
 }
 
@@ -732,9 +732,9 @@ bool tensor_maps_available() {
 #endif
 }
 
-// The map of NHWC tensor x (dense, 16-byte aligned, C a whole number of 16-byte chunks: nhwc_chunks_fit) whose
-// box is one stage's 64 bytes of channels of `units` pixels s2 apart in one row of one image; false where the
-// driver refuses it (the cp.async stages then take the call).
+// The map of NHWC tensor x (dense, 16-byte aligned, C a whole number of 16-byte chunks: nhwc_applies and
+// nhwc_chunks_aligned) whose box is one stage's 64 bytes of channels of `units` pixels s2 apart in one row of one
+// image; false where the driver refuses it (the cp.async stages then take the call).
 bool encode_stage_map(const at::Tensor& x, const Geometry& g, int units, TensorMapBytes& map) {
 #if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
   static_assert(sizeof(CUtensorMap) == sizeof(TensorMapBytes), "CUtensorMap is 128 opaque bytes");

@@ -221,6 +221,34 @@ def test_every_autotune_candidate_gives_the_formula(monkeypatch, candidate, dtyp
         assert g.dtype == dtype and (g.double() - w).abs().max().item() <= relative * w.abs().max().item()
 
 
+@needs_triton_here
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("block_y", [1, 4])
+@pytest.mark.parametrize("config_name", list(GRAD_CONFIGS))
+def test_forward_row_tiles_write_every_output_of_the_formula(monkeypatch, config_name, block_y, dtype):
+    """The tiles kernel with one output row a program and with row tiles of four (rows of one class mod G
+    sharing their f2 rows), over several and partial row tiles of each class (11 output rows): every output
+    element written once (the output starts as NaN) and equal to the formula's."""
+    # (the interpreter's one GEMM for every p, as FORWARD_CANDIDATES there; on a GPU a candidate's block shape)
+    blocks = dict(BLOCK_N=32, BLOCK_P=32, BLOCK_K=16) if INTERPRETED else dict(BLOCK_N=16, BLOCK_P=8, BLOCK_K=32)
+    monkeypatch.setattr(KERNELS[0], "configs", [triton_correlation.triton.Config(
+        dict(BLOCK_X=16, BLOCK_Y=block_y, **blocks), num_warps=4, num_stages=3)])
+
+    def new_nan(self, *size, **kwargs):
+        shape = size[0] if len(size) == 1 and not isinstance(size[0], int) else size
+        return torch.Tensor.new_full(self, tuple(shape), float("nan"), **kwargs)
+    monkeypatch.setattr(torch.Tensor, "new_empty", new_nan)
+    k, d, s1, s2, pad = config = GRAD_CONFIGS[config_name]
+    grow = 2 * max(0, d + (k - 1) // 2 - pad)
+    input1, input2 = make_inputs((1, 3, 11 * s1 + grow, 20 + grow), dtype, DEVICE, "channels_last")
+    out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
+                                      padding=pad, backend="triton")
+    ref = loop_reference(input1.double(), input2.double(), *config)
+    assert out.shape[2] >= 11
+    relative = 2e-6 if dtype == torch.float32 else 1e-2
+    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+
+
 WINDOW_APPLIES = {"flownetc": True, "d40": True, "k1s2s3": False, "k3d2s2s1pad0": False}  # stride1 | stride2
 
 

@@ -10,10 +10,14 @@ h = 1) so that the f2 columns of the whole band are consecutive multiples of s2:
 columns f2col(m) = f1col(0) + s2*(m - R), m = 0.., covered by chunks of BLOCK_N (FlowNetC, BLOCK_X = 32: 52 of one
 64-wide chunk, so a third of the tensor-core work lands in the band). The GEMM is written transposed (window x tile)
 so that the M side of tl.dot is BLOCK_N >= 64, which Hopper's warp-group MMA wants.
-  forward:   program = (b*Ho + y, residue class and tile of x). BLOCK_P displacements p are stacked along M (one
-             GEMM of (BLOCK_P*BLOCK_N) x BLOCK_X, so each f1 chunk loaded serves BLOCK_P windows); it loops over
-             the groups of p, the window chunks, the k*k patch offsets and C in BLOCK_K chunks (the pipelined
-             loop), and stores the band of its accumulator with a masked store into BLOCK_P*D channels.
+  forward:   program = (b, residue class and tile of BLOCK_Y output rows, residue class and tile of x). The rows
+             of one class mod g share their f2 rows as the columns of one class share their f2 columns: f2 row q
+             (image row row1(y_0) + s2*(q - R)) is displacement p = q - h*k of the tile's row y_k, so the
+             h*(BLOCK_Y-1) + D rows q serve the whole row tile. BLOCK_P rows q are stacked along M and the
+             tile's BLOCK_Y rows along N (one GEMM of (BLOCK_P*BLOCK_N) x (BLOCK_Y*BLOCK_X): each f2 chunk loaded
+             serves BLOCK_Y output rows, each f1 chunk BLOCK_P rows q); it loops over the groups of q, the window
+             chunks, the k*k patch offsets and C in BLOCK_K chunks (the pipelined loop), and stores the part of
+             its accumulator inside both bands (0 <= p < D, 0 <= o + R < D) with a masked store.
   grad1:     program = (b*H + row, class and tile of input1 columns, C block): dot(f2 windows [BLOCK_C x
              (BLOCK_P*BLOCK_N)], the band of grad_out gathered as a dense [(BLOCK_P*BLOCK_N) x BLOCK_X] tile with
              zeros off the band), summed over the groups of p (innermost, pipelined) and the patch offsets that
@@ -22,7 +26,8 @@ so that the M side of tl.dot is BLOCK_N >= 64, which Hopper's warp-group MMA wan
              touched it (the f1 window of each and the band of grad_out read backwards in o).
 Each output element and each gradient element is written by exactly one program (no atomics: deterministic), and
 every element is written (no zero-fill). What bounds the speed: the tensor-core work, of which D/BLOCK_N is in the
-band, and the L2 traffic of re-reading the inputs (each f2 row serves D output rows, the f1 tile D/BLOCK_P times);
+band, and the L2 traffic of re-reading the inputs (each f2 row serves D output rows, loaded once per forward row
+tile that reaches it, ~(D + BLOCK_Y - 1)/BLOCK_Y times, and the f1 tile once per group of BLOCK_P rows q);
 the output's own bytes are the floor for 16-bit inputs (~0.05 ms for FlowNetC at batch 36 on an H100).
 
 Precision: float32 inputs use tl.dot(input_precision="tf32x3") by default: three TF32 products per multiply-add
@@ -69,18 +74,24 @@ _BACKWARD_OP = "distancenet_ops::correlation_triton_backward"
 # (stacked along its M side in the forward, its K side in the backward: the f1 tile, or the gradient's output
 # columns, are shared by all of them), BLOCK_K / BLOCK_C channels.
 GPU_FORWARD_CANDIDATES = [
-    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
-    triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=8, num_stages=3),
-    triton.Config({"BLOCK_X": 16, "BLOCK_N": 64, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
     # 16-column tiles in 16-column window chunks: at FlowNetC (48 output columns per class, a band of 21) the
     # 32-wide tiles above compute 2 x 32 x 64 products per class row for 48 x 21 useful ones (25 %); 16 x 16
     # chunks compute 3 x 16 x 48 (44 %), for ~1.1x the f2 window loads per output column.
-    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 64}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 1, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 1, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+    # Row tiles (BLOCK_Y > 1): the f2 rows of one class of output rows serve them all, so a tile of BLOCK_Y rows
+    # loads BLOCK_Y - 1 + D f2 rows per window chunk instead of BLOCK_Y * D (FlowNetC, BLOCK_Y = 4: 24 against 84),
+    # for the same share of useful products (24 x 4 row pairs computed for 84, as 3 x 8 groups of p for 21).
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 8, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=8, num_stages=3),
 ]
 GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
@@ -109,9 +120,10 @@ GPU_WINDOW_CANDIDATES = [
 # (tests/test_correlation_triton_compile.py compiles every GPU candidate for sm_90 and sm_80 without a GPU)
 # The interpreter runs one config (tuning would run every one on the CPU): BLOCK_P = 32 covers every p of the tests
 # in one GEMM, which the interpreter, paying per operation rather than per element, needs to finish in minutes;
-# BLOCK_N = 32 is less than FlowNetC's band of 36 window columns, so the tests there go through the window chunking.
+# BLOCK_N = 32 is less than FlowNetC's band of 36 window columns, so the tests there go through the window chunking,
+# and BLOCK_Y = 2 rows a tile through the row band (BLOCK_Y = 1 and 4 run in their own tests).
 if INTERPRETED:
-    FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
+    FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
     WINDOW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_P": 32, "BLOCK_K": 16})]
 else:
@@ -188,34 +200,44 @@ def _correlation_forward_kernel(
         s1b, s1c, s1h, s1w, s2b, s2c, s2h, s2w, sob, soc, soh, sow,
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
-        BLOCK_X: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
-    # program (b * Ho + y, class + G * tile): output columns x_i = class + G * (tile * BLOCK_X + i). Its GEMM is
-    # (BLOCK_P * BLOCK_N) x BLOCK_X: row r is displacement p_idx = p0 + r // BLOCK_N and window column m.
-    b, y, first_x, i, x = _column_tile(Ho, G, BLOCK_X)
-    x_ok = x < Wo
+        BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr,
+        BLOCK_K: tl.constexpr):
+    # program (b * G * row tiles + class + G * row tile, class + G * column tile): output rows y_k = class +
+    # G * (row tile * BLOCK_Y + k) and columns x_i = class + G * (tile * BLOCK_X + i). Its GEMM is
+    # (BLOCK_P * BLOCK_N) x (BLOCK_Y * BLOCK_X): row r is f2 row q = q0 + r // BLOCK_N and window column m, column
+    # n the output pixel (k, i) = (n // BLOCK_X, n % BLOCK_X). The rows of one class are the vertical twin of the
+    # columns of one class: f2 row q of the program (image row row1(y_0) + S2 * (q - R)) is displacement p = q -
+    # HSTEP * k of output row y_k, so the HSTEP * (BLOCK_Y - 1) + D rows q serve all BLOCK_Y output rows, each
+    # loaded once for them all instead of once per output row (the band of the GEMM keeps 0 <= p < D as it keeps
+    # 0 <= o + R < D).
+    b, y0, first_x, n, y, x = _pixel_tile(Ho, Wo, G, BLOCK_Y, BLOCK_X)
+    k = n // BLOCK_X
+    i = n % BLOCK_X
+    pixel_ok = (y < Ho) & (x < Wo)
     r = tl.arange(0, BLOCK_P * BLOCK_N)
     kk = tl.arange(0, BLOCK_K).to(tl.int64)
     SPAN = HSTEP * (BLOCK_X - 1) + D  # window columns the band of the tile touches
+    QSPAN = HSTEP * (BLOCK_Y - 1) + D  # f2 rows the band of the row tile touches
     f1_offset = b.to(tl.int64) * s1b  # image b, in f1 and f1lo alike (and f2, f2lo)
     f2_offset = b.to(tl.int64) * s2b
-    out_base = out_ptr + b.to(tl.int64) * sob + y.to(tl.int64) * soh
-    for p0 in range(0, D, BLOCK_P):
-        p_idx = p0 + r // BLOCK_N  # vertical displacement p = p_idx - R
-        p_ok = p_idx < D
+    out_base = out_ptr + b.to(tl.int64) * sob
+    for q0 in range(0, QSPAN, BLOCK_P):
+        q = q0 + r // BLOCK_N
+        q_ok = q < QSPAN
         for n0 in range(0, SPAN, BLOCK_N):
             m = n0 + r % BLOCK_N
-            acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_X), dtype=tl.float32)
+            acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
             for j in range(KSIZE):
-                row1, row1_ok, row2, row2_ok = _patch_rows(y, j, p_idx, p_ok, H, S1, S2, DISP, PAD, R)
+                rows1 = y * S1 + DISP + j - PAD  # f1 row of each output pixel
+                row2 = y0 * S1 + DISP + j - PAD + S2 * (q - R)  # f2 row q, from the f1 row of k = 0
+                row2_ok = q_ok & (row2 >= 0) & (row2 < H)
                 for ii in range(KSIZE):
                     col1 = S1 * first_x + DISP + ii - PAD  # f1 column of i = 0
                     cols1 = col1 + S1 * G * i
                     cols2 = col1 + S2 * (m - R)
-                    # scalar & vector conditions are combined with tl.where: Triton's interpreter widens a
-                    # broadcast scalar boolean to int32, which its masked loads reject
-                    ok1 = tl.where(row1_ok, x_ok & (cols1 >= 0) & (cols1 < W), False)
+                    ok1 = pixel_ok & (rows1 >= 0) & (rows1 < H) & (cols1 >= 0) & (cols1 < W)
                     ok2 = row2_ok & (cols2 >= 0) & (cols2 < W)
-                    a_offsets = f1_offset + row1.to(tl.int64) * s1h + kk[:, None] * s1c + cols1[None, :] * s1w
+                    a_offsets = f1_offset + (rows1.to(tl.int64) * s1h + cols1 * s1w)[None, :] + kk[:, None] * s1c
                     b_offsets = f2_offset + (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None] + kk[None, :] * s2c
                     for c0 in range(0, C, BLOCK_K):
                         a_mask = ((c0 + kk) < C)[:, None] & ok1[None, :]
@@ -230,8 +252,14 @@ def _correlation_forward_kernel(
                             acc = _dot(bt, a, acc, PRECISION)
                         a_offsets += BLOCK_K * s1c
                         b_offsets += BLOCK_K * s2c
-            # keep the band: o + R = m - h*i in [0, D)
-            _store_band(out_base, acc, m[:, None] - HSTEP * i[None, :], x, x_ok, p_idx, p_ok, scale, D, soc, sow)
+            # keep the band: p = q - h*k and o + R = m - h*i, both in [0, D)
+            p_idx = q[:, None] - HSTEP * k[None, :]
+            band = m[:, None] - HSTEP * i[None, :]
+            keep = (p_idx >= 0) & (p_idx < D) & (band >= 0) & (band < D) & pixel_ok[None, :]
+            channel = (p_idx * D + band).to(tl.int64)
+            pixel = y.to(tl.int64) * soh + x * sow
+            tl.store(out_base + channel * soc + pixel[None, :], (acc * scale).to(out_ptr.dtype.element_ty),
+                     mask=keep)
 
 
 @triton.autotune(configs=_WINDOW_CONFIGS, key=_TUNE_KEY)
@@ -455,6 +483,24 @@ def _column_tile(rows, G: tl.constexpr, BLOCK_X: tl.constexpr):
     first = pid_x % G + G * ((pid_x // G) * BLOCK_X)
     i = tl.arange(0, BLOCK_X)
     return b, row, first, i, first + G * i
+
+
+@triton.jit
+def _pixel_tile(Ho, Wo, G: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_X: tl.constexpr):
+    """The forward program's batch, first row y_0, pixel index n and output pixels (y_n, x_n) = (row class +
+    G * (row tile * BLOCK_Y + n // BLOCK_X), column class + G * (column tile * BLOCK_X + n % BLOCK_X)): BLOCK_Y
+    rows of one residue class mod G by BLOCK_X columns of one, the pixels whose bands share f2 rows and columns.
+    Program axis 0 is (b, row class, row tile), rows first (no 65535 limit there, and neighbouring programs share
+    f2 rows in L2); axis 1 is (column class, column tile)."""
+    row_tiles = tl.cdiv(tl.cdiv(Ho, G), BLOCK_Y)
+    pid_row = tl.program_id(0)
+    pid_x = tl.program_id(1)
+    b = pid_row // (G * row_tiles)
+    row_group = pid_row % (G * row_tiles)
+    y0 = row_group % G + G * ((row_group // G) * BLOCK_Y)
+    first_x = pid_x % G + G * ((pid_x // G) * BLOCK_X)
+    n = tl.arange(0, BLOCK_Y * BLOCK_X)
+    return b, y0, first_x, n, y0 + G * (n // BLOCK_X), first_x + G * (n % BLOCK_X)
 
 
 @triton.jit
@@ -690,8 +736,9 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     def tiles(meta):  # column tiles of one class
         return triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"])
 
-    def grid(meta):
-        return (batch * out_h, step * tiles(meta))
+    def grid(meta):  # (b, row class, row tile) by (column class, column tile)
+        row_tiles = triton.cdiv(triton.cdiv(out_h, step), meta["BLOCK_Y"])
+        return (batch * step * row_tiles, step * tiles(meta))
 
     def window_grid(meta):
         chunks = tiles(meta) + _window_chunks(meta["BLOCK_X"], params.side) - 1

@@ -78,8 +78,8 @@ def parse_args(argv=None):
                         "forward tile and the 64-channel two-row backward tile: the earlier defaults), cuda[fwd2x2] "
                         "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers), "
                         "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), "
-                        "cuda[f32mask] (the default split, named), cuda[cpasync] (the forward's stages copied by "
-                        "cp.async, not the sm_90 tensor copy engine)")
+                        "cuda[f32mask] (the default split, named), cuda[tma] (the forward's stages copied by the "
+                        "sm_90 tensor copy engine, not cp.async), cuda[cpasync] (the default copies, named)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -195,7 +195,7 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = part[3:]
             elif part in ("tiled", "aten"):  # tiled: the default, named so that earlier runs' commands still run
                 os.environ["DISTANCENET_OPS_CUDA_TRANSPOSE"] = part
-            elif part in ("tma", "cpasync"):  # the forward's stage copies (tma: the default on sm_90)
+            elif part in ("tma", "cpasync"):  # the forward's stage copies (cp.async: the default)
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_COPY"] = "cp.async" if part == "cpasync" else part
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
@@ -207,14 +207,15 @@ def report_autotune():
     """Which candidate block shape the Triton autotuner kept for each kernel, and the next best ones (it re-tunes
     per dtype, so this is printed after each dtype's rows)."""
     from distancenet_ops.triton import correlation as triton_correlation
-    for kernel in (triton_correlation._correlation_forward_kernel, triton_correlation._correlation_forward_window_kernel,
-                   triton_correlation._correlation_grad1_kernel, triton_correlation._correlation_grad2_kernel):
+    kernels = {name: getattr(triton_correlation, name) for name in (
+        "_correlation_forward_kernel", "_correlation_forward_rows_kernel", "_correlation_forward_window_kernel",
+        "_correlation_grad1_kernel", "_correlation_grad2_kernel")}
+    for name, kernel in kernels.items():  # (by the tuner's name: the two forward tuners share one kernel)
         timings = getattr(kernel, "configs_timings", None) or {}
         if not timings:
-            continue  # not run with this dtype (the other forward kernel took the calls)
+            continue  # not run with this dtype (another forward tuner took the calls)
         ranked = sorted(timings.items(), key=lambda item: item[1])[:3]
         # timings are [median, p20, p80] lists in ms
-        name = getattr(kernel.fn, "__name__", kernel.fn)
         print(f"    autotune {name}: kept {getattr(kernel, 'best_config', None)}; best of {len(timings)}: "
               + "; ".join(f"{config} {t[0] if isinstance(t, (list, tuple)) else t:.3f} ms"
                           for config, t in ranked), flush=True)

@@ -34,6 +34,15 @@ def matmul_precision():
     torch.set_float32_matmul_precision(previous)
 
 
+@pytest.fixture
+def nan_outputs(monkeypatch):
+    """Tensor.new_empty returns NaN-filled tensors during the test: an output element no program writes shows."""
+    def new_nan(self, *size, **kwargs):
+        shape = size[0] if len(size) == 1 and not isinstance(size[0], int) else size
+        return torch.Tensor.new_full(self, tuple(shape), float("nan"), **kwargs)
+    monkeypatch.setattr(torch.Tensor, "new_empty", new_nan)
+
+
 def test_float64_raises_naming_the_other_backends():
     a = torch.randn(1, 2, 6, 6, dtype=torch.float64, device=DEVICE)
     with pytest.raises(TypeError, match=r"float64.*backend='cuda' or backend='torch'"):
@@ -176,7 +185,7 @@ def test_tiled_transpose_passes_opcheck_and_torch_compile(monkeypatch):
 
 
 @pytest.mark.parametrize("knob,value", [("DISTANCENET_OPS_TRITON_F32", "tf32x9"),
-                                        ("DISTANCENET_OPS_TRITON_FORWARD", "rows"),
+                                        ("DISTANCENET_OPS_TRITON_FORWARD", "columns"),
                                         ("DISTANCENET_OPS_TRITON_LAYOUT", "nhcw"),
                                         ("DISTANCENET_OPS_TRITON_TRANSPOSE", "shuffle")])
 def test_knob_rejects_unknown_values(knob, value):
@@ -225,7 +234,7 @@ def test_every_autotune_candidate_gives_the_formula(monkeypatch, candidate, dtyp
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("block_y", [1, 4])
 @pytest.mark.parametrize("config_name", list(GRAD_CONFIGS))
-def test_forward_row_tiles_write_every_output_of_the_formula(monkeypatch, config_name, block_y, dtype):
+def test_forward_row_tiles_write_every_output_of_the_formula(monkeypatch, nan_outputs, config_name, block_y, dtype):
     """The tiles kernel with one output row a program and with row tiles of four (rows of one class mod G
     sharing their f2 rows), over several and partial row tiles of each class (11 output rows): every output
     element written once (the output starts as NaN) and equal to the formula's."""
@@ -234,10 +243,6 @@ def test_forward_row_tiles_write_every_output_of_the_formula(monkeypatch, config
     monkeypatch.setattr(KERNELS[0], "configs", [triton_correlation.triton.Config(
         dict(BLOCK_X=16, BLOCK_Y=block_y, **blocks), num_warps=4, num_stages=3)])
 
-    def new_nan(self, *size, **kwargs):
-        shape = size[0] if len(size) == 1 and not isinstance(size[0], int) else size
-        return torch.Tensor.new_full(self, tuple(shape), float("nan"), **kwargs)
-    monkeypatch.setattr(torch.Tensor, "new_empty", new_nan)
     k, d, s1, s2, pad = config = GRAD_CONFIGS[config_name]
     grow = 2 * max(0, d + (k - 1) // 2 - pad)
     input1, input2 = make_inputs((1, 3, 11 * s1 + grow, 20 + grow), dtype, DEVICE, "channels_last")
@@ -249,6 +254,25 @@ def test_forward_row_tiles_write_every_output_of_the_formula(monkeypatch, config
     assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
 
 
+@needs_triton_here
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("candidate", range(len(triton_correlation.ROW_CANDIDATES)))
+def test_every_row_tile_candidate_gives_the_formula(monkeypatch, nan_outputs, candidate, dtype):
+    """FORWARD_MODE "rows": each row-tile block shape its autotuner may pick, on several row and column tiles of
+    each class (FlowNetC's geometry, 11 output rows, 70 columns) and a partial channel block (C = 40), every output
+    written (the output starts as NaN)."""
+    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "rows")
+    monkeypatch.setattr(triton_correlation._correlation_forward_rows_kernel, "configs",
+                        [triton_correlation.ROW_CANDIDATES[candidate]])
+
+    input1, input2 = make_inputs((1, 40, 11, 70), dtype, DEVICE, "channels_last")
+    out = distancenet_ops.correlation(input1, input2, kernel_size=1, max_displacement=20, stride2=2, padding=20,
+                                      backend="triton")
+    ref = loop_reference(input1.double(), input2.double(), *GRAD_CONFIGS["flownetc"])
+    relative = 2e-6 if dtype == torch.float32 else 1e-2
+    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+
+
 WINDOW_APPLIES = {"flownetc": True, "d40": True, "k1s2s3": False, "k3d2s2s1pad0": False}  # stride1 | stride2
 
 
@@ -256,15 +280,11 @@ WINDOW_APPLIES = {"flownetc": True, "d40": True, "k1s2s3": False, "k3d2s2s1pad0"
 @pytest.mark.parametrize("dtype,f32_mode", [(torch.float32, "tf32x3"), (torch.float32, "presplit"),
                                             (torch.bfloat16, "tf32x3")], ids=["f32", "f32-presplit", "bf16"])
 @pytest.mark.parametrize("config_name", list(GRAD_CONFIGS))
-def test_window_forward_writes_every_output_of_the_formula(monkeypatch, config_name, dtype, f32_mode):
+def test_window_forward_writes_every_output_of_the_formula(monkeypatch, nan_outputs, config_name, dtype, f32_mode):
     """FORWARD_MODE "windows": the window kernel where stride1 divides stride2 (else the tiles kernel), every output
     element written once (the output starts as NaN here) and equal to the formula's, float32 also presplit."""
     monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "windows")
     monkeypatch.setattr(triton_correlation, "F32_MODE", f32_mode)
-    def new_nan(self, *size, **kwargs):
-        shape = size[0] if len(size) == 1 and not isinstance(size[0], int) else size
-        return torch.Tensor.new_full(self, tuple(shape), float("nan"), **kwargs)
-    monkeypatch.setattr(torch.Tensor, "new_empty", new_nan)
     config = GRAD_CONFIGS[config_name]
     assert triton_correlation.window_kernel_applies(check_params(*config)) == WINDOW_APPLIES[config_name]
     k, d, s1, s2, pad = config

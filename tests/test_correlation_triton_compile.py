@@ -32,10 +32,12 @@ OUTPUT_STRIDES = (441 * 32 * 96, 32 * 96, 96, 1)
 GRAD_OUTPUT_STRIDES = (441 * 32 * 96, 1, 96 * 441, 441)
 GRAD_STRIDES = (256 * 32 * 96, 32 * 96, 96, 1)
 KERNELS = {"forward": triton_correlation._correlation_forward_kernel,
+           "rows": triton_correlation._correlation_forward_rows_kernel,
            "window": triton_correlation._correlation_forward_window_kernel,
            "grad1": triton_correlation._correlation_grad1_kernel,
            "grad2": triton_correlation._correlation_grad2_kernel}
 CANDIDATES = {"forward": triton_correlation.GPU_FORWARD_CANDIDATES,
+              "rows": triton_correlation.GPU_ROW_CANDIDATES,
               "window": triton_correlation.GPU_WINDOW_CANDIDATES,
               "grad1": triton_correlation.GPU_BACKWARD_CANDIDATES,
               "grad2": triton_correlation.GPU_BACKWARD_CANDIDATES}
@@ -45,10 +47,10 @@ MODES = {"float32-tf32x3": ("fp32", "tf32x3"), "float32-presplit": ("fp32", "pre
 
 def kernel_arguments(name):
     """(pointer names, runtime scalars by name, constexprs beyond the geometry) of one kernel at the shapes above."""
-    if name in ("forward", "window"):
+    if name in ("forward", "rows", "window"):
         return (["f1_ptr", "f2_ptr", "f1lo_ptr", "f2lo_ptr", "out_ptr"],
                 dict(SIZES, **named("s1", INPUT_STRIDES), **named("s2", INPUT_STRIDES), **named("so", OUTPUT_STRIDES)),
-                dict(G=2, HSTEP=1) if name == "forward" else dict(G=2))
+                dict(G=2) if name == "window" else dict(G=2, HSTEP=1))
     other = "f2" if name == "grad1" else "f1"
     stride_name = "s2" if name == "grad1" else "s1"
     return (["go_ptr", f"{other}_ptr", f"{other}lo_ptr", f"g{name[-1]}_ptr"],
@@ -119,7 +121,7 @@ def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
     # are below cp.async's 4)
     ttgir = compiled.asm["ttgir"]
     assert "async_copy_global_to_local" in ttgir
-    assert ttgir.count("tt.load") <= (0 if name in ("forward", "window") else 1)
+    assert ttgir.count("tt.load") <= (0 if name in ("forward", "rows", "window") else 1)
     print(f"{name} {candidates[index]} {mode} sm_{arch}: {compiled.metadata.shared} bytes of shared memory")
 
 

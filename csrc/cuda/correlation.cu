@@ -5,9 +5,9 @@
 //    (backward R <= 16), C a multiple of 16 bytes, the tiling within the block's shared memory: tensor-core band
 //    GEMMs on channels-last tensors (one transposing copy for NCHW ones: correlation_layout.cuh's tiled one, or
 //    ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the forward's by the tensor copy engine
-//    on sm_90), mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in
-//    correlation_mma.cuh (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the
-//    tiling.
+//    on sm_90 under DISTANCENET_OPS_CUDA_FORWARD_COPY=tma), mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for
+//    float32 (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in correlation_mma.cuh
+//    (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
@@ -594,12 +594,13 @@ bool default_forward_tiling(const Geometry& g, int NT, const at::Tensor& input1,
 }
 
 // DISTANCENET_OPS_CUDA_FORWARD_COPY: how the channels-last forward stages its inputs on sm_90+ (tiles with 64-byte
-// swizzled stages, 2x3r168w by default): "tma" (the default), the tensor copy engine, one copy a staged row, or
-// "cp.async", a 16-byte copy a chunk from every thread through the pixel table (what sm_80-89 run). Read on every
-// call, so one process can time both.
+// swizzled stages, 2x3r168w by default): "cp.async" (the default), a 16-byte copy a chunk from every thread through
+// the pixel table (what sm_80-89 run), or "tma", the tensor copy engine, one copy a staged row. tma is opt-in until
+// it has run on a GPU (it was built and compiled for sm_90 without one; the tests and the bench's cuda[tma] compare
+// it with cp.async bit for bit and in time). Read on every call, so one process can time both.
 bool forward_copy_tma(const at::Tensor& input1) {
-  const bool cp_async = knob_selects("DISTANCENET_OPS_CUDA_FORWARD_COPY", "tma", "cp.async");
-  return !cp_async && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
+  const bool tma = knob_selects("DISTANCENET_OPS_CUDA_FORWARD_COPY", "cp.async", "tma");
+  return tma && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
 }
 
 // DISTANCENET_OPS_CUDA_BACKWARD_CB=64: the channels-last backward with 64 gradient channels and two input rows per

@@ -83,9 +83,11 @@ GPU_FORWARD_CANDIDATES = [
     # chunks compute 3 x 16 x 48 (44 %), for ~1.1x the f2 window loads per output column.
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 1, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 1, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
-    # Row tiles (BLOCK_Y > 1): the f2 rows of one class of output rows serve them all, so a tile of BLOCK_Y rows
-    # loads BLOCK_Y - 1 + D f2 rows per window chunk instead of BLOCK_Y * D (FlowNetC, BLOCK_Y = 4: 24 against 84),
-    # for the same share of useful products (24 x 4 row pairs computed for 84, as 3 x 8 groups of p for 21).
+]
+# Row tiles (BLOCK_Y > 1; FORWARD_MODES "rows"): the f2 rows of one class of output rows serve them all, so a tile of
+# BLOCK_Y rows loads BLOCK_Y - 1 + D f2 rows per window chunk instead of BLOCK_Y * D (FlowNetC, BLOCK_Y = 4: 24
+# against 84), for the same share of useful products (24 x 4 row pairs computed for 84, as 3 x 8 groups of p for 21).
+GPU_ROW_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
@@ -120,15 +122,16 @@ GPU_WINDOW_CANDIDATES = [
 # (tests/test_correlation_triton_compile.py compiles every GPU candidate for sm_90 and sm_80 without a GPU)
 # The interpreter runs one config (tuning would run every one on the CPU): BLOCK_P = 32 covers every p of the tests
 # in one GEMM, which the interpreter, paying per operation rather than per element, needs to finish in minutes;
-# BLOCK_N = 32 is less than FlowNetC's band of 36 window columns, so the tests there go through the window chunking,
-# and BLOCK_Y = 2 rows a tile through the row band (BLOCK_Y = 1 and 4 run in their own tests).
+# BLOCK_N = 32 is less than FlowNetC's band of 36 window columns, so the tests there go through the window chunking;
+# one output row a program, as the GPU's default candidates (the row tiles run in their own tests).
 if INTERPRETED:
-    FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
+    FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 1, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
     WINDOW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_P": 32, "BLOCK_K": 16})]
+    ROW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
 else:
     FORWARD_CANDIDATES, BACKWARD_CANDIDATES = GPU_FORWARD_CANDIDATES, GPU_BACKWARD_CANDIDATES
-    WINDOW_CANDIDATES = GPU_WINDOW_CANDIDATES
+    WINDOW_CANDIDATES, ROW_CANDIDATES = GPU_WINDOW_CANDIDATES, GPU_ROW_CANDIDATES
 # The autotuner times every candidate on a new key; DISTANCENET_OPS_TRITON_AUTOTUNE=0 keeps the first only, so that
 # test runs on a GPU compile each new configuration once instead of once per candidate (tests/test_correlation_triton
 # runs every candidate on its own).
@@ -136,6 +139,9 @@ AUTOTUNE = os.environ.get("DISTANCENET_OPS_TRITON_AUTOTUNE", "1") != "0"
 _FORWARD_CONFIGS = FORWARD_CANDIDATES if AUTOTUNE else FORWARD_CANDIDATES[:1]
 _BACKWARD_CONFIGS = BACKWARD_CANDIDATES if AUTOTUNE else BACKWARD_CANDIDATES[:1]
 _WINDOW_CONFIGS = WINDOW_CANDIDATES if AUTOTUNE else WINDOW_CANDIDATES[:1]
+# "rows" tunes over the one-row tiles and the row tiles together (the interpreter: the row tile alone)
+_ROWS_CONFIGS = (FORWARD_CANDIDATES if AUTOTUNE and not INTERPRETED else []) + (
+    ROW_CANDIDATES if AUTOTUNE else ROW_CANDIDATES[:1])
 # How the kernels see their tensors (the kernels take any strides; this picks what the wrappers hand them):
 #   "nhwc" (default): the inputs and grad_output in channels-last layout, so that each tile column a kernel loads
 #       is one contiguous run of channels (NCHW rows are read at stride s2, wasting half of every sector, and the
@@ -165,13 +171,17 @@ F32_MODE = os.environ.get("DISTANCENET_OPS_TRITON_F32", "tf32x3")
 if F32_MODE not in F32_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_F32 must be one of {F32_MODES}, got {F32_MODE!r}")
 # Which forward kernel takes the calls it applies to:
-#   "tiles" (default): _correlation_forward_kernel, a program per tile of output columns, which loads each window
-#       chunk of its band (KC = 3 of 16 columns at FlowNetC) and its f1 tile once per chunk and group of p;
+#   "tiles" (default): _correlation_forward_kernel, a program per tile of output columns of one output row
+#       (BLOCK_Y = 1; the kernel takes row tiles too, see "rows"), which loads each window chunk of its band (KC = 3
+#       of 16 columns at FlowNetC) and its f1 tile once per chunk and group of p;
 #   "windows": _correlation_forward_window_kernel, a program per window chunk, which loads the chunk once and
 #       the KC f1 tiles whose bands meet it, so that every f2 column is loaded once per (y, p) instead of KC times
 #       (at FlowNetC 80 instead of 144 f2 columns per class row and p), at the price of the dots of tiles beyond
-#       the image edge; it needs stride1 to divide stride2 and D <= 3 * 16 + 1, else the tiles kernel runs.
-FORWARD_MODES = ("tiles", "windows")
+#       the image edge; it needs stride1 to divide stride2 and D <= 3 * 16 + 1, else the tiles kernel runs;
+#   "rows": the tiles kernel tuned over row tiles too (ROW_CANDIDATES: BLOCK_Y output rows a program, which load
+#       each f2 row once for all of them), opt-in until it has been timed on a GPU (compiled for sm_90 and sm_80,
+#       and run by the interpreter tests, here).
+FORWARD_MODES = ("tiles", "windows", "rows")
 FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "tiles")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
@@ -192,9 +202,8 @@ _TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2", "PRECISION"]
 _SIZE_ARGS = ["H", "W", "Ho", "Wo"]
 
 
-@triton.autotune(configs=_FORWARD_CONFIGS, key=_TUNE_KEY)
 @triton.jit(do_not_specialize=_SIZE_ARGS)
-def _correlation_forward_kernel(
+def _correlation_forward(
         f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, out_ptr, scale,
         C, H, W, Ho, Wo,
         s1b, s1c, s1h, s1w, s2b, s2c, s2h, s2w, sob, soc, soh, sow,
@@ -260,6 +269,11 @@ def _correlation_forward_kernel(
             pixel = y.to(tl.int64) * soh + x * sow
             tl.store(out_base + channel * soc + pixel[None, :], (acc * scale).to(out_ptr.dtype.element_ty),
                      mask=keep)
+
+
+# one kernel, two tuners: the default candidates, and those with the row tiles ("rows")
+_correlation_forward_kernel = triton.autotune(configs=_FORWARD_CONFIGS, key=_TUNE_KEY)(_correlation_forward)
+_correlation_forward_rows_kernel = triton.autotune(configs=_ROWS_CONFIGS, key=_TUNE_KEY)(_correlation_forward)
 
 
 @triton.autotune(configs=_WINDOW_CONFIGS, key=_TUNE_KEY)
@@ -753,8 +767,8 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
             wrap_triton(_correlation_forward_window_kernel)[window_grid](
                 *args, G=step, PRECISION=precision, **geometry)
         else:
-            wrap_triton(_correlation_forward_kernel)[grid](
-                *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
+            kernel = _correlation_forward_rows_kernel if FORWARD_MODE == "rows" else _correlation_forward_kernel
+            wrap_triton(kernel)[grid](*args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
     return target.contiguous() if target is not out else out
 
 

@@ -238,8 +238,8 @@ def _correlation_forward(
             acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
             for j in range(KSIZE):
                 rows1 = y * S1 + DISP + j - PAD  # f1 row of each output pixel
-                row2 = y0 * S1 + DISP + j - PAD + S2 * (q - R)  # f2 row q, from the f1 row of k = 0
-                row2_ok = q_ok & (row2 >= 0) & (row2 < H)
+                # f2 row q: displacement q - R of the f1 row of k = 0
+                _, _, row2, row2_ok = _patch_rows(y0, j, q, q_ok, H, S1, S2, DISP, PAD, R)
                 for ii in range(KSIZE):
                     col1 = S1 * first_x + DISP + ii - PAD  # f1 column of i = 0
                     cols1 = col1 + S1 * G * i
@@ -261,14 +261,9 @@ def _correlation_forward(
                             acc = _dot(bt, a, acc, PRECISION)
                         a_offsets += BLOCK_K * s1c
                         b_offsets += BLOCK_K * s2c
-            # keep the band: p = q - h*k and o + R = m - h*i, both in [0, D)
-            p_idx = q[:, None] - HSTEP * k[None, :]
-            band = m[:, None] - HSTEP * i[None, :]
-            keep = (p_idx >= 0) & (p_idx < D) & (band >= 0) & (band < D) & pixel_ok[None, :]
-            channel = (p_idx * D + band).to(tl.int64)
-            pixel = y.to(tl.int64) * soh + x * sow
-            tl.store(out_base + channel * soc + pixel[None, :], (acc * scale).to(out_ptr.dtype.element_ty),
-                     mask=keep)
+            # keep the band: p + R = q - h*k and o + R = m - h*i, both in [0, D)
+            _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
+                        (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
 
 
 # one kernel, two tuners: the default candidates, and those with the row tiles ("rows")
@@ -351,13 +346,13 @@ def _correlation_forward_window_kernel(
                 b_offsets += BLOCK_K * s2c
                 a_channels += BLOCK_K * s1c
     out_base = out_ptr + b.to(tl.int64) * sob + y.to(tl.int64) * soh
-    _store_window_band(out_base, acc0, 0, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+    _store_window_band(out_base, acc0, 0, w, r, i, p_idx, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
     if KC > 1:
-        _store_window_band(out_base, acc1, 1, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+        _store_window_band(out_base, acc1, 1, w, r, i, p_idx, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
     if KC > 2:
-        _store_window_band(out_base, acc2, 2, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+        _store_window_band(out_base, acc2, 2, w, r, i, p_idx, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
     if KC > 3:
-        _store_window_band(out_base, acc3, 3, w, r, i, p_idx, p_ok, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+        _store_window_band(out_base, acc3, 3, w, r, i, p_idx, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
 
 
 @triton.jit
@@ -396,24 +391,25 @@ def _window_dot(f1_ptr, f1lo_ptr, a_offsets, a_mask, bt, bt_lo, acc, PRECISION: 
 
 
 @triton.jit
-def _store_window_band(out_base, acc, k: tl.constexpr, w, r, i, p_idx, p_ok, cls, scale, G: tl.constexpr,
+def _store_window_band(out_base, acc, k: tl.constexpr, w, r, i, p_idx, cls, scale, G: tl.constexpr,
                        D: tl.constexpr, Wo, n_tiles, soc, sow, BLOCK_X: tl.constexpr):
     """The band part of acc_k (window chunk w against tile t = w - k): o + R = k * BLOCK_X + r - i."""
     t = w - k
     x = cls + G * (t * BLOCK_X + i)
     x_ok = tl.where((t >= 0) & (t < n_tiles), x < Wo, False)
-    _store_band(out_base, acc, k * BLOCK_X + (r % BLOCK_X)[:, None] - i[None, :], x, x_ok, p_idx, p_ok, scale, D,
-                soc, sow)
+    _store_band(out_base, acc, p_idx[:, None], k * BLOCK_X + (r % BLOCK_X)[:, None] - i[None, :],
+                (x * sow)[None, :], x_ok[None, :], scale, D, soc)
 
 
 @triton.jit
-def _store_band(out_base, acc, band, x, x_ok, p_idx, p_ok, scale, D: tl.constexpr, soc, sow):
-    """Stores the entries of acc[(p_idx, .), x] whose horizontal displacement index band (o + R) lies in [0, D)
-    to output channel p_idx * D + band of columns x: both forward kernels compute more of the GEMM than the band
-    and keep only this part."""
-    keep = (band >= 0) & (band < D) & x_ok[None, :] & p_ok[:, None]
-    channel = (p_idx[:, None] * D + band).to(tl.int64)
-    tl.store(out_base + channel * soc + x[None, :] * sow, (acc * scale).to(out_base.dtype.element_ty), mask=keep)
+def _store_band(out_base, acc, p_idx, band, pixel, pixel_ok, scale, D: tl.constexpr, soc):
+    """Stores the entries of acc whose vertical and horizontal displacement indices p_idx (p + R) and band (o + R)
+    both lie in [0, D), at pixels that exist, to output channel p_idx * D + band at pixel offset `pixel` (each
+    argument broadcast to acc's shape): both forward kernels compute more of the GEMM than the band and keep only
+    this part."""
+    keep = (p_idx >= 0) & (p_idx < D) & (band >= 0) & (band < D) & pixel_ok
+    channel = (p_idx * D + band).to(tl.int64)
+    tl.store(out_base + channel * soc + pixel, (acc * scale).to(out_base.dtype.element_ty), mask=keep)
 
 
 @triton.jit

@@ -3,6 +3,9 @@
 # sdist in .carry/) alongside, run the correlation tests on the GPU, and time every backend side by side (tests
 # first: a call cut short by its limit has checked correctness before it timed anything).
 # Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [train] [ddp] [ncu]
+# or, on a machine without a GPU: PREBUILD_PYTHON=<python with the device's torch> bash benchmarks/device_run.sh
+# prebuild, which builds the extension (sm_90a) and the peer into .carry/prebuilt for a call that must not spend
+# its 100-180 s of device time compiling; the device uses them only where they match its tree and its torch.
 # (default: tests bench train; ddp runs benchmarks/bench_ddp.py on 1, 2, 4 GPUs as present; ncu profiles each GPU
 # kernel once with Nsight Compute)
 # Each stage has a timeout (TEST_TIMEOUT, BENCH_TIMEOUT, TRAIN_TIMEOUT seconds) so a call ends inside its limit;
@@ -16,30 +19,79 @@ mkdir -p "$OUT"
 stages=${*:-tests bench train}
 has() { [[ " $stages " == *" $1 "* ]]; }
 log() { echo "== $(date +%H:%M:%S) $*"; }
+prebuilt=.carry/prebuilt
+# what the extension is compiled from: a prebuilt one is used only if these files are the same
+sources_hash() { find setup.py csrc -type f -print0 | sort -z | xargs -0 sha256sum | sha256sum | cut -c1-16; }
+# the torch it was built against: version (local part too), CUDA release and C++ ABI
+torch_build() { "$1" -c 'import torch; print(torch.__version__, torch.version.cuda, torch._C._GLIBCXX_USE_CXX11_ABI)'; }
+
+if has prebuild; then
+  py=${PREBUILD_PYTHON:?"must name a python with the device machine's torch and Python release"}
+  tree=build/device-prebuild
+  rm -rf "$tree" "$prebuilt.partial" && mkdir -p "$tree" "$prebuilt.partial/distancenet_ops"
+  git ls-files -z -co --exclude-standard | tar --null --ignore-failed-read -cf - -T - | tar -xf - -C "$tree"
+  # the device machines' environment sets TORCH_CUDA_ARCH_LIST=9.0a: the same machine code as a build there
+  archs=${PREBUILD_ARCHS:-9.0a}
+  log "prebuild: the extension for $archs against $(torch_build "$py")"
+  (cd "$tree" && DISTANCENET_OPS_FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=$archs "$py" setup.py -q build_ext --inplace) \
+    || exit 1
+  cp "$tree"/distancenet_ops/_C*.so "$tree"/distancenet_ops/_build_config.json "$prebuilt.partial/distancenet_ops/"
+  sources_hash > "$prebuilt.partial/sources"
+  torch_build "$py" > "$prebuilt.partial/torch"
+  peer=$(ls .carry/spatial*correlation*sampler* 2> /dev/null | head -1)
+  if [ -n "$peer" ]; then
+    log "prebuild: the peer, $peer"
+    # torch guesses the toolkit from nvcc's folder, which is wrong where nvcc is a launcher; setup.py's is right
+    cuda_home=$("$py" -c 'import json, sys; print(json.load(open(sys.argv[1]))["cuda_home"])' \
+      "$tree/distancenet_ops/_build_config.json")
+    CUDA_HOME=$cuda_home TORCH_CUDA_ARCH_LIST=$archs "$py" -m pip install -q --no-build-isolation --no-deps --no-index \
+      --target "$prebuilt.partial/peer" "$peer" || exit 1
+  fi
+  rm -rf "$prebuilt" && mv "$prebuilt.partial" "$prebuilt"  # a half-written prebuild is never taken for one
+  du -sh "$prebuilt"; cat "$prebuilt/sources" "$prebuilt/torch"
+  exit 0
+fi
 
 log "device (rows stamped ${DISTANCENET_GIT_SHA:-with git describe, which is stale on the device copy})"
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv,noheader
 python3 -c 'import torch, triton; print("torch", torch.__version__, "cuda", torch.version.cuda, "triton", triton.__version__)'
 
+export PYTHONPATH="$PWD:$PWD/models${PYTHONPATH:+:$PYTHONPATH}"
+prebuilt_matches=0
+if [ -f "$prebuilt/sources" ] && [ "$(cat "$prebuilt/sources")" = "$(sources_hash)" ] \
+    && [ "$(cat "$prebuilt/torch")" = "$(torch_build python3)" ]; then
+  prebuilt_matches=1
+else
+  [ -d "$prebuilt" ] && log "prebuilt: made from other sources or another torch; building here"
+fi
 peer=$(ls .carry/spatial*correlation*sampler* 2> /dev/null | head -1)
-if [ -n "$peer" ]; then
+peer_dir=/tmp/peer
+if [ "$prebuilt_matches" = 1 ] && [ -d "$prebuilt/peer" ]; then
+  peer_dir=$PWD/$prebuilt/peer peer=""
+  log "peer: prebuilt"
+elif [ -n "$peer" ]; then
   log "peer: building spatial-correlation-sampler in the background"
-  python3 -m pip install -q --no-build-isolation --no-deps --no-index --target /tmp/peer "$peer" \
+  python3 -m pip install -q --no-build-isolation --no-deps --no-index --target "$peer_dir" "$peer" \
     > "$OUT/peer_build.log" 2>&1 &
   peer_pid=$!
 fi
 
-log "build"
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 export MAX_JOBS=16
-python3 setup.py -q build_ext --inplace > "$OUT/build.log" 2>&1 || { tail -50 "$OUT/build.log"; exit 1; }
-grep -iE "warning|error" "$OUT/build.log" | head -10
-export PYTHONPATH="$PWD:$PWD/models${PYTHONPATH:+:$PYTHONPATH}"
+if [ "$prebuilt_matches" = 1 ] && cp "$prebuilt"/distancenet_ops/* distancenet_ops/ \
+    && python3 -c 'import importlib, sys
+sys.exit(0 if importlib.import_module("distancenet_ops.correlation")._has_kernel("CUDA") else 1)'; then
+  log "build: the prebuilt extension loads with its CUDA kernels; not rebuilt"
+else
+  log "build"
+  python3 setup.py -q build_ext --inplace > "$OUT/build.log" 2>&1 || { tail -50 "$OUT/build.log"; exit 1; }
+  grep -iE "warning|error" "$OUT/build.log" | head -10
+fi
 python3 -m distancenet_ops.info | tee "$OUT/info.txt" | tail -5
 if [ -n "$peer" ]; then
   wait "$peer_pid" && log "peer built" || { log "peer build failed"; tail -5 "$OUT/peer_build.log"; }
-  export PYTHONPATH="$PYTHONPATH:/tmp/peer"
 fi
+export PYTHONPATH="$PYTHONPATH:$peer_dir"
 
 if has tests; then
   log "tests (GPU cases; CI runs the CPU ones)"

@@ -38,6 +38,7 @@ COLUMNS = ["op", "backend", "pass", "shape", "dtype", "median_ms", "gflops_achie
 FLOWNETC = dict(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
 DISTANCENET_FEATURES = (256, 32, 96)  # (C, H, W) of the conv3 features FlowNetC correlates at DistanceNet's 768x256
 PEER = "spatial_correlation_sampler"
+PASSES = ("forward", "forward+backward", "backward")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "float64": torch.float64}
 # The GPU unit each backend's kernels run on, which sets the arithmetic part of its floor: the cuda backend's
 # channels-last kernels (the default on sm_80+) use tensor cores for every dtype (float32 as 3xTF32), its NCHW
@@ -80,6 +81,10 @@ def parse_args(argv=None):
                         "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), "
                         "cuda[f32mask] (the default split, named), cuda[tma] (the forward's stages copied by the "
                         "sm_90 tensor copy engine, not cp.async), cuda[cpasync] (the default copies, named)")
+    parser.add_argument("--passes", default=None,
+                        help="comma-separated, of " + ", ".join(PASSES) + " (default: all three on cuda; forward "
+                        "and forward+backward on cpu, where backward alone is not timed). A forward-only run "
+                        "checks and times a forward change without compiling the Triton backward's candidates")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -87,6 +92,12 @@ def parse_args(argv=None):
         parser.error("--device cuda: no CUDA device is visible")
     if args.repeats is not None and args.repeats < 1:
         parser.error(f"--repeats must be positive, got {args.repeats}")
+    if args.passes is not None:
+        unknown = [p for p in args.passes.split(",") if p not in PASSES]
+        if unknown or not args.passes:
+            parser.error(f"--passes: expected a comma-separated list of {', '.join(PASSES)}, got {args.passes!r}")
+        if args.device == "cpu" and "backward" in args.passes.split(","):
+            parser.error("--passes: backward alone is timed on cuda only (on the CPU it is forward+backward)")
     return args
 
 
@@ -481,7 +492,8 @@ def main(argv=None):
     device = args.device
     repeats = args.repeats or (3 if args.quick else 15 if device == "cpu" else 100)
     warmup = 1 if args.quick else 3
-    passes = ["forward", "forward+backward"] + (["backward"] if device != "cpu" else [])
+    passes = (args.passes.split(",") if args.passes
+              else [p for p in PASSES if device != "cpu" or p != "backward"])
     backends = backends_for(args)
     # the baselines (torch, then the peer) first, so that every other row can carry its speedup over them
     backends = sorted(backends, key=lambda name: {"torch": 0, PEER: 1}.get(name, 2))

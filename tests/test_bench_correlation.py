@@ -106,3 +106,23 @@ def test_rows_are_written_per_backend(tmp_path, monkeypatch):
                                 "--csv", str(results)])
     with results.open(newline="") as handle:
         assert {row["backend"] for row in csv.DictReader(handle)} == {"torch"}
+
+
+def test_passes_limit_what_is_timed(tmp_path, monkeypatch):
+    """--passes forward times and checks the forward alone: no backward runs, not even in the check."""
+    results = tmp_path / "correlation.csv"
+    backward_calls = []
+    monkeypatch.setattr(bench_correlation.torch.autograd, "grad",
+                        lambda *args, **kwargs: backward_calls.append(args) or pytest.fail("a backward ran"))
+    bench_correlation.main(["--device", "cpu", "--quick", "--batches", "1", "--backends", "cpu,torch",
+                            "--passes", "forward", "--csv", str(results)])
+    with results.open(newline="") as handle:
+        assert {(row["backend"], row["pass"]) for row in csv.DictReader(handle)} == {("torch", "forward"),
+                                                                                     ("cpu", "forward")}
+    assert not backward_calls
+
+
+@pytest.mark.parametrize("bad", ["", "forwards", "forward,", "backward"])
+def test_passes_refuse_what_cannot_be_timed(bad):
+    with pytest.raises(SystemExit):
+        bench_correlation.parse_args(["--device", "cpu", "--passes", bad])

@@ -8,7 +8,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 SOURCES := setup.py $(wildcard csrc/*.cpp csrc/cpu/*.cpp csrc/cuda/*.cu csrc/cuda/*.cuh)
 
-.PHONY: all env build test test-fast demo bench info clean cuda-check cuda-check-run
+.PHONY: all env build test test-fast demo bench info clean cuda-check cuda-check-run device-prebuild
 
 all: build
 
@@ -72,6 +72,24 @@ cuda-check-run: $(CUDA_VENV)/.env-ready $(VENV)/.env-ready
 		$(CURDIR)/$(CUDA_VENV)/bin/python -m pytest -q \
 		tests/test_cuda_build.py tests/test_info.py tests/test_correlation_cpu.py tests/test_correlation.py
 
+# The extension and the peer built here for the device machine (its Python and torch, sm_90a) into .carry/prebuilt,
+# so that a device call spends its time on tests and timings, not on the 100-180 s build; device_run.sh uses them
+# only where the sources and the torch match and the CUDA kernels load. Carry .carry with the call.
+# the device machine's Python release (3.12): python3.12 on PATH, else pyenv's
+DEVICE_PYTHON ?= $(shell for p in python3.12 "$$(PYENV_VERSION=$$(pyenv versions --bare 2>/dev/null | grep -m1 '^3\.12') \
+	pyenv which python3.12 2>/dev/null)"; do [ -n "$$p" ] && "$$p" -c '' 2>/dev/null && { command -v "$$p"; break; }; done)
+DEVICE_TORCH_SPEC ?= torch==2.11.0
+DEVICE_VENV := .venv-device
+
+$(DEVICE_VENV)/.env-ready:
+	@[ -n "$(DEVICE_PYTHON)" ] || { echo "device-prebuild: no Python 3.12 found; set DEVICE_PYTHON"; exit 1; }
+	$(DEVICE_PYTHON) -m venv $(DEVICE_VENV)
+	$(DEVICE_VENV)/bin/python -m pip install -q "$(DEVICE_TORCH_SPEC)" ninja pybind11 numpy "setuptools<82"
+	touch $@
+
+device-prebuild: $(DEVICE_VENV)/.env-ready
+	PREBUILD_PYTHON=$(CURDIR)/$(DEVICE_VENV)/bin/python bash benchmarks/device_run.sh prebuild
+
 demo: build
 	$(BIN)/python -m distancenet demo --out runs/demo
 
@@ -79,4 +97,4 @@ bench: build
 	$(BIN)/python benchmarks/bench_correlation.py
 
 clean:
-	rm -rf build $(VENV) $(CUDA_VENV) *.egg-info distancenet_ops/_C*.so distancenet_ops/_build_config.json
+	rm -rf build $(VENV) $(CUDA_VENV) $(DEVICE_VENV) *.egg-info distancenet_ops/_C*.so distancenet_ops/_build_config.json

@@ -205,3 +205,125 @@ def test_fp_fusion_comparison_sees_a_contraction():
     fused, unfused = (sass(lower(source, 90, fusion, num_warps=4)) for fusion in (True, False))
     assert any("FFMA" in line for line in fused) and not any("FFMA" in line for line in unfused)
     assert fused != unfused
+
+
+# ---- compiling an autotuned kernel's candidates on several threads before the autotuner times them -------------
+
+class _Sm90WithoutAGpu:
+    """What Triton's JIT asks of the active driver on the way to a compile: enough to compile for sm_90 here."""
+
+    def get_current_device(self):
+        return 0
+
+    def get_current_stream(self, device=None):
+        return 0
+
+    def get_current_target(self):
+        return GPUTarget("cuda", 90, 32)
+
+
+@pytest.fixture
+def sm90_jit(monkeypatch):
+    """The JIT compiling for sm_90 without a GPU; returns fresh(jit_function), which gives the function compile
+    caches of its own for the test (the module's kernels keep theirs)."""
+    from collections import defaultdict
+    from triton.runtime import driver
+
+    def fresh(jit_function):
+        monkeypatch.setattr(jit_function, "device_caches", defaultdict(jit_function.create_binder))
+        return jit_function
+
+    # set directly (set_active's undo, reset_active, would start the real driver, which needs a GPU)
+    monkeypatch.setattr(driver, "_active", _Sm90WithoutAGpu())
+    return fresh
+
+
+def flownetc_forward_launch(dtype):
+    """(args, meta, grid) of the forward kernels at FlowNetC's channels-last inputs, batch 1, on the CPU."""
+    import torch
+    f1 = torch.zeros(1, 256, 32, 96, dtype=dtype).contiguous(memory_format=torch.channels_last)
+    out = torch.zeros(1, 441, 32, 96, dtype=dtype)
+    args = (f1, f1, f1, f1, out, 1 / 256, 256, 32, 96, 32, 96, *f1.stride(), *f1.stride(), *out.stride())
+    return args, dict(GEOMETRY, G=2, HSTEP=1, PRECISION="native"), lambda meta: (1, 1)
+
+
+def compiled_count(jit_function):
+    return sum(len(kernels) for kernels, *_ in jit_function.device_caches.values())
+
+
+def test_compile_candidates_compiles_every_candidate_before_the_autotuner(sm90_jit):
+    import torch
+    kernel = triton_correlation._correlation_forward_kernel
+    sm90_jit(kernel.fn)
+    args, meta, grid = flownetc_forward_launch(torch.bfloat16)
+    triton_correlation.compile_candidates(kernel, grid, args, meta, threads=2)
+    assert compiled_count(kernel.fn) == len(kernel.configs) > 1
+    kernel.warmup(*args, grid=grid, **meta)  # what the autotuner's launches find: every candidate already there
+    assert compiled_count(kernel.fn) == len(kernel.configs)
+
+
+@triton.jit
+def _fill(out_ptr, BLOCK: tl.constexpr):
+    tl.store(out_ptr + tl.arange(0, BLOCK), 1.0)
+
+
+def test_a_candidate_that_does_not_compile_is_left_to_the_autotuner(sm90_jit, recwarn):
+    import torch
+    # tl.arange wants a power of two: the 3-wide candidate fails to compile, the 128-wide one compiles
+    kernel = triton.autotune(configs=[triton.Config({"BLOCK": 128}), triton.Config({"BLOCK": 3})], key=[])(_fill)
+    sm90_jit(kernel.fn)
+    triton_correlation.compile_candidates(kernel, lambda meta: (1,), (torch.zeros(128),), {}, threads=2)
+    assert compiled_count(kernel.fn) == 1
+    assert not [w for w in recwarn if "one at a time" in str(w.message)]
+
+
+def test_a_failure_to_compile_ahead_leaves_the_compiles_to_the_autotuner(sm90_jit, monkeypatch):
+    import torch
+
+    def no_async_mode(*args, **kwargs):
+        raise AttributeError("module 'triton' has no attribute 'AsyncCompileMode'")  # a Triton before 3.5
+
+    kernel = triton.autotune(configs=[triton.Config({"BLOCK": 64}), triton.Config({"BLOCK": 128})], key=[])(_fill)
+    sm90_jit(kernel.fn)
+    monkeypatch.setattr(triton, "AsyncCompileMode", no_async_mode)
+    with pytest.warns(RuntimeWarning, match="failed .*AttributeError.*the autotuner compiles them one at a time"):
+        triton_correlation.compile_candidates(kernel, lambda meta: (1,), (torch.zeros(128),), {}, threads=2)
+    assert compiled_count(kernel.fn) == 0
+
+
+def test_the_eager_launch_compiles_ahead_once_per_tuning_key(monkeypatch):
+    import torch
+    compiled, launched = [], []
+    monkeypatch.setattr(triton_correlation, "compile_candidates", lambda kernel, *rest: compiled.append(kernel))
+    monkeypatch.setattr(triton_correlation, "wrap_triton",
+                        lambda kernel: {None: lambda *args, **meta: launched.append(kernel)})
+    monkeypatch.setattr(triton_correlation, "_compiled_keys", set())
+    monkeypatch.setattr(triton_correlation, "COMPILE_THREADS", 4)
+    kernel = triton_correlation._correlation_forward_kernel
+    args, meta, _ = flownetc_forward_launch(torch.bfloat16)
+    for _ in range(2):
+        triton_correlation._launch(kernel, None, *args, **meta)
+    assert compiled == [kernel] and len(launched) == 2
+    wider, _, _ = flownetc_forward_launch(torch.float32)  # another dtype: another tuning key
+    triton_correlation._launch(kernel, None, *wider, **meta)
+    assert compiled == [kernel, kernel]
+    with torch._subclasses.fake_tensor.FakeTensorMode() as mode:  # tracing: wrap_triton only records the launch
+        fake = tuple(mode.from_tensor(a) if isinstance(a, torch.Tensor) else a for a in args[:5]) + args[5:]
+        monkeypatch.setattr(triton_correlation, "_compiled_keys", set())
+        triton_correlation._launch(kernel, None, *fake, **meta)
+    assert len(compiled) == 2 and len(launched) == 4
+    monkeypatch.setattr(triton_correlation, "COMPILE_THREADS", 1)
+    monkeypatch.setattr(triton_correlation, "_compiled_keys", set())
+    triton_correlation._launch(kernel, None, *args, **meta)
+    assert len(compiled) == 2 and len(launched) == 5
+
+
+@pytest.mark.parametrize("value", ["0", "two", "-1"])
+def test_compile_threads_knob_refuses_what_is_not_a_count(value):
+    import os
+    import sys
+    code = ("import distancenet_ops, distancenet_ops._backends as b; "
+            "print(b.get('triton').reason)")
+    out = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True, text=True,
+                         env=dict(os.environ, DISTANCENET_OPS_TRITON_COMPILE_THREADS=value), check=True).stdout
+    assert f"DISTANCENET_OPS_TRITON_COMPILE_THREADS must be a positive integer, got {value!r}" in out

@@ -51,10 +51,12 @@ it (C a runtime unknown) the 16-bit kernels were not pipelined at all (plain 2-b
 copies (the sm_90 cubins of tests/test_correlation_triton_compile.py, compiled without a GPU, show both).
 """
 
+import concurrent.futures
 import contextlib
 import math
 import os
 import re
+import warnings
 
 import torch
 import triton
@@ -142,6 +144,22 @@ _WINDOW_CONFIGS = WINDOW_CANDIDATES if AUTOTUNE else WINDOW_CANDIDATES[:1]
 # "rows" tunes over the one-row tiles and the row tiles together (the interpreter: the row tile alone)
 _ROWS_CONFIGS = (FORWARD_CANDIDATES if AUTOTUNE and not INTERPRETED else []) + (
     ROW_CANDIDATES if AUTOTUNE else ROW_CANDIDATES[:1])
+# Threads that compile an autotuned kernel's candidates for a new tuning key, all at once before the autotuner
+# times them (it compiles each when it first launches it, one after another: 12 candidates of the row tiles took
+# 8.3 s on one core, 4.8 s on two, for sm_90 without a GPU). 1 leaves it to the autotuner.
+_COMPILE_THREADS_KNOB = "DISTANCENET_OPS_TRITON_COMPILE_THREADS"
+
+
+def _compile_threads() -> int:
+    value = os.environ.get(_COMPILE_THREADS_KNOB)
+    if value is None:
+        return min(16, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    if not value.isdigit() or int(value) < 1:
+        raise ValueError(f"{_COMPILE_THREADS_KNOB} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+COMPILE_THREADS = _compile_threads()
 # How the kernels see their tensors (the kernels take any strides; this picks what the wrappers hand them):
 #   "nhwc" (default): the inputs and grad_output in channels-last layout, so that each tile column a kernel loads
 #       is one contiguous run of channels (NCHW rows are read at stride s2, wasting half of every sector, and the
@@ -678,6 +696,41 @@ def _launches(tensor: torch.Tensor) -> bool:
     return not (INTERPRETED and torch._subclasses.fake_tensor.is_fake(tensor))
 
 
+_compiled_keys = set()
+
+
+def _launch(kernel, grid, *args, **meta):
+    """kernel[grid](*args, **meta) through wrap_triton, the candidates of an autotuned kernel compiled first on
+    COMPILE_THREADS threads where this is a tuning key it has not seen (where the eager op launches it: under
+    tracing wrap_triton only records the launch)."""
+    if (COMPILE_THREADS > 1 and not INTERPRETED and isinstance(kernel, triton.runtime.Autotuner)
+            and len(kernel.configs) > 1 and not torch.compiler.is_compiling()
+            and not any(isinstance(a, torch.Tensor) and torch._subclasses.fake_tensor.is_fake(a) for a in args)):
+        named = dict(zip(kernel.arg_names, args), **meta)
+        key = (kernel.base_fn.__name__, id(kernel), *(named.get(name) for name in kernel.keys),
+               *(str(a.dtype) for a in args if isinstance(a, torch.Tensor)))
+        if key not in _compiled_keys:
+            _compiled_keys.add(key)
+            compile_candidates(kernel, grid, args, meta)
+    wrap_triton(kernel)[grid](*args, **meta)
+
+
+def compile_candidates(kernel, grid, args, meta, threads=None):
+    """Compile every candidate of the autotuned `kernel` for these arguments (Triton's AsyncCompileMode over a
+    thread pool: its compiles spend most of their time outside the GIL). A candidate that fails to compile is left
+    to the autotuner, which reports or skips it as it would have; a Triton without AsyncCompileMode, or any other
+    failure here, only costs the time and leaves the compiles to the autotuner, one at a time."""
+    threads = min(threads or COMPILE_THREADS, len(kernel.configs))
+    try:
+        with concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="triton-compile") as pool, \
+                triton.AsyncCompileMode(pool, ignore_errors=True):
+            kernel.warmup(*args, grid=grid, **meta)
+    except Exception as error:  # noqa: BLE001 (any failure here leaves the same work to the autotuner)
+        warnings.warn(f"correlation: compiling the {len(kernel.configs)} candidates of {kernel.base_fn.__name__} on "
+                      f"{threads} threads failed ({type(error).__name__}: {error}); the autotuner compiles them "
+                      f"one at a time", RuntimeWarning, stacklevel=3)
+
+
 def _is_channels_last(tensor: torch.Tensor) -> bool:
     return tensor.is_contiguous(memory_format=torch.channels_last) and not tensor.is_contiguous()
 
@@ -760,11 +813,11 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
             channels, height, width, out_h, out_w, *input1.stride(), *input2.stride(), *target.stride())
     with _device_guard(input1):
         if FORWARD_MODE == "windows" and window_kernel_applies(params):
-            wrap_triton(_correlation_forward_window_kernel)[window_grid](
-                *args, G=step, PRECISION=precision, **geometry)
+            _launch(_correlation_forward_window_kernel, window_grid, *args, G=step, PRECISION=precision,
+                    **geometry)
         else:
             kernel = _correlation_forward_rows_kernel if FORWARD_MODE == "rows" else _correlation_forward_kernel
-            wrap_triton(kernel)[grid](*args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
+            _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
     return target.contiguous() if target is not out else out
 
 
@@ -805,12 +858,12 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
     if not _launches(input1):
         return grad1, grad2
     with _device_guard(input1):
-        wrap_triton(_correlation_grad1_kernel)[grid](
-            grad_output, input2, low2, grad1, scale, channels, height, width, out_h, out_w,
-            *grad_output.stride(), *input2.stride(), *grad1.stride(), PRECISION=precision, **geometry)
-        wrap_triton(_correlation_grad2_kernel)[grid](
-            grad_output, input1, low1, grad2, scale, channels, height, width, out_h, out_w,
-            *grad_output.stride(), *input1.stride(), *grad2.stride(), PRECISION=precision, **geometry)
+        _launch(_correlation_grad1_kernel, grid,
+                grad_output, input2, low2, grad1, scale, channels, height, width, out_h, out_w,
+                *grad_output.stride(), *input2.stride(), *grad1.stride(), PRECISION=precision, **geometry)
+        _launch(_correlation_grad2_kernel, grid,
+                grad_output, input1, low1, grad2, scale, channels, height, width, out_h, out_w,
+                *grad_output.stride(), *input1.stride(), *grad2.stride(), PRECISION=precision, **geometry)
     if LAYOUT == "nhwc-all":
         grad1, grad2 = grad1.contiguous(memory_format=formats[0]), grad2.contiguous(memory_format=formats[1])
     return grad1, grad2

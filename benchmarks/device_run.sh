@@ -48,6 +48,7 @@ if has prebuild; then
       --target "$prebuilt.partial/peer" "$peer" || exit 1
   fi
   rm -rf "$prebuilt" && mv "$prebuilt.partial" "$prebuilt"  # a half-written prebuild is never taken for one
+  rm -rf "$tree"
   du -sh "$prebuilt"; cat "$prebuilt/sources" "$prebuilt/torch"
   exit 0
 fi

@@ -79,13 +79,16 @@ fi
 
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 export MAX_JOBS=16
-if [ "$prebuilt_matches" = 1 ] && cp "$prebuilt"/distancenet_ops/* distancenet_ops/ \
+copied=0
+if [ "$prebuilt_matches" = 1 ] && cp "$prebuilt"/distancenet_ops/* distancenet_ops/ && copied=1 \
     && python3 -c 'import importlib, sys
 sys.exit(0 if importlib.import_module("distancenet_ops.correlation")._has_kernel("CUDA") else 1)'; then
   log "build: the prebuilt extension loads with its CUDA kernels; not rebuilt"
 else
-  log "build"
-  python3 setup.py -q build_ext --inplace > "$OUT/build.log" 2>&1 || { tail -50 "$OUT/build.log"; exit 1; }
+  # a prebuilt copy that did not load is newer than the sources: without --force, setup.py would keep it
+  force=$([ "$copied" = 1 ] && echo --force)
+  log "build${force:+ (the prebuilt extension did not load)}"
+  python3 setup.py -q build_ext --inplace $force > "$OUT/build.log" 2>&1 || { tail -50 "$OUT/build.log"; exit 1; }
   grep -iE "warning|error" "$OUT/build.log" | head -10
 fi
 python3 -m distancenet_ops.info | tee "$OUT/info.txt" | tail -5

@@ -30,10 +30,11 @@ build: $(VENV)/.build-ready
 info: build
 	$(BIN)/python -m distancenet_ops.info
 
-# The Triton interpreter runs on one core: a pytest worker per core (-n auto) halves its suite on a 2-core machine.
+# Most tests, and the Triton interpreter, run on one core: a pytest worker per core (-n auto) halves each suite on a
+# 2-core machine (the CPU suite: 7 min 2 s serial, 3 min 6 s with -n auto).
 test: build
 	$(BIN)/python -m distancenet_ops.info
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n auto tests
 	TRITON_INTERPRET=1 $(BIN)/python -m pytest -q -n auto tests/test_correlation.py tests/test_correlation_triton.py -k triton
 	$(MAKE) cuda-check
 
@@ -50,7 +51,7 @@ CUDA_TREE := build/cuda-check
 $(CUDA_VENV)/.env-ready:
 	$(PYTHON) -m venv $(CUDA_VENV)
 	$(CUDA_VENV)/bin/python -m pip install -q --upgrade pip
-	$(CUDA_VENV)/bin/python -m pip install -q "$(CUDA_TORCH_SPEC)" ninja pybind11 numpy pytest
+	$(CUDA_VENV)/bin/python -m pip install -q "$(CUDA_TORCH_SPEC)" ninja pybind11 numpy pytest pytest-xdist
 	touch $@
 
 # CUDA_CHECK=0 skips it (where the CUDA torch is not on local disk, its environment downloads ~3 GB)
@@ -69,7 +70,7 @@ cuda-check-run: $(CUDA_VENV)/.env-ready $(VENV)/.env-ready
 		$(CURDIR)/$(CUDA_VENV)/bin/python setup.py -q build_ext --inplace
 	cd $(CUDA_TREE) && EXPECT_CUDA_BUILD="$(CUDA_CHECK_ARCHS)" CXX17_TORCH_INCLUDE="$$($(CURDIR)/$(BIN)/python -c \
 		'import torch.utils.cpp_extension as c; print(c.include_paths()[0])')" \
-		$(CURDIR)/$(CUDA_VENV)/bin/python -m pytest -q \
+		$(CURDIR)/$(CUDA_VENV)/bin/python -m pytest -q -n auto \
 		tests/test_cuda_build.py tests/test_info.py tests/test_correlation_cpu.py tests/test_correlation.py
 
 # The extension and the peer built here for the device machine (its Python and torch, sm_90a) into .carry/prebuilt,

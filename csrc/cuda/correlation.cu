@@ -112,6 +112,24 @@ __device__ __forceinline__ float to_float(T v) { return static_cast<float>(v); }
 
 int grid_for(int64_t blocks) { return static_cast<int>(std::min<int64_t>(blocks, INT_MAX)); }
 
+// The tile of grid block `bid` in the tiled kernels' grid order (image b, row class qy mod s2, y tile, middle tile,
+// x tile; x tiles fastest). The middle tiles are displacement rows p in the forward kernels, channel blocks in the
+// channels-last backward.
+struct ClassTile {
+  int64_t b;
+  int qy, yt, mid, xt;
+};
+__device__ __forceinline__ ClassTile class_tile(int64_t bid, int s2, int64_t n_ytiles, int64_t n_mid,
+                                                int64_t n_xtiles) {
+  ClassTile tile;
+  tile.xt = int(bid % n_xtiles); bid /= n_xtiles;
+  tile.mid = int(bid % n_mid); bid /= n_mid;
+  tile.yt = int(bid % n_ytiles); bid /= n_ytiles;
+  tile.qy = int(bid % s2);
+  tile.b = bid / s2;
+  return tile;
+}
+
 // ---- generic path: any k, s1, dtype. One thread per output element; bound by latency, kept for correctness. ----
 
 template <typename scalar_t>
@@ -232,12 +250,7 @@ correlation_forward_k1(const scalar_t* __restrict__ f1, const scalar_t* __restri
   const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
-    int64_t r2 = bid;
-    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
-    const int pt = int(r2 % t.n_ptiles); r2 /= t.n_ptiles;
-    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
-    const int qy = int(r2 % s2);
-    const int64_t b = r2 / s2;
+    const auto [b, qy, yt, pt, xt] = class_tile(bid, s2, t.n_ytiles, t.n_ptiles, t.n_xtiles);
     const int x0 = xt * s2 * t.txn;
     const int p0 = -g.R + pt * t.np;
     const int yb = qy + s2 * yt * t.ny;

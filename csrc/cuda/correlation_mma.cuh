@@ -408,12 +408,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
   }
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
-    int64_t r2 = bid;
-    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
-    const int pt = int(r2 % t.n_ptiles); r2 /= t.n_ptiles;
-    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
-    const int qy = int(r2 % s2);
-    const int64_t b = r2 / s2;
+    const auto [b, qy, yt, pt, xt] = class_tile(bid, s2, t.n_ytiles, t.n_ptiles, t.n_xtiles);
     const int x0 = xt * t.cols;
     const int p0 = -g.R + pt * NP;
     const int yb = qy + s2 * yt * NY;
@@ -919,12 +914,7 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
     reinterpret_cast<uint32_t*>(as)[v] = 0u;  // off-band entries stay zero: the band's place is the same always
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
-    int64_t r2 = bid;
-    const int xt = int(r2 % t.n_xtiles); r2 /= t.n_xtiles;
-    const int ct = int(r2 % t.n_ctiles); r2 /= t.n_ctiles;
-    const int yt = int(r2 % t.n_ytiles); r2 /= t.n_ytiles;
-    const int qy = int(r2 % s2);
-    const int64_t b = r2 / s2;
+    const auto [b, qy, yt, ct, xt] = class_tile(bid, s2, t.n_ytiles, t.n_ctiles, t.n_xtiles);
     const int X0 = xt * t.cols, c0 = ct * CB, yb = qy + s2 * yt * NY;
     // the other input's rows yb + s2*(m - R) inside the image: one contiguous range of m
     int m_lo = 0, m_hi = NY + 2 * g.R - 1;

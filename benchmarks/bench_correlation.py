@@ -17,6 +17,7 @@ spatial-correlation-sampler (the peer) is timed as users call it: unnormalised, 
 import argparse
 import csv
 import datetime
+import io
 import math
 import os
 import statistics
@@ -455,18 +456,41 @@ def git_sha():
         return "unknown"
 
 
+def _rows_under_columns(text, path):
+    """The rows of CSV text as dicts of COLUMNS. A file begun by an older bench has fewer columns in its header;
+    its rows may be in that older form or, appended later under the stale header, in COLUMNS' form."""
+    records = list(csv.reader(io.StringIO(text)))
+    header, body = records[0], records[1:]
+    unknown = set(header) - set(COLUMNS)
+    if unknown:
+        raise ValueError(f"{path}: columns {sorted(unknown)} are not this bench's; write to another --csv")
+    rows = []
+    for number, record in enumerate(body, start=2):
+        names = header if len(record) == len(header) else COLUMNS if len(record) == len(COLUMNS) else None
+        if names is None:
+            raise ValueError(f"{path}, line {number}: {len(record)} fields, expected {len(header)} or {len(COLUMNS)}")
+        rows.append({name: value for name, value in zip(names, record)})
+    return rows
+
+
 def append_csv(path, rows):
-    """Append rows to the CSV, atomically (the old content plus the new rows replace the file in one step)."""
+    """Append rows to the CSV, atomically (the old content plus the new rows replace the file in one step). A file
+    whose header is an older bench's is rewritten under today's columns, its old rows kept (new columns empty)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     old = path.read_text() if path.exists() else ""
+    old_rows = None
+    if old and next(csv.reader(io.StringIO(old))) != COLUMNS:
+        old_rows = _rows_under_columns(old, path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "w", newline="") as f:
-            f.write(old)
             writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            if not old:
+            if old and old_rows is None:
+                f.write(old)
+            else:
                 writer.writeheader()
+                writer.writerows(old_rows or [])
             writer.writerows(rows)
         os.replace(tmp, path)
     except BaseException:

@@ -126,3 +126,42 @@ def test_passes_limit_what_is_timed(tmp_path, monkeypatch):
 def test_passes_refuse_what_cannot_be_timed(bad):
     with pytest.raises(SystemExit):
         bench_correlation.parse_args(["--device", "cpu", "--passes", bad])
+
+
+def _row(**values):
+    return {name: values.get(name, "") for name in bench_correlation.COLUMNS}
+
+
+def test_a_file_begun_by_an_older_bench_is_rewritten_under_todays_columns(tmp_path):
+    # the header before speedup_vs_peer existed, one row of that form, then one appended by a newer bench under
+    # the stale header (one field more): the case of benchmarks/results/correlation_cpu.csv
+    old_columns = [c for c in bench_correlation.COLUMNS if c != "speedup_vs_peer"]
+    path = tmp_path / "rows.csv"
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(old_columns)
+        writer.writerow(["correlation", "torch", "forward"] + [""] * 6 + ["1.00", "old cpu"] + [""] * 4)
+        writer.writerow(["correlation", "cpu", "forward"] + [""] * 6 + ["9.96", "", "newer cpu"] + [""] * 4)
+    bench_correlation.append_csv(path, [_row(op="correlation", backend="cpu", device="today")])
+    with open(path, newline="") as f:
+        assert next(csv.reader(f)) == bench_correlation.COLUMNS
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["backend"], r["speedup_vs_torch"], r["speedup_vs_peer"], r["device"]) for r in rows] == [
+        ("torch", "1.00", "", "old cpu"), ("cpu", "9.96", "", "newer cpu"), ("cpu", "", "", "today")]
+    # a file already in today's form is appended to as it is
+    before = path.read_text()
+    bench_correlation.append_csv(path, [_row(backend="torch")])
+    assert path.read_text().startswith(before) and len(path.read_text().splitlines()) == 5
+
+
+@pytest.mark.parametrize("content,message", [
+    ("op,backend,mystery\ncorrelation,cpu,1\n", "mystery"),
+    ("op,backend\ncorrelation,cpu,1\n", "line 2: 3 fields"),
+])
+def test_a_file_that_is_not_this_benchs_is_refused_and_left_alone(tmp_path, content, message):
+    path = tmp_path / "rows.csv"
+    path.write_text(content)
+    with pytest.raises(ValueError, match=message):
+        bench_correlation.append_csv(path, [_row(backend="cpu")])
+    assert path.read_text() == content and [p.name for p in tmp_path.iterdir()] == ["rows.csv"]

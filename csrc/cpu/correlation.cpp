@@ -257,7 +257,7 @@ struct Avx512 {
 };
 // AVX2's backward tile is 6 columns by 2 channel vectors, not 2 by 4: each vector of the other input that a column
 // loads feeds 12 FMAs instead of 8. The rows a tile sweeps do not fit L1, so those loads come from L2; on a 2-core
-// AMD EPYC (AVX2, 32 KB L1d) the backward took 29.1-31.0 ms instead of 33.9-35.1 (one thread, FlowNetC batch 1,
+// AMD EPYC (AVX2, 32 KB L1d) the backward took 29.1-33.2 ms instead of 33.9-39.6 (one thread, FlowNetC batch 1,
 // the fastest of 9 calls in 5 alternating runs).
 struct Avx2 {
   static constexpr int bytes = 32, forward_xb = 2, backward_xb = 6, backward_cb = 2;

@@ -5,7 +5,9 @@ a GPU). With TRITON_INTERPRET=1 the `triton` backend runs here on the CPU throug
 there, so the largest cases skip it.
 """
 
+import math
 import os
+import random
 
 import pytest
 import torch
@@ -163,6 +165,50 @@ def test_backward_matches_loop(backend, device, config_name, dtype):
         # 16-bit: the gradient is rounded once to the dtype; allow a few ulps of the largest value
         bound = 2e-5 * scale if dtype == torch.float32 else 4 * torch.finfo(dtype).eps * scale
         assert (got.double() - want).abs().max().item() <= bound
+
+
+def random_geometry(index):
+    """Geometry `index` of a fixed random sample: config (k, d, s1, s2, padding), shape and layout, the output never
+    empty. Sizes are small (Triton's interpreter runs them too) but reach past one tile of every backend."""
+    rng = random.Random(index)
+    k = rng.choice([1, 1, 3, 5])
+    d = rng.randint(0, 7)
+    s1, s2 = rng.choice([1, 1, 2, 3]), rng.choice([1, 1, 2, 3, 4])
+    pad = rng.choice([d, 0, rng.randint(0, d + 2)])
+    least = max(1, 2 * (d + (k - 1) // 2) - 2 * pad + 1)  # the smallest size with a non-empty output
+    shape = (rng.randint(1, 2), rng.choice([1, 3, 8, 16, 17, 33]), least + rng.randint(0, 4), least + rng.randint(0, 24))
+    return (k, d, s1, s2, pad), shape, rng.choice(["contiguous", "channels_last", "sliced"])
+
+
+RANDOM_GEOMETRIES = 24
+# the Triton interpreter takes seconds a case and about a minute for the largest: it runs the small ones
+INTERPRETED_WORK = 3600  # k*k*B*C*H*W
+
+
+def interpreted_skip(index):
+    (k, *_), shape, _ = random_geometry(index)
+    return k * k * math.prod(shape) > INTERPRETED_WORK
+
+
+@pytest.mark.parametrize("backend,device", CASES)
+@pytest.mark.parametrize("index", range(RANDOM_GEOMETRIES))
+def test_random_geometries_match_the_loop(backend, device, index):
+    """Forward and both gradients on geometries no one picked, against the float64 loop."""
+    if INTERPRETED and backend == "triton" and device == "cpu" and interpreted_skip(index):
+        pytest.skip(f"the Triton interpreter runs the geometries of at most {INTERPRETED_WORK} k*k*B*C*H*W")
+    config, shape, layout = random_geometry(index)
+    torch.manual_seed(index)
+    input1, input2 = make_inputs(shape, torch.float32, device, layout, requires_grad=True)
+    out = call(backend, input1, input2, config)
+    ref = loop_reference(input1.detach(), input2.detach(), *config)
+    assert out.shape == ref.shape
+    assert (out.double() - ref).abs().max().item() <= 2e-6 * ref.abs().max().item(), (config, shape, layout)
+    grad = torch.randn(out.shape, device=device)
+    got = torch.autograd.grad(out, (input1, input2), grad)
+    want = _reference_grads(input1, input2, config, grad)
+    for name, g, w in zip(("grad1", "grad2"), got, want):
+        assert g.shape == w.shape
+        assert (g.double() - w).abs().max().item() <= 2e-5 * w.abs().max().item(), (name, config, shape, layout)
 
 
 @pytest.mark.parametrize("backend,device", CASES)

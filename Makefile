@@ -64,6 +64,8 @@ cuda-check:
 # CXX17_TORCH_INCLUDE: .venv's torch (before 2.14) headers, for the sources' C++17 front-end check (setup.py builds
 # as C++17 for the torch 2.11 of the device machines, as C++20 for the CUDA torch here).
 cuda-check-run: $(CUDA_VENV)/.env-ready $(VENV)/.env-ready
+	@# an environment made before its suites ran on a worker per core has no pytest-xdist
+	$(CUDA_VENV)/bin/python -c 'import xdist' 2>/dev/null || $(CUDA_VENV)/bin/python -m pip install -q pytest-xdist
 	mkdir -p $(CUDA_TREE)
 	git ls-files -z -co --exclude-standard | tar --null --ignore-failed-read -cf - -T - | tar -xf - -C $(CUDA_TREE)
 	cd $(CUDA_TREE) && DISTANCENET_OPS_FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST="$(CUDA_CHECK_ARCHS)" \

@@ -93,12 +93,15 @@ def parse_args(argv=None):
         parser.error("--device cuda: no CUDA device is visible")
     if args.repeats is not None and args.repeats < 1:
         parser.error(f"--repeats must be positive, got {args.repeats}")
-    if args.passes is not None:
-        unknown = [p for p in args.passes.split(",") if p not in PASSES]
-        if unknown or not args.passes:
+    if args.passes is None:
+        args.passes = [p for p in PASSES if args.device != "cpu" or p != "backward"]
+    else:
+        named = args.passes.split(",")
+        if any(p not in PASSES for p in named):
             parser.error(f"--passes: expected a comma-separated list of {', '.join(PASSES)}, got {args.passes!r}")
-        if args.device == "cpu" and "backward" in args.passes.split(","):
+        if args.device == "cpu" and "backward" in named:
             parser.error("--passes: backward alone is timed on cuda only (on the CPU it is forward+backward)")
+        args.passes = named
     return args
 
 
@@ -516,8 +519,7 @@ def main(argv=None):
     device = args.device
     repeats = args.repeats or (3 if args.quick else 15 if device == "cpu" else 100)
     warmup = 1 if args.quick else 3
-    passes = (args.passes.split(",") if args.passes
-              else [p for p in PASSES if device != "cpu" or p != "backward"])
+    passes = args.passes
     backends = backends_for(args)
     # the baselines (torch, then the peer) first, so that every other row can carry its speedup over them
     backends = sorted(backends, key=lambda name: {"torch": 0, PEER: 1}.get(name, 2))

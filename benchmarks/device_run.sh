@@ -24,6 +24,8 @@ prebuilt=.carry/prebuilt
 sources_hash() { find setup.py csrc -type f -print0 | sort -z | xargs -0 sha256sum | sha256sum | cut -c1-16; }
 # the torch it was built against: version (local part too), CUDA release and C++ ABI
 torch_build() { "$1" -c 'import torch; print(torch.__version__, torch.version.cuda, torch._C._GLIBCXX_USE_CXX11_ABI)'; }
+# spatial-correlation-sampler's sdist, where the call carries one
+peer_sdist() { ls .carry/spatial*correlation*sampler* 2> /dev/null | head -1; }
 
 if has prebuild; then
   py=${PREBUILD_PYTHON:?"must name a python with the device machine's torch and Python release"}
@@ -38,7 +40,7 @@ if has prebuild; then
   cp "$tree"/distancenet_ops/_C*.so "$tree"/distancenet_ops/_build_config.json "$prebuilt.partial/distancenet_ops/"
   sources_hash > "$prebuilt.partial/sources"
   torch_build "$py" > "$prebuilt.partial/torch"
-  peer=$(ls .carry/spatial*correlation*sampler* 2> /dev/null | head -1)
+  peer=$(peer_sdist)
   if [ -n "$peer" ]; then
     log "prebuild: the peer, $peer"
     # torch guesses the toolkit from nvcc's folder, which is wrong where nvcc is a launcher; setup.py's is right
@@ -65,7 +67,7 @@ if [ -f "$prebuilt/sources" ] && [ "$(cat "$prebuilt/sources")" = "$(sources_has
 else
   [ -d "$prebuilt" ] && log "prebuilt: made from other sources or another torch; building here"
 fi
-peer=$(ls .carry/spatial*correlation*sampler* 2> /dev/null | head -1)
+peer=$(peer_sdist)
 peer_dir=/tmp/peer
 if [ "$prebuilt_matches" = 1 ] && [ -d "$prebuilt/peer" ]; then
   peer_dir=$PWD/$prebuilt/peer peer=""

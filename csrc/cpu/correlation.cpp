@@ -23,6 +23,11 @@
 // no output touched the pixel), then runs a micro-kernel that keeps XB X's times CB channel vectors of the gradient
 // in registers and, for each of the D*D displacements, multiplies a broadcast weight into CB vectors of the other
 // input; X's s2 apart share those vectors as in the forward. It is FMA-bound too, at twice the forward's FLOPs.
+// The tiles of one residue class of X mod s2 run one after another (they read overlapping columns of the other
+// input), their sums go to a row buffer, and the gradient row is written from it in runs along X; the other input
+// is packed with an odd number of cache lines a pixel (skewed_stride). Against tiles in X order, each writing its
+// XB columns straight into the gradient, with 16 lines a pixel: one thread, FlowNetC batch 1, a median of 63.3 ms
+// instead of 79.1 ms (2-core AMD EPYC; 67.2 ms with the order and the row buffer alone).
 //
 // ISA: the kernels are written with GCC vector extensions and compiled three times, for AVX-512, AVX2+FMA and the
 // x86-64 baseline (explicit target attributes, chosen at run time with __builtin_cpu_supports), so the binary
@@ -126,9 +131,9 @@ Problem make_problem(const at::Tensor& input1, const at::Tensor& input2, int64_t
 template <class T>
 struct PackedRows {
   const T* data;
-  index_t batch_stride, row_stride, cp, left;
+  index_t batch_stride, row_stride, cp, pixel, left;  // cp channels computed, pixel stride >= cp
   DNO_INLINE const T* at(index_t b, index_t y, index_t x) const {
-    return data + b * batch_stride + y * row_stride + (x + left) * cp;
+    return data + b * batch_stride + y * row_stride + (x + left) * pixel;
   }
 };
 
@@ -138,6 +143,14 @@ index_t padded_channels(index_t channels, at::ScalarType type) {
   return ceil_div(channels, per_line) * per_line;
 }
 
+// An odd number of 64-byte lines per pixel: with an even number, the pixels a backward tile reads (s2 pixels
+// apart) fall into a few sets of the 8-way L1 and evict each other (an 8-way 32 KB L1 has 64 sets of lines; at
+// 1 KB a pixel, pixels 2 apart map to 2 of them).
+index_t skewed_stride(index_t cp, at::ScalarType type) {
+  const index_t per_line = 64 / static_cast<index_t>(at::elementSize(type));
+  return (cp / per_line) % 2 == 0 ? cp + per_line : cp;
+}
+
 // rows[b, y, left + x, c] = input[b, c, y, x] converted to T: the NCHW -> NHWC transpose in 16 x 16 tiles through
 // a buffer, so that both the reads (along x) and the writes (along c) are runs. ATen's strided copy does the same
 // transpose element by element and took a fifth of the forward's time (and more than the kernel on small shapes).
@@ -145,7 +158,7 @@ index_t padded_channels(index_t channels, at::ScalarType type) {
 // than the copy; a profile showed a tenth of a forward's time in memmove at C=64)
 template <class S, class T>
 __attribute__((optimize("no-tree-loop-distribute-patterns")))
-void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_t left, index_t cp) {
+void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_t left, index_t pixel) {
   constexpr index_t kTile = 16;
   const index_t batch = input.size(0), channels = input.size(1), height = input.size(2), width = input.size(3);
   const index_t sb = input.stride(0), sc = input.stride(1), sh = input.stride(2), sw = input.stride(3);
@@ -155,7 +168,7 @@ void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_
     for (index_t task = begin; task < end; ++task) {
       const index_t b = task / height, y = task % height;
       const S* plane = src + b * sb + y * sh;
-      T* out = rows + task * row_stride + left * cp;
+      T* out = rows + task * row_stride + left * pixel;
       for (index_t c0 = 0; c0 < channels; c0 += kTile) {
         const index_t nc = std::min(kTile, channels - c0);
         for (index_t x0 = 0; x0 < width; x0 += kTile) {
@@ -165,8 +178,8 @@ void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_
             for (index_t x = 0; x < nx; ++x) tile[c][x] = static_cast<T>(run[x * sw]);
           }
           for (index_t x = 0; x < nx; ++x) {
-            T* pixel = out + (x0 + x) * cp + c0;
-            for (index_t c = 0; c < nc; ++c) pixel[c] = tile[c][x];
+            T* run = out + (x0 + x) * pixel + c0;
+            for (index_t c = 0; c < nc; ++c) run[c] = tile[c][x];
           }
         }
       }
@@ -175,22 +188,23 @@ void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_
 }
 
 // Columns [lo, hi] of the image must be readable (zero outside [0, W)).
-at::Tensor pack_rows(const at::Tensor& input, at::ScalarType type, index_t lo, index_t hi, index_t cp) {
+// `pixel`: the pixel stride, channels and zeros up to it.
+at::Tensor pack_rows(const at::Tensor& input, at::ScalarType type, index_t lo, index_t hi, index_t pixel) {
   const index_t channels = input.size(1), width = input.size(3);
   const index_t left = std::max<index_t>(0, -lo), right = std::max<index_t>(0, hi - (width - 1));
-  at::Tensor rows = at::empty({input.size(0), input.size(2), left + width + right, cp},
+  at::Tensor rows = at::empty({input.size(0), input.size(2), left + width + right, pixel},
                               input.options().dtype(type));
   if (left > 0) rows.narrow(2, 0, left).zero_();
   if (right > 0) rows.narrow(2, left + width, right).zero_();
   at::Tensor image = rows.narrow(2, left, width);
-  if (cp > channels) image.narrow(3, channels, cp - channels).zero_();
+  if (pixel > channels) image.narrow(3, channels, pixel - channels).zero_();
   if (input.stride(1) == 1 && channels > 1) {  // channels-last already: runs along c on both sides
     image.narrow(3, 0, channels).copy_(input.permute({0, 2, 3, 1}));
   } else if (type == at::kDouble) {
-    transpose_rows<double, double>(input, rows.data_ptr<double>(), rows.stride(1), left, cp);
+    transpose_rows<double, double>(input, rows.data_ptr<double>(), rows.stride(1), left, pixel);
   } else {
     AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(), "correlation_pack_rows", [&] {
-      transpose_rows<scalar_t, float>(input, rows.data_ptr<float>(), rows.stride(1), left, cp);
+      transpose_rows<scalar_t, float>(input, rows.data_ptr<float>(), rows.stride(1), left, pixel);
     });
   }
   return rows;
@@ -315,13 +329,13 @@ template <class V, class T, int XB, int NO>
 DNO_INLINE void forward_chunk(const ForwardArgs<T>& args, const Tap<T>* taps, int n_taps, T* out_rows,
                               index_t o_first, index_t t) {
   const Problem& pb = args.pb;
-  const index_t cp = args.f1.cp, step = pb.s2 * cp, plane = pb.out_h * pb.out_w;
+  const index_t cp = args.f1.cp, pixel = args.f1.pixel, step = pb.s2 * pixel, plane = pb.out_h * pb.out_w;
   T dots[XB * NO];
   for (index_t group = 0; group < pb.out_w; group += t * XB) {
     for (index_t phase = 0; phase < t && group + phase < pb.out_w; ++phase) {
       const index_t xs = group + phase;
-      forward_tile<V, T, XB, NO>(taps, n_taps, xs * pb.s1 * cp, (xs * pb.s1 + (o_first - pb.radius) * pb.s2) * cp,
-                                 step, cp, dots);
+      forward_tile<V, T, XB, NO>(taps, n_taps, xs * pb.s1 * pixel,
+                                 (xs * pb.s1 + (o_first - pb.radius) * pb.s2) * pixel, step, cp, dots);
       for (int m = 0; m < XB && xs + t * m < pb.out_w; ++m) {
         for (int o = 0; o < NO; ++o) out_rows[(o_first + o) * plane + xs + t * m] = dots[m * NO + o] * args.scale;
       }
@@ -415,9 +429,11 @@ DNO_INLINE void gather_column(V (&acc)[XB][CB], const T* f, const T* w, int n, i
   }
 }
 
+// sums[m * sums_step + c], c < CB*L: the tile's column X_m, for the CB channel vectors starting at the shifts.
 template <class V, class T, int XB, int CB>
 DNO_INLINE void gather_tile(const T* const* rows, const T* const* tables, int n_rows, index_t f_shift,
-                            index_t w_shift, index_t side, index_t f_step, index_t w_step, T* result) {
+                            index_t w_shift, index_t side, index_t f_step, index_t w_step, T* sums,
+                            index_t sums_step) {
   constexpr int L = sizeof(V) / sizeof(T);
   V acc[XB][CB];
 #pragma GCC unroll 8
@@ -439,7 +455,7 @@ DNO_INLINE void gather_tile(const T* const* rows, const T* const* tables, int n_
 #pragma GCC unroll 8
   for (int m = 0; m < XB; ++m) {
 #pragma GCC unroll 8
-    for (int cv = 0; cv < CB; ++cv) std::memcpy(result + (m * CB + cv) * L, &acc[m][cv], sizeof(V));
+    for (int cv = 0; cv < CB; ++cv) std::memcpy(sums + m * sums_step + cv * L, &acc[m][cv], sizeof(V));
   }
 }
 
@@ -476,23 +492,21 @@ DNO_INLINE bool gather_weights(const BackwardArgs<T>& args, bool second, index_t
 
 template <class V, class T, int XB, int CB>
 DNO_INLINE void gather_channels(const BackwardArgs<T>& args, const T* const* rows, const T* const* tables,
-                                int n_rows, index_t c0, T* grad_row) {
+                                int n_rows, index_t c0, T* sums, T* grad_row) {
   const Problem& pb = args.pb;
   constexpr int L = sizeof(V) / sizeof(T);
-  const index_t cp = args.f1.cp, side = pb.side, plane = pb.height * pb.width;
-  T result[XB * CB * L];
-  for (index_t group = 0; group < pb.width; group += pb.s2 * XB) {
-    for (index_t phase = 0; phase < pb.s2 && group + phase < pb.width; ++phase) {
-      const index_t xs = group + phase;
-      gather_tile<V, T, XB, CB>(rows, tables, n_rows, xs * cp + c0, xs * side, side, pb.s2 * cp, pb.s2 * side,
-                                result);
-      const index_t c_end = std::min<index_t>(pb.channels, c0 + CB * L);
-      for (int m = 0; m < XB && xs + pb.s2 * m < pb.width; ++m) {
-        for (index_t c = c0; c < c_end; ++c) {
-          grad_row[c * plane + xs + pb.s2 * m] = result[m * CB * L + (c - c0)] * args.scale;
-        }
-      }
+  constexpr index_t chunk = CB * L;  // channels a column of sums holds
+  const index_t pixel = args.f1.pixel, side = pb.side, plane = pb.height * pb.width;
+  // one residue class of columns mod s2 at a time: its tiles, one after another, read overlapping columns
+  for (index_t phase = 0; phase < pb.s2 && phase < pb.width; ++phase) {
+    for (index_t xs = phase; xs < pb.width; xs += pb.s2 * XB) {
+      gather_tile<V, T, XB, CB>(rows, tables, n_rows, xs * pixel + c0, xs * side, side, pb.s2 * pixel,
+                                pb.s2 * side, sums + xs * chunk, pb.s2 * chunk);
     }
+  }
+  const index_t c_end = std::min<index_t>(pb.channels, c0 + chunk);
+  for (index_t c = c0; c < c_end; ++c) {
+    for (index_t x = 0; x < pb.width; ++x) grad_row[c * plane + x] = sums[x * chunk + (c - c0)] * args.scale;
   }
 }
 
@@ -506,6 +520,7 @@ DNO_INLINE void backward_range(const BackwardArgs<T>& args, std::atomic<index_t>
   const index_t side = pb.side, cp = args.f1.cp;
   std::vector<T> table_store(side * args.table_rows * side);
   std::vector<const T*> rows(side), tables(side);
+  std::vector<T> sums(args.table_rows * CB * L);
   for (index_t begin; (begin = next.fetch_add(batch)) < tasks;) {
     for (index_t task = begin; task < std::min(begin + batch, tasks); ++task) {
       const bool second = task >= pb.batch * pb.height;
@@ -531,10 +546,10 @@ DNO_INLINE void backward_range(const BackwardArgs<T>& args, std::atomic<index_t>
       }
       for (index_t c0 = 0; c0 < cp; c0 += CB * L) {
         switch (std::min<index_t>(CB, (cp - c0) / L)) {
-          case 1: gather_channels<V, T, XB, 1>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
-          case 2: gather_channels<V, T, XB, 2>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
-          case 3: gather_channels<V, T, XB, 3>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
-          default: gather_channels<V, T, XB, CB>(args, rows.data(), tables.data(), n_rows, c0, grad_row); break;
+          case 1: gather_channels<V, T, XB, 1>(args, rows.data(), tables.data(), n_rows, c0, sums.data(), grad_row); break;
+          case 2: gather_channels<V, T, XB, 2>(args, rows.data(), tables.data(), n_rows, c0, sums.data(), grad_row); break;
+          case 3: gather_channels<V, T, XB, 3>(args, rows.data(), tables.data(), n_rows, c0, sums.data(), grad_row); break;
+          default: gather_channels<V, T, XB, CB>(args, rows.data(), tables.data(), n_rows, c0, sums.data(), grad_row); break;
         }
       }
     }
@@ -648,8 +663,8 @@ void run_forward(const Problem& pb, const at::Tensor& input1, const at::Tensor& 
   const at::Tensor rows2 = pack_rows(input2, type, lo - reach, hi + reach, cp);
   ForwardArgs<T> args;
   args.pb = pb;
-  args.f1 = PackedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), cp, std::max<index_t>(0, -lo)};
-  args.f2 = PackedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), cp,
+  args.f1 = PackedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), cp, cp, std::max<index_t>(0, -lo)};
+  args.f2 = PackedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), cp, cp,
                           std::max<index_t>(0, reach - lo)};
   args.out = out.data_ptr<T>();
   args.scale = static_cast<T>(1.0 / static_cast<double>(pb.k * pb.k * pb.channels));
@@ -669,12 +684,13 @@ void run_backward(const Problem& pb, const at::Tensor& grad_out, const at::Tenso
   const index_t reach = pb.radius * pb.s2;
   const auto type = compute_type(input1);
   const index_t cp = padded_channels(pb.channels, type);
-  const at::Tensor rows1 = pack_rows(input1, type, -reach, table_rows - 1 + reach, cp);
-  const at::Tensor rows2 = pack_rows(input2, type, -reach, table_rows - 1 + reach, cp);
+  const index_t pixel = skewed_stride(cp, type);
+  const at::Tensor rows1 = pack_rows(input1, type, -reach, table_rows - 1 + reach, pixel);
+  const at::Tensor rows2 = pack_rows(input2, type, -reach, table_rows - 1 + reach, pixel);
   BackwardArgs<T> args;
   args.pb = pb;
-  args.f1 = PackedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), cp, reach};
-  args.f2 = PackedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), cp, reach};
+  args.f1 = PackedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), cp, pixel, reach};
+  args.f2 = PackedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), cp, pixel, reach};
   args.grad_out = grad_out.data_ptr<T>();
   for (int i = 0; i < 4; ++i) args.gs[i] = grad_out.stride(i);
   args.grad1 = grad1.data_ptr<T>();

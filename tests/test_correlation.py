@@ -176,7 +176,8 @@ def random_geometry(index):
     s1, s2 = rng.choice([1, 1, 2, 3]), rng.choice([1, 1, 2, 3, 4])
     pad = rng.choice([d, 0, rng.randint(0, d + 2)])
     least = max(1, 2 * (d + (k - 1) // 2) - 2 * pad + 1)  # the smallest size with a non-empty output
-    shape = (rng.randint(1, 2), rng.choice([1, 3, 8, 16, 17, 33]), least + rng.randint(0, 4), least + rng.randint(0, 24))
+    shape = (rng.randint(1, 2), rng.choice([1, 3, 8, 16, 17, 33]),
+             least + rng.randint(0, 4), least + rng.randint(0, 24))
     return (k, d, s1, s2, pad), shape, rng.choice(["contiguous", "channels_last", "sliced"])
 
 

@@ -137,17 +137,19 @@ struct PackedRows {
   }
 };
 
+// elements of this type in one 64-byte cache line
+index_t line_elements(at::ScalarType type) { return 64 / static_cast<index_t>(at::elementSize(type)); }
+
 // 64 bytes of channels: a whole number of vectors for every ISA below, and aligned rows.
 index_t padded_channels(index_t channels, at::ScalarType type) {
-  const index_t per_line = 64 / static_cast<index_t>(at::elementSize(type));
-  return ceil_div(channels, per_line) * per_line;
+  return ceil_div(channels, line_elements(type)) * line_elements(type);
 }
 
 // An odd number of 64-byte lines per pixel: with an even number, the pixels a backward tile reads (s2 pixels
 // apart) fall into a few sets of the 8-way L1 and evict each other (an 8-way 32 KB L1 has 64 sets of lines; at
 // 1 KB a pixel, pixels 2 apart map to 2 of them).
 index_t skewed_stride(index_t cp, at::ScalarType type) {
-  const index_t per_line = 64 / static_cast<index_t>(at::elementSize(type));
+  const index_t per_line = line_elements(type);
   return (cp / per_line) % 2 == 0 ? cp + per_line : cp;
 }
 
@@ -545,11 +547,13 @@ DNO_INLINE void backward_range(const BackwardArgs<T>& args, std::atomic<index_t>
         continue;
       }
       for (index_t c0 = 0; c0 < cp; c0 += CB * L) {
+        const T* const* row_ptrs = rows.data();
+        const T* const* table_ptrs = tables.data();
         switch (std::min<index_t>(CB, (cp - c0) / L)) {
-          case 1: gather_channels<V, T, XB, 1>(args, rows.data(), tables.data(), n_rows, c0, sums.data(), grad_row); break;
-          case 2: gather_channels<V, T, XB, 2>(args, rows.data(), tables.data(), n_rows, c0, sums.data(), grad_row); break;
-          case 3: gather_channels<V, T, XB, 3>(args, rows.data(), tables.data(), n_rows, c0, sums.data(), grad_row); break;
-          default: gather_channels<V, T, XB, CB>(args, rows.data(), tables.data(), n_rows, c0, sums.data(), grad_row); break;
+          case 1: gather_channels<V, T, XB, 1>(args, row_ptrs, table_ptrs, n_rows, c0, sums.data(), grad_row); break;
+          case 2: gather_channels<V, T, XB, 2>(args, row_ptrs, table_ptrs, n_rows, c0, sums.data(), grad_row); break;
+          case 3: gather_channels<V, T, XB, 3>(args, row_ptrs, table_ptrs, n_rows, c0, sums.data(), grad_row); break;
+          default: gather_channels<V, T, XB, CB>(args, row_ptrs, table_ptrs, n_rows, c0, sums.data(), grad_row); break;
         }
       }
     }

@@ -174,6 +174,24 @@ def test_channels_last_gives_the_same_result():
         torch.testing.assert_close(nhwc(frames), model(frames), rtol=1e-4, atol=1e-5)
 
 
+def test_lstm_runs_in_float32_under_cpu_autocast():
+    """CPU autocast would hand the LSTM to oneDNN in bfloat16, which torch 2.13 lacks on some x86 CPUs: under it,
+    the recurrent part gives exactly its float32 result, from float32 or bfloat16 features, with gradients."""
+    from distancenet.recurrent import TraveledDistanceRNN
+    rnn = TraveledDistanceRNN(24, hidden=16, dropout=0.0).eval()
+    features = torch.randn(3, 9, 24, generator=torch.Generator().manual_seed(0))
+    expected = rnn(features)
+    for dtype in (torch.float32, torch.bfloat16):
+        leaf = features.to(dtype, copy=True).requires_grad_()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            summary = rnn(leaf)
+        assert summary.dtype == torch.float32
+        torch.testing.assert_close(summary, rnn(leaf.detach().float()), rtol=0, atol=0)
+        summary.sum().backward()
+        assert leaf.grad is not None and leaf.grad.dtype == dtype
+    torch.testing.assert_close(rnn(features), expected, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("channels_last", [False, True])
 def test_frozen_prefix_gives_the_result_of_the_trainable_one(channels_last):
     """A frozen conv1..conv3_1 takes the one-pass LeakyReLU + concatenation into conv3_1's input; the same weights

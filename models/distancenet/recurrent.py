@@ -32,7 +32,14 @@ class TraveledDistanceRNN(nn.Module):
         self.out_features = hidden * (2 if bidirectional else 1)
 
     def forward(self, sequence: torch.Tensor) -> torch.Tensor:
-        outputs, (h_n, _) = self.lstm(sequence)
+        if sequence.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            # CPU autocast hands nn.LSTM to oneDNN in bfloat16, and torch 2.13's oneDNN has no such primitive on
+            # some x86 CPUs ("could not create a primitive descriptor for the LSTM forward propagation
+            # primitive"). The LSTM is a small part of a step, so on the CPU it always runs in float32.
+            with torch.autocast("cpu", enabled=False):
+                outputs, (h_n, _) = self.lstm(sequence.float())
+        else:
+            outputs, (h_n, _) = self.lstm(sequence)
         if self.readout == "last":
             summary = outputs[:, -1]
         else:

@@ -24,10 +24,10 @@
 // in registers and, for each of the D*D displacements, multiplies a broadcast weight into CB vectors of the other
 // input; X's s2 apart share those vectors as in the forward. It is FMA-bound too, at twice the forward's FLOPs.
 // The tiles of one residue class of X mod s2 run one after another (they read overlapping columns of the other
-// input), their sums go to a row buffer, and the gradient row is written from it in runs along X; the other input
-// is packed with an odd number of cache lines a pixel (skewed_stride). Against tiles in X order, each writing its
-// XB columns straight into the gradient, with 16 lines a pixel: one thread, FlowNetC batch 1, a median of 63.3 ms
-// instead of 79.1 ms (2-core AMD EPYC; 67.2 ms with the order and the row buffer alone).
+// input), their sums go to a row buffer, and the gradient row is written from it in runs along X. Against tiles in
+// X order, each writing its XB columns straight into the gradient: one thread, FlowNetC batch 1, a median of 67.2
+// ms instead of 79.1 (2-core AMD EPYC). The inputs are packed for the backward by channel chunk and column class
+// (ChunkedRows), so that a tile reads runs of consecutive lines.
 //
 // ISA: the kernels are written with GCC vector extensions and compiled three times, for AVX-512, AVX2+FMA and the
 // x86-64 baseline (explicit target attributes, chosen at run time with __builtin_cpu_supports), so the binary
@@ -42,6 +42,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <numeric>
 #include <string>
 #include <utility>
 #include <vector>
@@ -145,22 +146,16 @@ index_t padded_channels(index_t channels, at::ScalarType type) {
   return ceil_div(channels, line_elements(type)) * line_elements(type);
 }
 
-// An odd number of 64-byte lines per pixel: with an even number, the pixels a backward tile reads (s2 pixels
-// apart) fall into a few sets of the 8-way L1 and evict each other (an 8-way 32 KB L1 has 64 sets of lines; at
-// 1 KB a pixel, pixels 2 apart map to 2 of them).
-index_t skewed_stride(index_t cp, at::ScalarType type) {
-  const index_t per_line = line_elements(type);
-  return (cp / per_line) % 2 == 0 ? cp + per_line : cp;
-}
-
-// rows[b, y, left + x, c] = input[b, c, y, x] converted to T: the NCHW -> NHWC transpose in 16 x 16 tiles through
-// a buffer, so that both the reads (along x) and the writes (along c) are runs. ATen's strided copy does the same
+// rows[b, y][pixel_at(x, c)] = input[b, c, y, x] converted to T, for c in runs of channel_tile (<= 16) that
+// pixel_at keeps contiguous: the NCHW -> NHWC transpose in 16 x 16 tiles through a buffer, so that both the reads
+// (along x) and the writes (along c) are runs. ATen's strided copy does the same
 // transpose element by element and took a fifth of the forward's time (and more than the kernel on small shapes).
 // (no-tree-loop-distribute-patterns: GCC would turn each 16-element run copy into a memmove call, which costs more
 // than the copy; a profile showed a tenth of a forward's time in memmove at C=64)
-template <class S, class T>
+template <class S, class T, class PixelAt>
 __attribute__((optimize("no-tree-loop-distribute-patterns")))
-void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_t left, index_t pixel) {
+void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, const PixelAt& pixel_at,
+                    index_t channel_tile, bool clear_rows) {
   constexpr index_t kTile = 16;
   const index_t batch = input.size(0), channels = input.size(1), height = input.size(2), width = input.size(3);
   const index_t sb = input.stride(0), sc = input.stride(1), sh = input.stride(2), sw = input.stride(3);
@@ -170,9 +165,11 @@ void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_
     for (index_t task = begin; task < end; ++task) {
       const index_t b = task / height, y = task % height;
       const S* plane = src + b * sb + y * sh;
-      T* out = rows + task * row_stride + left * pixel;
-      for (index_t c0 = 0; c0 < channels; c0 += kTile) {
-        const index_t nc = std::min(kTile, channels - c0);
+      T* out = rows + task * row_stride;
+      // zeroing a row just before filling it keeps the row in cache for both passes
+      if (clear_rows) std::fill(out, out + row_stride, T(0));
+      for (index_t c0 = 0; c0 < channels; c0 += channel_tile) {
+        const index_t nc = std::min(channel_tile, channels - c0);
         for (index_t x0 = 0; x0 < width; x0 += kTile) {
           const index_t nx = std::min(kTile, width - x0);
           for (index_t c = 0; c < nc; ++c) {
@@ -180,13 +177,27 @@ void transpose_rows(const at::Tensor& input, T* rows, index_t row_stride, index_
             for (index_t x = 0; x < nx; ++x) tile[c][x] = static_cast<T>(run[x * sw]);
           }
           for (index_t x = 0; x < nx; ++x) {
-            T* run = out + (x0 + x) * pixel + c0;
+            T* run = out + pixel_at(x0 + x, c0);
             for (index_t c = 0; c < nc; ++c) run[c] = tile[c][x];
           }
         }
       }
     }
   });
+}
+
+template <class PixelAt>
+void transpose_into(const at::Tensor& input, at::ScalarType type, at::Tensor& rows, const PixelAt& pixel_at,
+                    index_t channel_tile = 16, bool clear_rows = false) {
+  if (type == at::kDouble) {
+    transpose_rows<double, double>(input, rows.data_ptr<double>(), rows.stride(1), pixel_at, channel_tile,
+                                   clear_rows);
+  } else {
+    AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(), "correlation_pack_rows", [&] {
+      transpose_rows<scalar_t, float>(input, rows.data_ptr<float>(), rows.stride(1), pixel_at, channel_tile,
+                                      clear_rows);
+    });
+  }
 }
 
 // Columns [lo, hi] of the image must be readable (zero outside [0, W)).
@@ -202,13 +213,40 @@ at::Tensor pack_rows(const at::Tensor& input, at::ScalarType type, index_t lo, i
   if (pixel > channels) image.narrow(3, channels, pixel - channels).zero_();
   if (input.stride(1) == 1 && channels > 1) {  // channels-last already: runs along c on both sides
     image.narrow(3, 0, channels).copy_(input.permute({0, 2, 3, 1}));
-  } else if (type == at::kDouble) {
-    transpose_rows<double, double>(input, rows.data_ptr<double>(), rows.stride(1), left, pixel);
   } else {
-    AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(), "correlation_pack_rows", [&] {
-      transpose_rows<scalar_t, float>(input, rows.data_ptr<float>(), rows.stride(1), left, pixel);
-    });
+    transpose_into(input, type, rows, [&](index_t x, index_t c0) { return (x + left) * pixel + c0; });
   }
+  return rows;
+}
+
+// The backward's layout of an input, per (b, y): the channels in chunks of `chunk` (a tile's channel vectors; the
+// last chunk narrower), and within a chunk the columns u = x + left by residue class mod s2: u = s2*j + phase at
+// slot phase*per_phase + j. A tile's sweep over its columns (s2 apart) then reads one run of consecutive lines per
+// row instead of one line every s2 pixels of all the channels: one thread, FlowNetC batch 1, a median of 50.4 ms
+// instead of 59.9 (2-core AMD EPYC, 6 alternating runs). Skewing the row stride off a multiple of 64 lines, against
+// L1 set conflicts between rows, made no difference.
+template <class T>
+struct ChunkedRows {
+  const T* data;
+  index_t batch_stride, row_stride, cp, chunk, per_phase, slots;  // slots = s2 * per_phase columns per chunk
+  DNO_INLINE const T* row(index_t b, index_t y) const { return data + b * batch_stride + y * row_stride; }
+  DNO_INLINE index_t width(index_t c0) const { return std::min(chunk, cp - c0); }
+  // offset of column u of the chunk starting at channel c0
+  DNO_INLINE index_t at(index_t c0, index_t u, index_t s2) const {
+    return c0 * slots + ((u % s2) * per_phase + u / s2) * width(c0);
+  }
+};
+
+at::Tensor pack_chunks(const at::Tensor& input, at::ScalarType type, index_t left, index_t columns, index_t cp,
+                       index_t chunk, index_t s2, index_t& per_phase) {
+  per_phase = ceil_div(columns, s2);
+  const index_t slots = s2 * per_phase;
+  at::Tensor rows = at::empty({input.size(0), input.size(2), cp * slots}, input.options().dtype(type));
+  const ChunkedRows<char> layout{nullptr, 0, 0, cp, chunk, per_phase, slots};  // for its offsets alone
+  // the zeros: the columns outside the image and the channels from C up to cp
+  transpose_into(input, type, rows, [&](index_t x, index_t c0) {
+    return layout.at(c0 - c0 % chunk, x + left, s2) + c0 % chunk;
+  }, std::gcd<index_t>(16, chunk), /*clear_rows=*/true);  // runs that never cross a chunk
   return rows;
 }
 
@@ -404,7 +442,7 @@ DNO_INLINE void forward_range(const ForwardArgs<T>& args, std::atomic<index_t>& 
 template <class T>
 struct BackwardArgs {
   Problem pb;
-  PackedRows<T> f1, f2;
+  ChunkedRows<T> f1, f2;
   const T* grad_out;  // (B, D*D, Ho, Wo) with strides gs
   index_t gs[4];
   T* grad1;  // (B, C, H, W) contiguous
@@ -498,11 +536,12 @@ DNO_INLINE void gather_channels(const BackwardArgs<T>& args, const T* const* row
   const Problem& pb = args.pb;
   constexpr int L = sizeof(V) / sizeof(T);
   constexpr index_t chunk = CB * L;  // channels a column of sums holds
-  const index_t pixel = args.f1.pixel, side = pb.side, plane = pb.height * pb.width;
+  const index_t side = pb.side, plane = pb.height * pb.width;
+  const ChunkedRows<T>& layout = args.f1;
   // one residue class of columns mod s2 at a time: its tiles, one after another, read overlapping columns
   for (index_t phase = 0; phase < pb.s2 && phase < pb.width; ++phase) {
     for (index_t xs = phase; xs < pb.width; xs += pb.s2 * XB) {
-      gather_tile<V, T, XB, CB>(rows, tables, n_rows, xs * pixel + c0, xs * side, side, pb.s2 * pixel,
+      gather_tile<V, T, XB, CB>(rows, tables, n_rows, layout.at(c0, xs, pb.s2), xs * side, side, chunk,
                                 pb.s2 * side, sums + xs * chunk, pb.s2 * chunk);
     }
   }
@@ -527,7 +566,7 @@ DNO_INLINE void backward_range(const BackwardArgs<T>& args, std::atomic<index_t>
     for (index_t task = begin; task < std::min(begin + batch, tasks); ++task) {
       const bool second = task >= pb.batch * pb.height;
       const index_t b = (task / pb.height) % pb.batch, y_grad = task % pb.height;
-      const PackedRows<T>& other = second ? args.f1 : args.f2;
+      const ChunkedRows<T>& other = second ? args.f1 : args.f2;
       T* grad_row = (second ? args.grad2 : args.grad1) + b * pb.channels * pb.height * pb.width + y_grad * pb.width;
       int n_rows = 0;
       for (index_t pi = 0; pi < side; ++pi) {
@@ -536,7 +575,7 @@ DNO_INLINE void backward_range(const BackwardArgs<T>& args, std::atomic<index_t>
         if (y_other < 0 || y_other >= pb.height) continue;
         T* table = table_store.data() + n_rows * args.table_rows * side;
         if (!gather_weights(args, second, b, second ? y_other : y_grad, pi, table)) continue;
-        rows[n_rows] = other.at(b, y_other, -pb.radius * pb.s2);
+        rows[n_rows] = other.row(b, y_other);
         tables[n_rows] = table;
         ++n_rows;
       }
@@ -636,6 +675,14 @@ int backward_xb(Level level) {
                                                                                : Baseline::backward_xb;
 }
 
+// channels a backward tile holds: its channel vectors times the lanes of one
+index_t backward_chunk(Level level, at::ScalarType type) {
+  const index_t element = static_cast<index_t>(at::elementSize(type));
+  return level == Level::kAvx512 ? Avx512::backward_cb * Avx512::bytes / element
+       : level == Level::kAvx2   ? Avx2::backward_cb * Avx2::bytes / element
+                                 : Baseline::backward_cb * Baseline::bytes / element;
+}
+
 at::ScalarType compute_type(const at::Tensor& input) {
   return input.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
 }
@@ -688,13 +735,16 @@ void run_backward(const Problem& pb, const at::Tensor& grad_out, const at::Tenso
   const index_t reach = pb.radius * pb.s2;
   const auto type = compute_type(input1);
   const index_t cp = padded_channels(pb.channels, type);
-  const index_t pixel = skewed_stride(cp, type);
-  const at::Tensor rows1 = pack_rows(input1, type, -reach, table_rows - 1 + reach, pixel);
-  const at::Tensor rows2 = pack_rows(input2, type, -reach, table_rows - 1 + reach, pixel);
+  const index_t chunk = backward_chunk(level, type), columns = table_rows + 2 * reach;
+  index_t per_phase = 0;
+  const at::Tensor rows1 = pack_chunks(input1, type, reach, columns, cp, chunk, pb.s2, per_phase);
+  const at::Tensor rows2 = pack_chunks(input2, type, reach, columns, cp, chunk, pb.s2, per_phase);
   BackwardArgs<T> args;
   args.pb = pb;
-  args.f1 = PackedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), cp, pixel, reach};
-  args.f2 = PackedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), cp, pixel, reach};
+  args.f1 = ChunkedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), cp, chunk, per_phase,
+                           pb.s2 * per_phase};
+  args.f2 = ChunkedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), cp, chunk, per_phase,
+                           pb.s2 * per_phase};
   args.grad_out = grad_out.data_ptr<T>();
   for (int i = 0; i < 4; ++i) args.gs[i] = grad_out.stride(i);
   args.grad1 = grad1.data_ptr<T>();

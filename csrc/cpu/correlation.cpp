@@ -148,8 +148,8 @@ index_t padded_channels(index_t channels, at::ScalarType type) {
 
 // rows[b, y][pixel_at(x, c)] = input[b, c, y, x] converted to T, for c in runs of channel_tile (<= 16) that
 // pixel_at keeps contiguous: the NCHW -> NHWC transpose in 16 x 16 tiles through a buffer, so that both the reads
-// (along x) and the writes (along c) are runs. ATen's strided copy does the same
-// transpose element by element and took a fifth of the forward's time (and more than the kernel on small shapes).
+// (along x) and the writes (along c) are runs. ATen's strided copy does the same transpose element by element and
+// took a fifth of the forward's time (and more than the kernel on small shapes).
 // (no-tree-loop-distribute-patterns: GCC would turn each 16-element run copy into a memmove call, which costs more
 // than the copy; a profile showed a tenth of a forward's time in memmove at C=64)
 template <class S, class T, class PixelAt>
@@ -225,27 +225,30 @@ at::Tensor pack_rows(const at::Tensor& input, at::ScalarType type, index_t lo, i
 // row instead of one line every s2 pixels of all the channels: one thread, FlowNetC batch 1, a median of 50.4 ms
 // instead of 59.9 (2-core AMD EPYC, 6 alternating runs). Skewing the row stride off a multiple of 64 lines, against
 // L1 set conflicts between rows, made no difference.
-template <class T>
-struct ChunkedRows {
-  const T* data;
-  index_t batch_stride, row_stride, cp, chunk, per_phase, slots;  // slots = s2 * per_phase columns per chunk
-  DNO_INLINE const T* row(index_t b, index_t y) const { return data + b * batch_stride + y * row_stride; }
+struct ChunkLayout {
+  index_t cp, chunk, s2, per_phase;  // cp channels; the columns in s2 classes of per_phase slots
+  index_t row_elements() const { return cp * s2 * per_phase; }
   DNO_INLINE index_t width(index_t c0) const { return std::min(chunk, cp - c0); }
-  // offset of column u of the chunk starting at channel c0
-  DNO_INLINE index_t at(index_t c0, index_t u, index_t s2) const {
-    return c0 * slots + ((u % s2) * per_phase + u / s2) * width(c0);
+  // offset in a row of column u of the chunk that starts at channel c0
+  DNO_INLINE index_t at(index_t c0, index_t u) const {
+    return c0 * s2 * per_phase + ((u % s2) * per_phase + u / s2) * width(c0);
   }
 };
 
-at::Tensor pack_chunks(const at::Tensor& input, at::ScalarType type, index_t left, index_t columns, index_t cp,
-                       index_t chunk, index_t s2, index_t& per_phase) {
-  per_phase = ceil_div(columns, s2);
-  const index_t slots = s2 * per_phase;
-  at::Tensor rows = at::empty({input.size(0), input.size(2), cp * slots}, input.options().dtype(type));
-  const ChunkedRows<char> layout{nullptr, 0, 0, cp, chunk, per_phase, slots};  // for its offsets alone
-  // the zeros: the columns outside the image and the channels from C up to cp
+template <class T>
+struct ChunkedRows {
+  const T* data;
+  index_t batch_stride, row_stride;
+  ChunkLayout layout;
+  DNO_INLINE const T* row(index_t b, index_t y) const { return data + b * batch_stride + y * row_stride; }
+};
+
+// Column u = x + left; zero outside the image and in the channels from C up to cp.
+at::Tensor pack_chunks(const at::Tensor& input, at::ScalarType type, index_t left, const ChunkLayout& layout) {
+  at::Tensor rows = at::empty({input.size(0), input.size(2), layout.row_elements()}, input.options().dtype(type));
+  const index_t chunk = layout.chunk;
   transpose_into(input, type, rows, [&](index_t x, index_t c0) {
-    return layout.at(c0 - c0 % chunk, x + left, s2) + c0 % chunk;
+    return layout.at(c0 - c0 % chunk, x + left) + c0 % chunk;
   }, std::gcd<index_t>(16, chunk), /*clear_rows=*/true);  // runs that never cross a chunk
   return rows;
 }
@@ -537,11 +540,11 @@ DNO_INLINE void gather_channels(const BackwardArgs<T>& args, const T* const* row
   constexpr int L = sizeof(V) / sizeof(T);
   constexpr index_t chunk = CB * L;  // channels a column of sums holds
   const index_t side = pb.side, plane = pb.height * pb.width;
-  const ChunkedRows<T>& layout = args.f1;
+  const ChunkLayout& layout = args.f1.layout;
   // one residue class of columns mod s2 at a time: its tiles, one after another, read overlapping columns
   for (index_t phase = 0; phase < pb.s2 && phase < pb.width; ++phase) {
     for (index_t xs = phase; xs < pb.width; xs += pb.s2 * XB) {
-      gather_tile<V, T, XB, CB>(rows, tables, n_rows, layout.at(c0, xs, pb.s2), xs * side, side, chunk,
+      gather_tile<V, T, XB, CB>(rows, tables, n_rows, layout.at(c0, xs), xs * side, side, chunk,
                                 pb.s2 * side, sums + xs * chunk, pb.s2 * chunk);
     }
   }
@@ -558,7 +561,7 @@ DNO_INLINE void backward_range(const BackwardArgs<T>& args, std::atomic<index_t>
   using V = typename VecOf<T, Isa::bytes>::type;
   constexpr int L = Isa::bytes / sizeof(T), XB = Isa::backward_xb, CB = Isa::backward_cb;
   const Problem& pb = args.pb;
-  const index_t side = pb.side, cp = args.f1.cp;
+  const index_t side = pb.side, cp = args.f1.layout.cp;
   std::vector<T> table_store(side * args.table_rows * side);
   std::vector<const T*> rows(side), tables(side);
   std::vector<T> sums(args.table_rows * CB * L);
@@ -735,16 +738,13 @@ void run_backward(const Problem& pb, const at::Tensor& grad_out, const at::Tenso
   const index_t reach = pb.radius * pb.s2;
   const auto type = compute_type(input1);
   const index_t cp = padded_channels(pb.channels, type);
-  const index_t chunk = backward_chunk(level, type), columns = table_rows + 2 * reach;
-  index_t per_phase = 0;
-  const at::Tensor rows1 = pack_chunks(input1, type, reach, columns, cp, chunk, pb.s2, per_phase);
-  const at::Tensor rows2 = pack_chunks(input2, type, reach, columns, cp, chunk, pb.s2, per_phase);
+  const ChunkLayout layout{cp, backward_chunk(level, type), pb.s2, ceil_div(table_rows + 2 * reach, pb.s2)};
+  const at::Tensor rows1 = pack_chunks(input1, type, reach, layout);
+  const at::Tensor rows2 = pack_chunks(input2, type, reach, layout);
   BackwardArgs<T> args;
   args.pb = pb;
-  args.f1 = ChunkedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), cp, chunk, per_phase,
-                           pb.s2 * per_phase};
-  args.f2 = ChunkedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), cp, chunk, per_phase,
-                           pb.s2 * per_phase};
+  args.f1 = ChunkedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), layout};
+  args.f2 = ChunkedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), layout};
   args.grad_out = grad_out.data_ptr<T>();
   for (int i = 0; i < 4; ++i) args.gs[i] = grad_out.stride(i);
   args.grad1 = grad1.data_ptr<T>();

@@ -132,9 +132,9 @@ Problem make_problem(const at::Tensor& input1, const at::Tensor& input2, int64_t
 template <class T>
 struct PackedRows {
   const T* data;
-  index_t batch_stride, row_stride, cp, pixel, left;  // cp channels computed, pixel stride >= cp
+  index_t batch_stride, row_stride, cp, left;
   DNO_INLINE const T* at(index_t b, index_t y, index_t x) const {
-    return data + b * batch_stride + y * row_stride + (x + left) * pixel;
+    return data + b * batch_stride + y * row_stride + (x + left) * cp;
   }
 };
 
@@ -201,20 +201,19 @@ void transpose_into(const at::Tensor& input, at::ScalarType type, at::Tensor& ro
 }
 
 // Columns [lo, hi] of the image must be readable (zero outside [0, W)).
-// `pixel`: the pixel stride, channels and zeros up to it.
-at::Tensor pack_rows(const at::Tensor& input, at::ScalarType type, index_t lo, index_t hi, index_t pixel) {
+at::Tensor pack_rows(const at::Tensor& input, at::ScalarType type, index_t lo, index_t hi, index_t cp) {
   const index_t channels = input.size(1), width = input.size(3);
   const index_t left = std::max<index_t>(0, -lo), right = std::max<index_t>(0, hi - (width - 1));
-  at::Tensor rows = at::empty({input.size(0), input.size(2), left + width + right, pixel},
+  at::Tensor rows = at::empty({input.size(0), input.size(2), left + width + right, cp},
                               input.options().dtype(type));
   if (left > 0) rows.narrow(2, 0, left).zero_();
   if (right > 0) rows.narrow(2, left + width, right).zero_();
   at::Tensor image = rows.narrow(2, left, width);
-  if (pixel > channels) image.narrow(3, channels, pixel - channels).zero_();
+  if (cp > channels) image.narrow(3, channels, cp - channels).zero_();
   if (input.stride(1) == 1 && channels > 1) {  // channels-last already: runs along c on both sides
     image.narrow(3, 0, channels).copy_(input.permute({0, 2, 3, 1}));
   } else {
-    transpose_into(input, type, rows, [&](index_t x, index_t c0) { return (x + left) * pixel + c0; });
+    transpose_into(input, type, rows, [&](index_t x, index_t c0) { return (x + left) * cp + c0; });
   }
   return rows;
 }
@@ -236,10 +235,9 @@ struct ChunkLayout {
 };
 
 template <class T>
-struct ChunkedRows {
+struct ChunkedRows {  // the rows of one input in a ChunkLayout
   const T* data;
   index_t batch_stride, row_stride;
-  ChunkLayout layout;
   DNO_INLINE const T* row(index_t b, index_t y) const { return data + b * batch_stride + y * row_stride; }
 };
 
@@ -372,13 +370,13 @@ template <class V, class T, int XB, int NO>
 DNO_INLINE void forward_chunk(const ForwardArgs<T>& args, const Tap<T>* taps, int n_taps, T* out_rows,
                               index_t o_first, index_t t) {
   const Problem& pb = args.pb;
-  const index_t cp = args.f1.cp, pixel = args.f1.pixel, step = pb.s2 * pixel, plane = pb.out_h * pb.out_w;
+  const index_t cp = args.f1.cp, step = pb.s2 * cp, plane = pb.out_h * pb.out_w;
   T dots[XB * NO];
   for (index_t group = 0; group < pb.out_w; group += t * XB) {
     for (index_t phase = 0; phase < t && group + phase < pb.out_w; ++phase) {
       const index_t xs = group + phase;
-      forward_tile<V, T, XB, NO>(taps, n_taps, xs * pb.s1 * pixel,
-                                 (xs * pb.s1 + (o_first - pb.radius) * pb.s2) * pixel, step, cp, dots);
+      forward_tile<V, T, XB, NO>(taps, n_taps, xs * pb.s1 * cp, (xs * pb.s1 + (o_first - pb.radius) * pb.s2) * cp,
+                                 step, cp, dots);
       for (int m = 0; m < XB && xs + t * m < pb.out_w; ++m) {
         for (int o = 0; o < NO; ++o) out_rows[(o_first + o) * plane + xs + t * m] = dots[m * NO + o] * args.scale;
       }
@@ -445,6 +443,7 @@ DNO_INLINE void forward_range(const ForwardArgs<T>& args, std::atomic<index_t>& 
 template <class T>
 struct BackwardArgs {
   Problem pb;
+  ChunkLayout layout;  // of both inputs' rows
   ChunkedRows<T> f1, f2;
   const T* grad_out;  // (B, D*D, Ho, Wo) with strides gs
   index_t gs[4];
@@ -540,7 +539,7 @@ DNO_INLINE void gather_channels(const BackwardArgs<T>& args, const T* const* row
   constexpr int L = sizeof(V) / sizeof(T);
   constexpr index_t chunk = CB * L;  // channels a column of sums holds
   const index_t side = pb.side, plane = pb.height * pb.width;
-  const ChunkLayout& layout = args.f1.layout;
+  const ChunkLayout& layout = args.layout;
   // one residue class of columns mod s2 at a time: its tiles, one after another, read overlapping columns
   for (index_t phase = 0; phase < pb.s2 && phase < pb.width; ++phase) {
     for (index_t xs = phase; xs < pb.width; xs += pb.s2 * XB) {
@@ -561,7 +560,7 @@ DNO_INLINE void backward_range(const BackwardArgs<T>& args, std::atomic<index_t>
   using V = typename VecOf<T, Isa::bytes>::type;
   constexpr int L = Isa::bytes / sizeof(T), XB = Isa::backward_xb, CB = Isa::backward_cb;
   const Problem& pb = args.pb;
-  const index_t side = pb.side, cp = args.f1.layout.cp;
+  const index_t side = pb.side, cp = args.layout.cp;
   std::vector<T> table_store(side * args.table_rows * side);
   std::vector<const T*> rows(side), tables(side);
   std::vector<T> sums(args.table_rows * CB * L);
@@ -717,8 +716,8 @@ void run_forward(const Problem& pb, const at::Tensor& input1, const at::Tensor& 
   const at::Tensor rows2 = pack_rows(input2, type, lo - reach, hi + reach, cp);
   ForwardArgs<T> args;
   args.pb = pb;
-  args.f1 = PackedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), cp, cp, std::max<index_t>(0, -lo)};
-  args.f2 = PackedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), cp, cp,
+  args.f1 = PackedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), cp, std::max<index_t>(0, -lo)};
+  args.f2 = PackedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), cp,
                           std::max<index_t>(0, reach - lo)};
   args.out = out.data_ptr<T>();
   args.scale = static_cast<T>(1.0 / static_cast<double>(pb.k * pb.k * pb.channels));
@@ -743,8 +742,9 @@ void run_backward(const Problem& pb, const at::Tensor& grad_out, const at::Tenso
   const at::Tensor rows2 = pack_chunks(input2, type, reach, layout);
   BackwardArgs<T> args;
   args.pb = pb;
-  args.f1 = ChunkedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1), layout};
-  args.f2 = ChunkedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1), layout};
+  args.layout = layout;
+  args.f1 = ChunkedRows<T>{rows1.data_ptr<T>(), rows1.stride(0), rows1.stride(1)};
+  args.f2 = ChunkedRows<T>{rows2.data_ptr<T>(), rows2.stride(0), rows2.stride(1)};
   args.grad_out = grad_out.data_ptr<T>();
   for (int i = 0; i < 4; ++i) args.gs[i] = grad_out.stride(i);
   args.grad1 = grad1.data_ptr<T>();

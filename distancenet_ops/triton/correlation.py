@@ -96,6 +96,10 @@ GPU_ROW_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 8, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
     triton.Config({"BLOCK_X": 32, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+    # 128 x 128 GEMMs: BLOCK_Y = 8 loads 28 f2 rows per window chunk for 8 output rows (3.5 row loads per output
+    # row at BLOCK_Y = 4 and 1: 6 and 21), at 4 groups of 8 rows q for 3 (87.5 % of the q x k pairs in the band)
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 8, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 64}, num_warps=8, num_stages=3),
 ]
 GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),

@@ -80,8 +80,8 @@ def parse_args(argv=None):
                         "forward tile and the 64-channel two-row backward tile: the earlier defaults), cuda[fwd2x2] "
                         "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers), "
                         "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), "
-                        "cuda[f32mask] (the default split, named), cuda[tma] (the forward's stages copied by the "
-                        "sm_90 tensor copy engine, not cp.async), cuda[cpasync] (the default copies, named)")
+                        "cuda[f32mask] (the default split, named), cuda[cpasync] (the forward's stages copied by "
+                        "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named)")
     parser.add_argument("--passes", default=None,
                         help="comma-separated, of " + ", ".join(PASSES) + " (default: all three on cuda; forward "
                         "and forward+backward on cpu, where backward alone is not timed). A forward-only run "
@@ -210,7 +210,7 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = part[3:]
             elif part in ("tiled", "aten"):  # tiled: the default, named so that earlier runs' commands still run
                 os.environ["DISTANCENET_OPS_CUDA_TRANSPOSE"] = part
-            elif part in ("tma", "cpasync"):  # the forward's stage copies (cp.async: the default)
+            elif part in ("tma", "cpasync"):  # the forward's stage copies (tma: the default on sm_90)
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_COPY"] = "cp.async" if part == "cpasync" else part
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "

@@ -2,12 +2,12 @@
 # One call on the GPU machine: build the extension, build the peer (spatial-correlation-sampler, from a carried
 # sdist in .carry/) alongside, run the correlation tests on the GPU, and time every backend side by side (tests
 # first: a call cut short by its limit has checked correctness before it timed anything).
-# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [train] [ddp] [ncu]
+# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [overhead] [train] [ddp] [ncu]
 # or, on a machine without a GPU: PREBUILD_PYTHON=<python with the device's torch> bash benchmarks/device_run.sh
 # prebuild, which builds the extension (sm_90a) and the peer into .carry/prebuilt for a call that must not spend
 # its 100-180 s of device time compiling; the device uses them only where they match its tree and its torch.
-# (default: tests bench train; ddp runs benchmarks/bench_ddp.py on 1, 2, 4 GPUs as present; ncu profiles each GPU
-# kernel once with Nsight Compute)
+# (default: tests bench train; overhead times the host side of a call, bench_overhead.py; ddp runs
+# benchmarks/bench_ddp.py on 1, 2, 4 GPUs as present; ncu profiles each GPU kernel once with Nsight Compute)
 # Each stage has a timeout (TEST_TIMEOUT, BENCH_TIMEOUT, TRAIN_TIMEOUT seconds) so a call ends inside its limit;
 # BENCH_ARGS / TRAIN_ARGS pass options through. Logs and CSV rows go under $OUT (benchmarks/results/ without it).
 # DISTANCENET_GIT_SHA=<commit> names the commit in the CSV rows: the device machine's copy of the tree keeps an
@@ -109,6 +109,13 @@ if has bench; then
   log "bench correlation"
   timeout "${BENCH_TIMEOUT:-900}" python3 benchmarks/bench_correlation.py --device cuda ${BENCH_ARGS:-} \
     --csv "$OUT/correlation.csv" 2>&1 | tee "$OUT/bench.log" | tail -40
+fi
+if has overhead; then
+  log "host time a call (bench_overhead.py)"
+  for dtype in float32 bfloat16; do
+    timeout "${OVERHEAD_TIMEOUT:-120}" python3 benchmarks/bench_overhead.py --device cuda --dtype "$dtype" \
+      ${OVERHEAD_ARGS:-} 2>&1 | tee -a "$OUT/overhead.log" | head -60
+  done
 fi
 if has train; then
   log "bench train"

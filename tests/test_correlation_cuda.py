@@ -187,10 +187,11 @@ def test_default_forward_tile_is_the_two_row_swapped_tile_where_two_blocks_fit(m
     names = [name for name in forward_kernel_names(input1, input2, FLOWNETC)
              if "correlation_forward_mma_nhwc" in name]
     assert len(names) == 1, names
-    # sm_90 (H100 / H200): 228 KB of shared memory a SM; sm_80-89 at most 164 KB. Both stage by cp.async (the
-    # last argument, TMA, false: the copy engine is opt-in, DISTANCENET_OPS_CUDA_FORWARD_COPY=tma)
+    # sm_90 (H100 / H200): 228 KB of shared memory a SM; sm_80-89 at most 164 KB. sm_90 stages by the tensor copy
+    # engine (the last argument, TMA, true; DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async turns it off), sm_80-89 by
+    # cp.async
     if prop.major == 9:
-        assert "2, 3, 168, 2, 64, true, false>" in names[0], names[0]
+        assert "2, 3, 168, 2, 64, true, true>" in names[0], names[0]
     else:
         assert "1, 3, 0, 2, 80, false, false>" in names[0], names[0]
 
@@ -199,11 +200,12 @@ def test_default_forward_tile_is_the_two_row_swapped_tile_where_two_blocks_fit(m
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 @pytest.mark.parametrize("tile", [None, "1x3s3", "2x3r168"], ids=["default", "1x3s3", "2x3r168"])
 def test_copy_engine_stages_give_cp_async_results_bit_for_bit(monkeypatch, tile, dtype, case):
-    """On sm_90 DISTANCENET_OPS_CUDA_FORWARD_COPY=tma stages the forward's inputs by the tensor copy engine (one
-    box a staged row, zero-filled off the image and past the channels) instead of cp.async chunks (cp.async, the
-    default and what sm_80-89 run). Both stage the same bytes for the same mma, so the outputs must be identical,
-    for every tile with 64-byte swizzled stages (the layout the copy engine writes), every case's borders, classes
-    and channel tails, and both NCHW (the tiled copy first) and channels-last inputs."""
+    """On sm_90 the forward stages its inputs by the tensor copy engine (DISTANCENET_OPS_CUDA_FORWARD_COPY=tma, the
+    default there: one box a staged row, zero-filled off the image and past the channels) or by cp.async chunks
+    (DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async, what sm_80-89 run). Both stage the same bytes for the same mma,
+    so the outputs must be identical, for every tile with 64-byte swizzled stages (the layout the copy engine
+    writes), every case's borders, classes and channel tails, and both NCHW (the tiled copy first) and
+    channels-last inputs."""
     if torch.cuda.get_device_capability()[0] < 9:
         pytest.skip("the tensor copy engine is sm_90's")
     shape, config = NHWC_CASES[case]
@@ -221,13 +223,13 @@ def test_copy_engine_stages_give_cp_async_results_bit_for_bit(monkeypatch, tile,
 
 
 def test_forward_copy_knob_picks_the_kernel(monkeypatch):
-    """tma launches the copy-engine instantiation (its last template argument true) on sm_90, cp.async (and the
-    knob unset) the other one; on sm_80-89 all run the cp.async one."""
+    """tma (and the knob unset) launches the copy-engine instantiation (its last template argument true) on sm_90,
+    cp.async the other one; on sm_80-89 all run the cp.async one."""
     input1, input2 = make_inputs((1, 64, 32, 96), torch.float32, "cuda", "channels_last")
     sm90 = torch.cuda.get_device_capability()[0] == 9
     tile = "2, 3, 168, 2, 64, true" if sm90 else "1, 3, 0, 2, 80, false"  # the default tile (see above)
-    for copy, tma in (("tma", sm90), ("cp.async", False), (None, False)):
-        if copy is None:  # unset: cp.async
+    for copy, tma in (("tma", sm90), ("cp.async", False), (None, sm90)):
+        if copy is None:  # unset: tma where the GPU has the copy engine
             monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_COPY", raising=False)
         else:
             monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_COPY", copy)
@@ -239,7 +241,7 @@ def test_forward_copy_knob_picks_the_kernel(monkeypatch):
 def test_forward_copy_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_COPY", "bulk")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_COPY must be cp.async or tma, got 'bulk'"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_FORWARD_COPY must be tma or cp.async, got 'bulk'"):
         corr(input1, input2, (1, 2, 1, 1, 2))
 
 

@@ -33,11 +33,13 @@ GRAD_OUTPUT_STRIDES = (441 * 32 * 96, 1, 96 * 441, 441)
 GRAD_STRIDES = (256 * 32 * 96, 32 * 96, 96, 1)
 KERNELS = {"forward": triton_correlation._correlation_forward_kernel,
            "rows": triton_correlation._correlation_forward_rows_kernel,
+           "flat": triton_correlation._correlation_forward_flat_kernel,
            "window": triton_correlation._correlation_forward_window_kernel,
            "grad1": triton_correlation._correlation_grad1_kernel,
            "grad2": triton_correlation._correlation_grad2_kernel}
 CANDIDATES = {"forward": triton_correlation.GPU_FORWARD_CANDIDATES,
               "rows": triton_correlation.GPU_ROW_CANDIDATES,
+              "flat": triton_correlation.GPU_FORWARD_CANDIDATES + triton_correlation.GPU_ROW_CANDIDATES,
               "window": triton_correlation.GPU_WINDOW_CANDIDATES,
               "grad1": triton_correlation.GPU_BACKWARD_CANDIDATES,
               "grad2": triton_correlation.GPU_BACKWARD_CANDIDATES}
@@ -47,7 +49,7 @@ MODES = {"float32-tf32x3": ("fp32", "tf32x3"), "float32-presplit": ("fp32", "pre
 
 def kernel_arguments(name):
     """(pointer names, runtime scalars by name, constexprs beyond the geometry) of one kernel at the shapes above."""
-    if name in ("forward", "rows", "window"):
+    if name in ("forward", "rows", "flat", "window"):
         return (["f1_ptr", "f2_ptr", "f1lo_ptr", "f2lo_ptr", "out_ptr"],
                 dict(SIZES, **named("s1", INPUT_STRIDES), **named("s2", INPUT_STRIDES), **named("so", OUTPUT_STRIDES)),
                 dict(G=2) if name == "window" else dict(G=2, HSTEP=1))
@@ -121,7 +123,7 @@ def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
     # are below cp.async's 4)
     ttgir = compiled.asm["ttgir"]
     assert "async_copy_global_to_local" in ttgir
-    assert ttgir.count("tt.load") <= (0 if name in ("forward", "rows", "window") else 1)
+    assert ttgir.count("tt.load") <= (0 if name in ("forward", "rows", "flat", "window") else 1)
     print(f"{name} {candidates[index]} {mode} sm_{arch}: {compiled.metadata.shared} bytes of shared memory")
 
 

@@ -5,7 +5,7 @@
 //    (backward R <= 16), C a multiple of 16 bytes, the tiling within the block's shared memory: tensor-core band
 //    GEMMs on channels-last tensors (one transposing copy for NCHW ones: correlation_layout.cuh's tiled one, or
 //    ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the forward's by the tensor copy engine
-//    on sm_90 under DISTANCENET_OPS_CUDA_FORWARD_COPY=tma), mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for
+//    on sm_90 unless DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async), mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for
 //    float32 (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in correlation_mma.cuh
 //    (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
@@ -607,12 +607,13 @@ bool default_forward_tiling(const Geometry& g, int NT, const at::Tensor& input1,
 }
 
 // DISTANCENET_OPS_CUDA_FORWARD_COPY: how the channels-last forward stages its inputs on sm_90+ (tiles with 64-byte
-// swizzled stages, 2x3r168w by default): "cp.async" (the default), a 16-byte copy a chunk from every thread through
-// the pixel table (what sm_80-89 run), or "tma", the tensor copy engine, one copy a staged row. tma is opt-in until
-// it has run on a GPU (it was built and compiled for sm_90 without one; the tests and the bench's cuda[tma] compare
-// it with cp.async bit for bit and in time). Read on every call, so one process can time both.
+// swizzled stages, 2x3r168w by default): "tma" (the default there), the tensor copy engine, one copy a staged row,
+// or "cp.async", a 16-byte copy a chunk from every thread through the pixel table (what sm_80-89 and the tiles
+// without swizzled stages always run). The H100 run of 02430d2 timed tma at 0.81x cp.async's forward in every
+// case (float32 1.017 vs 1.257 ms, bfloat16 0.421 vs 0.517 ms at FlowNetC, batch 36) with outputs identical bit for
+// bit (tests/test_correlation_cuda.py). Read on every call, so one process can time both.
 bool forward_copy_tma(const at::Tensor& input1) {
-  const bool tma = knob_selects("DISTANCENET_OPS_CUDA_FORWARD_COPY", "cp.async", "tma");
+  const bool tma = !knob_selects("DISTANCENET_OPS_CUDA_FORWARD_COPY", "tma", "cp.async");
   return tma && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
 }
 

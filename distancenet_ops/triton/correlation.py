@@ -129,7 +129,7 @@ GPU_WINDOW_CANDIDATES = [
 # The interpreter runs one config (tuning would run every one on the CPU): BLOCK_P = 32 covers every p of the tests
 # in one GEMM, which the interpreter, paying per operation rather than per element, needs to finish in minutes;
 # BLOCK_N = 32 is less than FlowNetC's band of 36 window columns, so the tests there go through the window chunking;
-# one output row a program, as the GPU's default candidates (the row tiles run in their own tests).
+# four output rows a program in the default forward ("rows"; the one-row tiles of "tiles" run in their own tests).
 if INTERPRETED:
     FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 1, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
@@ -193,18 +193,20 @@ F32_MODE = os.environ.get("DISTANCENET_OPS_TRITON_F32", "tf32x3")
 if F32_MODE not in F32_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_F32 must be one of {F32_MODES}, got {F32_MODE!r}")
 # Which forward kernel takes the calls it applies to:
-#   "tiles" (default): _correlation_forward_kernel, a program per tile of output columns of one output row
-#       (BLOCK_Y = 1; the kernel takes row tiles too, see "rows"), which loads each window chunk of its band (KC = 3
-#       of 16 columns at FlowNetC) and its f1 tile once per chunk and group of p;
+#   "rows" (default): _correlation_forward_kernel tuned over one-row tiles (FORWARD_CANDIDATES) and row tiles
+#       (ROW_CANDIDATES: BLOCK_Y output rows a program, which load each f2 row once for all of them); on the H100 at
+#       FlowNetC (run of 02430d2) float32 went from 2.606 to 2.040 ms at batch 36 and 0.712 to 0.580 ms at batch 9
+#       (a two-row tile won), while bfloat16 kept a one-row tile (1.287 vs 1.298 ms, within noise);
+#   "tiles": the one-row tiles alone, a program per tile of output columns of one output row, which loads each
+#       window chunk of its band (KC = 3 of 16 columns at FlowNetC) and its f1 tile once per chunk and group of p;
 #   "windows": _correlation_forward_window_kernel, a program per window chunk, which loads the chunk once and
 #       the KC f1 tiles whose bands meet it, so that every f2 column is loaded once per (y, p) instead of KC times
 #       (at FlowNetC 80 instead of 144 f2 columns per class row and p), at the price of the dots of tiles beyond
 #       the image edge; it needs stride1 to divide stride2 and D <= 3 * 16 + 1, else the tiles kernel runs;
-#   "rows": the tiles kernel tuned over row tiles too (ROW_CANDIDATES: BLOCK_Y output rows a program, which load
-#       each f2 row once for all of them), opt-in until it has been timed on a GPU (compiled for sm_90 and sm_80,
-#       and run by the interpreter tests, here).
-FORWARD_MODES = ("tiles", "windows", "rows")
-FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "tiles")
+#   "flat": _correlation_forward_flat, the tiles kernel over the candidates of "rows" with its loops flattened into
+#       one, so that the software pipeline does not drain between GEMMs (opt-in until it has been timed on a GPU).
+FORWARD_MODES = ("tiles", "windows", "rows", "flat")
+FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "rows")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
 # How an NCHW tensor becomes the channels-last copy the kernels read (layouts "nhwc" and "nhwc-all"):
@@ -291,6 +293,75 @@ def _correlation_forward(
 # one kernel, two tuners: the default candidates, and those with the row tiles ("rows")
 _correlation_forward_kernel = triton.autotune(configs=_FORWARD_CONFIGS, key=_TUNE_KEY)(_correlation_forward)
 _correlation_forward_rows_kernel = triton.autotune(configs=_ROWS_CONFIGS, key=_TUNE_KEY)(_correlation_forward)
+
+
+@triton.jit(do_not_specialize=_SIZE_ARGS)
+def _correlation_forward_flat(
+        f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, out_ptr, scale,
+        C, H, W, Ho, Wo,
+        s1b, s1c, s1h, s1w, s2b, s2c, s2h, s2w, sob, soc, soh, sow,
+        KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
+        R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
+        BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr,
+        BLOCK_K: tl.constexpr):
+    # _correlation_forward's tiles and GEMMs (FORWARD_MODES "flat"), its four nested loops (groups of rows q, window
+    # chunks, patch offsets, channel blocks) run as one: step t is channel block t % k_steps of GEMM t // k_steps.
+    # Nested, the software pipeline covers only the channel loop, C / BLOCK_K steps (4-8 at FlowNetC), and fills
+    # and drains for every GEMM; flat, the copies of the next GEMM's first blocks overlap the last dots of this
+    # one, and each GEMM's band leaves from inside the loop when its last block is in.
+    b, y0, first_x, n, y, x = _pixel_tile(Ho, Wo, G, BLOCK_Y, BLOCK_X)
+    k = n // BLOCK_X
+    i = n % BLOCK_X
+    pixel_ok = (y < Ho) & (x < Wo)
+    r = tl.arange(0, BLOCK_P * BLOCK_N)
+    kk = tl.arange(0, BLOCK_K)
+    SPAN: tl.constexpr = HSTEP * (BLOCK_X - 1) + D
+    QSPAN: tl.constexpr = HSTEP * (BLOCK_Y - 1) + D
+    CHUNKS: tl.constexpr = (SPAN + BLOCK_N - 1) // BLOCK_N
+    PATCH: tl.constexpr = KSIZE * KSIZE
+    GEMMS: tl.constexpr = (QSPAN + BLOCK_P - 1) // BLOCK_P * CHUNKS * PATCH
+    k_steps = tl.cdiv(C, BLOCK_K)
+    f1_offset = b.to(tl.int64) * s1b
+    f2_offset = b.to(tl.int64) * s2b
+    out_base = out_ptr + b.to(tl.int64) * sob
+    a_channels = kk.to(tl.int64)[:, None] * s1c
+    b_channels = kk.to(tl.int64)[None, :] * s2c
+    acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
+    for t in range(0, GEMMS * k_steps):
+        c0 = (t % k_steps) * BLOCK_K
+        gemm = t // k_steps
+        patch = gemm % PATCH
+        j = patch // KSIZE
+        ii = patch % KSIZE
+        q = (gemm // PATCH // CHUNKS) * BLOCK_P + r // BLOCK_N
+        m = (gemm // PATCH % CHUNKS) * BLOCK_N + r % BLOCK_N
+        rows1 = y * S1 + DISP + j - PAD
+        _, _, row2, row2_ok = _patch_rows(y0, j, q, q < QSPAN, H, S1, S2, DISP, PAD, R)
+        col1 = S1 * first_x + DISP + ii - PAD
+        cols1 = col1 + S1 * G * i
+        cols2 = col1 + S2 * (m - R)
+        c_ok = (c0 + kk) < C
+        a_mask = c_ok[:, None] & (pixel_ok & (rows1 >= 0) & (rows1 < H) & (cols1 >= 0) & (cols1 < W))[None, :]
+        b_mask = c_ok[None, :] & (row2_ok & (cols2 >= 0) & (cols2 < W))[:, None]
+        a_offsets = (f1_offset + c0.to(tl.int64) * s1c + (rows1.to(tl.int64) * s1h + cols1 * s1w)[None, :]
+                     + a_channels)
+        b_offsets = (f2_offset + c0.to(tl.int64) * s2c + (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None]
+                     + b_channels)
+        a = tl.load(f1_ptr + a_offsets, mask=a_mask, other=0.0)
+        bt = tl.load(f2_ptr + b_offsets, mask=b_mask, other=0.0)
+        if PRECISION == "presplit":
+            a_lo = tl.load(f1lo_ptr + a_offsets, mask=a_mask, other=0.0)
+            bt_lo = tl.load(f2lo_ptr + b_offsets, mask=b_mask, other=0.0)
+            acc = _dot3(bt, bt_lo, a, a_lo, acc)
+        else:
+            acc = _dot(bt, a, acc, PRECISION)
+        if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
+            _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
+                        (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
+            acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
+
+
+_correlation_forward_flat_kernel = triton.autotune(configs=_ROWS_CONFIGS, key=_TUNE_KEY)(_correlation_forward_flat)
 
 
 @triton.autotune(configs=_WINDOW_CONFIGS, key=_TUNE_KEY)
@@ -820,7 +891,8 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
             _launch(_correlation_forward_window_kernel, window_grid, *args, G=step, PRECISION=precision,
                     **geometry)
         else:
-            kernel = _correlation_forward_rows_kernel if FORWARD_MODE == "rows" else _correlation_forward_kernel
+            kernel = {"rows": _correlation_forward_rows_kernel, "flat": _correlation_forward_flat_kernel}.get(
+                FORWARD_MODE, _correlation_forward_kernel)
             _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
     return target.contiguous() if target is not out else out
 

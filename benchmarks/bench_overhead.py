@@ -1,0 +1,138 @@
+"""What one correlation call costs the host, per backend: the Python, dispatch and launch work before the GPU has
+anything to do. bench_correlation.py times forward passes with triton.testing.do_bench, whose cache flush between
+calls gives the host time to run ahead, but a forward+backward one call at a time, where a host slower than the
+GPU shows as GPU time; this measures the host side alone, at a shape too small for the kernels to matter.
+
+    python benchmarks/bench_overhead.py --device cuda                  # cuda, triton, torch
+    python benchmarks/bench_overhead.py --device cuda --profile triton # and where the triton call spends it
+
+Reports, per backend and pass, the median host time per call over rounds of --calls calls enqueued without a
+synchronisation (what a training loop feels while the GPU keeps up), and the median latency of one call followed by
+a synchronisation.
+"""
+
+import argparse
+import cProfile
+import io
+import pstats
+import statistics
+import time
+
+import torch
+
+import distancenet_ops
+
+FLOWNETC = dict(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
+    parser.add_argument("--backends", default=None, help="comma-separated (default: every available one)")
+    parser.add_argument("--shape", default="1x16x8x12", help="BxCxHxW of the inputs, small on purpose")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
+    parser.add_argument("--calls", type=int, default=50, help="calls a round (keep the GPU's launch queue unfilled)")
+    parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--profile", default="", help="comma-separated backends to run under cProfile too")
+    args = parser.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: no CUDA device is visible")
+    try:
+        args.shape = tuple(int(n) for n in args.shape.split("x"))
+        assert len(args.shape) == 4 and all(n > 0 for n in args.shape)
+    except (ValueError, AssertionError):
+        parser.error(f"--shape must be four positive integers joined by x, got {args.shape!r}")
+    if args.calls < 1 or args.rounds < 1:
+        parser.error("--calls and --rounds must be positive")
+    return args
+
+
+def make_call(backend, pass_name, shape, dtype, device):
+    input1, input2 = (torch.randn(shape, device=device, dtype=dtype, requires_grad=pass_name != "forward")
+                      for _ in range(2))
+
+    def forward():
+        return distancenet_ops.correlation(input1, input2, **FLOWNETC, backend=backend)
+
+    if pass_name == "forward":
+        def call():
+            with torch.no_grad():
+                forward()
+    else:
+        grad = torch.ones_like(forward())
+
+        def call():
+            torch.autograd.grad(forward(), (input1, input2), grad)
+    return call
+
+
+def synchronize(device):
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def host_time(call, device, calls, rounds):
+    """Median seconds a call spends on the host, calls enqueued back to back."""
+    times = []
+    for _ in range(rounds):
+        synchronize(device)
+        start = time.perf_counter()
+        for _ in range(calls):
+            call()
+        times.append((time.perf_counter() - start) / calls)
+        synchronize(device)
+    return statistics.median(times)
+
+
+def latency(call, device, rounds):
+    """Median seconds of a call and the synchronisation after it."""
+    times = []
+    for _ in range(rounds * 3):
+        synchronize(device)
+        start = time.perf_counter()
+        call()
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def profile(call, calls, top=25):
+    profiler = cProfile.Profile()
+    profiler.enable()
+    for _ in range(calls):
+        call()
+    profiler.disable()
+    text = io.StringIO()
+    pstats.Stats(profiler, stream=text).sort_stats("tottime").print_stats(top)
+    return text.getvalue()
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    dtype = getattr(torch, args.dtype)
+    available = [name for name, info in distancenet_ops.available_backends().items()
+                 if info["available"] and (args.device in info["devices"] or "any" in info["devices"])]
+    backends = args.backends.split(",") if args.backends else available
+    missing = [name for name in backends if name not in available]
+    if missing:
+        raise SystemExit(f"--backends: not available on {args.device}: {', '.join(missing)} "
+                         f"(available: {', '.join(available)})")
+    device_name = torch.cuda.get_device_name() if args.device == "cuda" else "cpu"
+    print(f"device: {device_name}; torch {torch.__version__}; shape {'x'.join(map(str, args.shape))} {args.dtype}; "
+          f"{args.calls} calls a round, {args.rounds} rounds")
+    print(f"{'backend':10} {'pass':17} {'host us/call':>13} {'latency us':>11}")
+    for backend in backends:
+        for pass_name in ("forward", "forward+backward"):
+            call = make_call(backend, pass_name, args.shape, dtype, args.device)
+            for _ in range(5):  # compiles, tunes, caches
+                call()
+            synchronize(args.device)
+            host = host_time(call, args.device, args.calls, args.rounds)
+            wait = latency(call, args.device, args.rounds)
+            print(f"{backend:10} {pass_name:17} {host * 1e6:13.1f} {wait * 1e6:11.1f}", flush=True)
+            if backend in args.profile.split(","):
+                print(profile(call, args.calls), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,33 @@
+"""benchmarks/bench_overhead.py on the CPU: a row per backend and pass, a profile where asked, clear errors."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_overhead  # noqa: E402
+
+
+def test_bench_overhead_reports_each_pass_and_profiles_where_asked(capsys):
+    bench_overhead.main(["--device", "cpu", "--backends", "cpu", "--calls", "2", "--rounds", "1", "--profile", "cpu"])
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line.startswith("cpu ")]
+    assert [row[1] for row in rows] == ["forward", "forward+backward"]
+    assert all(float(row[2]) > 0 and float(row[3]) > 0 for row in rows)
+    assert out.count("Ordered by: internal time") == 2 and "correlation" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--device", "cpu", "--shape", "1x16x8"], "--shape must be four positive integers"),
+    (["--device", "cpu", "--calls", "0"], "--calls and --rounds must be positive"),
+])
+def test_bench_overhead_refuses_bad_arguments(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        bench_overhead.main(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_bench_overhead_names_an_unavailable_backend():
+    with pytest.raises(SystemExit, match="--backends: not available on cpu: cuda"):
+        bench_overhead.main(["--device", "cpu", "--backends", "cuda"])

@@ -6,7 +6,8 @@ GPU shows as GPU time; this measures the host side alone, at a shape too small f
     python benchmarks/bench_overhead.py --device cuda                  # cuda, triton, torch
     python benchmarks/bench_overhead.py --device cuda --profile triton # and where the triton call spends it
 
-Reports, per backend and pass, the median host time per call over rounds of --calls calls enqueued without a
+Reports, per backend and pass (forward, forward+backward through autograd, and the backward op called directly),
+the median host time per call over rounds of --calls calls enqueued without a
 synchronisation (what a training loop feels while the GPU keeps up), and the median latency of one call followed by
 a synchronisation.
 """
@@ -34,6 +35,8 @@ def parse_args(argv=None):
     parser.add_argument("--calls", type=int, default=50, help="calls a round (keep the GPU's launch queue unfilled)")
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--profile", default="", help="comma-separated backends to run under cProfile too")
+    parser.add_argument("--trace", default="", help="comma-separated backends whose forward+backward calls "
+                        "torch.profiler breaks down by operator (host time, every thread, C++ included)")
     args = parser.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device is visible")
@@ -47,14 +50,27 @@ def parse_args(argv=None):
     return args
 
 
+# the op each backend's backward calls, timed on its own by pass "backward op" (torch's backward is autograd's)
+BACKWARD_OPS = {"cpu": "correlation_backward", "cuda": "correlation_backward",
+                "triton": "correlation_triton_backward"}
+PASSES = ("forward", "forward+backward", "backward op")
+
+
 def make_call(backend, pass_name, shape, dtype, device):
-    input1, input2 = (torch.randn(shape, device=device, dtype=dtype, requires_grad=pass_name != "forward")
+    input1, input2 = (torch.randn(shape, device=device, dtype=dtype, requires_grad=pass_name == "forward+backward")
                       for _ in range(2))
 
     def forward():
         return distancenet_ops.correlation(input1, input2, **FLOWNETC, backend=backend)
 
-    if pass_name == "forward":
+    if pass_name == "backward op":
+        op = getattr(torch.ops.distancenet_ops, BACKWARD_OPS[backend])
+        grad = torch.ones_like(forward())
+        params = distancenet_ops.CorrelationParams(**FLOWNETC).as_args()
+
+        def call():
+            op(grad, input1, input2, *params)
+    elif pass_name == "forward":
         def call():
             with torch.no_grad():
                 forward()
@@ -107,6 +123,15 @@ def profile(call, calls, top=25):
     return text.getvalue()
 
 
+def trace(call, calls, device, top=25):
+    activities = [torch.profiler.ProfilerActivity.CPU]
+    with torch.profiler.profile(activities=activities) as profiler:
+        for _ in range(calls):
+            call()
+        synchronize(device)
+    return profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=top)
+
+
 def main(argv=None):
     args = parse_args(argv)
     dtype = getattr(torch, args.dtype)
@@ -122,7 +147,9 @@ def main(argv=None):
           f"{args.calls} calls a round, {args.rounds} rounds")
     print(f"{'backend':10} {'pass':17} {'host us/call':>13} {'latency us':>11}")
     for backend in backends:
-        for pass_name in ("forward", "forward+backward"):
+        for pass_name in PASSES:
+            if pass_name == "backward op" and backend not in BACKWARD_OPS:
+                continue
             call = make_call(backend, pass_name, args.shape, dtype, args.device)
             for _ in range(5):  # compiles, tunes, caches
                 call()
@@ -132,6 +159,8 @@ def main(argv=None):
             print(f"{backend:10} {pass_name:17} {host * 1e6:13.1f} {wait * 1e6:11.1f}", flush=True)
             if backend in args.profile.split(","):
                 print(profile(call, args.calls), flush=True)
+            if backend in args.trace.split(",") and pass_name == "forward+backward":
+                print(trace(call, args.calls, args.device), flush=True)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""benchmarks/bench_overhead.py on the CPU: a row per backend and pass, a profile where asked, clear errors."""
+"""benchmarks/bench_overhead.py on the CPU: a row per backend and pass, profiles where asked, clear errors."""
 
 import sys
 from pathlib import Path
@@ -10,12 +10,14 @@ import bench_overhead  # noqa: E402
 
 
 def test_bench_overhead_reports_each_pass_and_profiles_where_asked(capsys):
-    bench_overhead.main(["--device", "cpu", "--backends", "cpu", "--calls", "2", "--rounds", "1", "--profile", "cpu"])
+    bench_overhead.main(["--device", "cpu", "--backends", "cpu", "--calls", "2", "--rounds", "1", "--profile", "cpu",
+                         "--trace", "cpu"])
     out = capsys.readouterr().out
-    rows = [line.split() for line in out.splitlines() if line.startswith("cpu ")]
-    assert [row[1] for row in rows] == ["forward", "forward+backward"]
-    assert all(float(row[2]) > 0 and float(row[3]) > 0 for row in rows)
-    assert out.count("Ordered by: internal time") == 2 and "correlation" in out
+    rows = [line.rsplit(None, 2) for line in out.splitlines() if line.startswith("cpu ")]
+    assert [row[0].split(None, 1)[1].strip() for row in rows] == ["forward", "forward+backward", "backward op"]
+    assert all(float(row[1]) > 0 and float(row[2]) > 0 for row in rows)
+    assert out.count("Ordered by: internal time") == 3 and "correlation" in out
+    assert "distancenet_ops::correlation_backward" in out and "Self CPU" in out  # the torch.profiler table
 
 
 @pytest.mark.parametrize("argv, message", [

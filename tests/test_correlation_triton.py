@@ -290,7 +290,8 @@ def test_every_one_row_tile_candidate_gives_the_formula(monkeypatch, nan_outputs
     assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
 
 
-FLAT_CANDIDATES = triton_correlation.FORWARD_CANDIDATES + triton_correlation.ROW_CANDIDATES
+FLAT_CANDIDATES = (triton_correlation.FORWARD_CANDIDATES + triton_correlation.ROW_CANDIDATES
+                   + triton_correlation.FLAT_EXTRA_CANDIDATES)
 
 
 @needs_triton_here
@@ -298,7 +299,7 @@ FLAT_CANDIDATES = triton_correlation.FORWARD_CANDIDATES + triton_correlation.ROW
 @pytest.mark.parametrize("config_name", ["flownetc", "k1s2s3", "k3d2s2s1pad0"])
 @pytest.mark.parametrize("candidate", range(len(FLAT_CANDIDATES)))
 def test_flat_forward_gives_the_formula(monkeypatch, nan_outputs, candidate, config_name, dtype):
-    """FORWARD_MODE "flat": the flattened loop with each block shape it tunes over, where a GEMM ends at the last
+    """FORWARD_MODE "flat" (the default): the flattened loop with each block shape it tunes over, where a GEMM ends at the last
     channel block of its last patch offset (k = 3: nine a GEMM; strides 2 and 3: h = 2, g = 3), every output
     written (the output starts as NaN)."""
     monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "flat")

@@ -101,6 +101,15 @@ GPU_ROW_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 8, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 64}, num_warps=8, num_stages=3),
 ]
+# The flat kernel tunes over both lists above and these deeper pipelines: the H100 profile of its first row tile
+# (70c9501, ncu) showed a latency-bound loop, 0.17 eligible warps a scheduler of 3 resident, most stalls waiting on
+# the tile copies, which more copies in flight can hide (its loop no longer drains between GEMMs, so the stages fill).
+GPU_FLAT_EXTRA_CANDIDATES = [
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=5),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=5),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=4),
+]
 GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
@@ -129,15 +138,18 @@ GPU_WINDOW_CANDIDATES = [
 # The interpreter runs one config (tuning would run every one on the CPU): BLOCK_P = 32 covers every p of the tests
 # in one GEMM, which the interpreter, paying per operation rather than per element, needs to finish in minutes;
 # BLOCK_N = 32 is less than FlowNetC's band of 36 window columns, so the tests there go through the window chunking;
-# four output rows a program in the default forward ("rows"; the one-row tiles of "tiles" run in their own tests).
+# four output rows a program in the default forward ("flat"; the nested kernel's "tiles" and "rows" run in their own
+# tests).
 if INTERPRETED:
     FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 1, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
     WINDOW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_P": 32, "BLOCK_K": 16})]
     ROW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
+    FLAT_EXTRA_CANDIDATES = []
 else:
     FORWARD_CANDIDATES, BACKWARD_CANDIDATES = GPU_FORWARD_CANDIDATES, GPU_BACKWARD_CANDIDATES
     WINDOW_CANDIDATES, ROW_CANDIDATES = GPU_WINDOW_CANDIDATES, GPU_ROW_CANDIDATES
+    FLAT_EXTRA_CANDIDATES = GPU_FLAT_EXTRA_CANDIDATES
 # The autotuner times every candidate on a new key; DISTANCENET_OPS_TRITON_AUTOTUNE=0 keeps the first only, so that
 # test runs on a GPU compile each new configuration once instead of once per candidate (tests/test_correlation_triton
 # runs every candidate on its own).
@@ -148,6 +160,8 @@ _WINDOW_CONFIGS = WINDOW_CANDIDATES if AUTOTUNE else WINDOW_CANDIDATES[:1]
 # "rows" tunes over the one-row tiles and the row tiles together (the interpreter: the row tile alone)
 _ROWS_CONFIGS = (FORWARD_CANDIDATES if AUTOTUNE and not INTERPRETED else []) + (
     ROW_CANDIDATES if AUTOTUNE else ROW_CANDIDATES[:1])
+# "flat" (the default) tunes over those and the deeper pipelines of FLAT_EXTRA_CANDIDATES
+_FLAT_CONFIGS = _ROWS_CONFIGS + (FLAT_EXTRA_CANDIDATES if AUTOTUNE else [])
 # Threads that compile an autotuned kernel's candidates for a new tuning key, all at once before the autotuner
 # times them (it compiles each when it first launches it, one after another: 12 candidates of the row tiles took
 # 8.3 s on one core, 4.8 s on two, for sm_90 without a GPU). 1 leaves it to the autotuner.
@@ -193,20 +207,22 @@ F32_MODE = os.environ.get("DISTANCENET_OPS_TRITON_F32", "tf32x3")
 if F32_MODE not in F32_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_F32 must be one of {F32_MODES}, got {F32_MODE!r}")
 # Which forward kernel takes the calls it applies to:
-#   "rows" (default): _correlation_forward_kernel tuned over one-row tiles (FORWARD_CANDIDATES) and row tiles
-#       (ROW_CANDIDATES: BLOCK_Y output rows a program, which load each f2 row once for all of them); on the H100 at
-#       FlowNetC (run of 02430d2) float32 went from 2.606 to 2.040 ms at batch 36 and 0.712 to 0.580 ms at batch 9
-#       (a two-row tile won), while bfloat16 kept a one-row tile (1.287 vs 1.298 ms, within noise);
-#   "tiles": the one-row tiles alone, a program per tile of output columns of one output row, which loads each
-#       window chunk of its band (KC = 3 of 16 columns at FlowNetC) and its f1 tile once per chunk and group of p;
+#   "flat" (default): _correlation_forward_flat, the tiles kernel's GEMMs with its four loops (groups of rows q,
+#       window chunks, patch offsets, channel blocks) flattened into one, so that the software pipeline does not
+#       drain between GEMMs, tuned over one-row tiles, row tiles and deeper pipelines (_FLAT_CONFIGS). On the H100
+#       at FlowNetC (run of 70c9501, forward ms, "flat" / "rows" / "tiles"): float32 batch 36 1.785 / 2.004 / 2.657,
+#       batch 9 0.519 / 0.580 / 0.707; bfloat16 batch 36 1.213 / 1.289 / 1.296, batch 9 0.292 / 0.348 / 0.349;
+#   "rows": _correlation_forward_kernel (nested loops) tuned over one-row tiles (FORWARD_CANDIDATES) and row tiles
+#       (ROW_CANDIDATES: BLOCK_Y output rows a program, which load each f2 row once for all of them);
+#   "tiles": the nested kernel over the one-row tiles alone, a program per tile of output columns of one output
+#       row, which loads each window chunk of its band (KC = 3 of 16 columns at FlowNetC) and its f1 tile once per
+#       chunk and group of p;
 #   "windows": _correlation_forward_window_kernel, a program per window chunk, which loads the chunk once and
 #       the KC f1 tiles whose bands meet it, so that every f2 column is loaded once per (y, p) instead of KC times
 #       (at FlowNetC 80 instead of 144 f2 columns per class row and p), at the price of the dots of tiles beyond
-#       the image edge; it needs stride1 to divide stride2 and D <= 3 * 16 + 1, else the tiles kernel runs;
-#   "flat": _correlation_forward_flat, the tiles kernel over the candidates of "rows" with its loops flattened into
-#       one, so that the software pipeline does not drain between GEMMs (opt-in until it has been timed on a GPU).
+#       the image edge; it needs stride1 to divide stride2 and D <= 3 * 16 + 1, else the flat kernel runs.
 FORWARD_MODES = ("tiles", "windows", "rows", "flat")
-FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "rows")
+FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "flat")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
 # How an NCHW tensor becomes the channels-last copy the kernels read (layouts "nhwc" and "nhwc-all"):
@@ -361,7 +377,7 @@ def _correlation_forward_flat(
             acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
 
 
-_correlation_forward_flat_kernel = triton.autotune(configs=_ROWS_CONFIGS, key=_TUNE_KEY)(_correlation_forward_flat)
+_correlation_forward_flat_kernel = triton.autotune(configs=_FLAT_CONFIGS, key=_TUNE_KEY)(_correlation_forward_flat)
 
 
 @triton.autotune(configs=_WINDOW_CONFIGS, key=_TUNE_KEY)
@@ -891,8 +907,8 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
             _launch(_correlation_forward_window_kernel, window_grid, *args, G=step, PRECISION=precision,
                     **geometry)
         else:
-            kernel = {"rows": _correlation_forward_rows_kernel, "flat": _correlation_forward_flat_kernel}.get(
-                FORWARD_MODE, _correlation_forward_kernel)
+            kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
+                FORWARD_MODE, _correlation_forward_flat_kernel)
             _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
     return target.contiguous() if target is not out else out
 

@@ -6,7 +6,8 @@ GPU shows as GPU time; this measures the host side alone, at a shape too small f
     python benchmarks/bench_overhead.py --device cuda                  # cuda, triton, torch
     python benchmarks/bench_overhead.py --device cuda --profile triton # and where the triton call spends it
 
-Reports, per backend and pass (forward, forward+backward through autograd, and the backward op called directly),
+Reports, per backend and pass (forward, forward+backward through autograd, and the backward op called directly, on
+this thread and on another),
 the median host time per call over rounds of --calls calls enqueued without a
 synchronisation (what a training loop feels while the GPU keeps up), and the median latency of one call followed by
 a synchronisation.
@@ -16,7 +17,9 @@ import argparse
 import cProfile
 import io
 import pstats
+import queue
 import statistics
+import threading
 import time
 
 import torch
@@ -53,7 +56,27 @@ def parse_args(argv=None):
 # the op each backend's backward calls, timed on its own by pass "backward op" (torch's backward is autograd's)
 BACKWARD_OPS = {"cpu": "correlation_backward", "cuda": "correlation_backward",
                 "triton": "correlation_triton_backward"}
-PASSES = ("forward", "forward+backward", "backward op")
+# Autograd runs a CUDA graph's backward on a thread of its own; "backward op, worker thread" runs the op on a
+# persistent worker thread (a queue hands each call over and back) to tell what that thread costs from what the
+# autograd engine itself adds.
+PASSES = ("forward", "forward+backward", "backward op", "backward op, worker thread")
+
+
+class Worker:
+    """A daemon thread that runs the functions handed to run(), one at a time, while the caller waits."""
+
+    def __init__(self):
+        self.tasks, self.done = queue.Queue(), queue.Queue()
+        threading.Thread(target=self._loop, daemon=True).start()
+
+    def _loop(self):
+        while True:
+            self.tasks.get()()
+            self.done.put(None)
+
+    def run(self, fn):
+        self.tasks.put(fn)
+        self.done.get()
 
 
 def make_call(backend, pass_name, shape, dtype, device):
@@ -63,13 +86,18 @@ def make_call(backend, pass_name, shape, dtype, device):
     def forward():
         return distancenet_ops.correlation(input1, input2, **FLOWNETC, backend=backend)
 
-    if pass_name == "backward op":
+    if pass_name.startswith("backward op"):
         op = getattr(torch.ops.distancenet_ops, BACKWARD_OPS[backend])
         grad = torch.ones_like(forward())
         params = distancenet_ops.CorrelationParams(**FLOWNETC).as_args()
 
         def call():
             op(grad, input1, input2, *params)
+        if pass_name.endswith("worker thread"):
+            worker, direct = Worker(), call
+
+            def call():
+                worker.run(direct)
     elif pass_name == "forward":
         def call():
             with torch.no_grad():
@@ -145,10 +173,10 @@ def main(argv=None):
     device_name = torch.cuda.get_device_name() if args.device == "cuda" else "cpu"
     print(f"device: {device_name}; torch {torch.__version__}; shape {'x'.join(map(str, args.shape))} {args.dtype}; "
           f"{args.calls} calls a round, {args.rounds} rounds")
-    print(f"{'backend':10} {'pass':17} {'host us/call':>13} {'latency us':>11}")
+    print(f"{'backend':10} {'pass':27} {'host us/call':>13} {'latency us':>11}")
     for backend in backends:
         for pass_name in PASSES:
-            if pass_name == "backward op" and backend not in BACKWARD_OPS:
+            if pass_name.startswith("backward op") and backend not in BACKWARD_OPS:
                 continue
             call = make_call(backend, pass_name, args.shape, dtype, args.device)
             for _ in range(5):  # compiles, tunes, caches
@@ -156,7 +184,7 @@ def main(argv=None):
             synchronize(args.device)
             host = host_time(call, args.device, args.calls, args.rounds)
             wait = latency(call, args.device, args.rounds)
-            print(f"{backend:10} {pass_name:17} {host * 1e6:13.1f} {wait * 1e6:11.1f}", flush=True)
+            print(f"{backend:10} {pass_name:27} {host * 1e6:13.1f} {wait * 1e6:11.1f}", flush=True)
             if backend in args.profile.split(","):
                 print(profile(call, args.calls), flush=True)
             if backend in args.trace.split(",") and pass_name == "forward+backward":

@@ -109,6 +109,12 @@ GPU_FLAT_EXTRA_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=5),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=5),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=4),
+    # bfloat16 kept the 32-column tile (H100, 5fad2ad), whose second tile of each 48-column class is half empty:
+    # these pair 16-column tiles (three to a class, none empty) in 64-column window chunks over two and four rows,
+    # the same GEMM shapes (128 x 32, 64 x 64) for a quarter fewer programs
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
 ]
 GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),

@@ -25,8 +25,7 @@ import time
 import torch
 
 import distancenet_ops
-
-FLOWNETC = dict(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
+from bench_correlation import FLOWNETC
 
 
 def parse_args(argv=None):

@@ -254,40 +254,38 @@ def test_forward_row_tiles_write_every_output_of_the_formula(monkeypatch, nan_ou
     assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
 
 
+def assert_forward_gives_the_formula(monkeypatch, mode, kernel, config, config_name, dtype):
+    """FORWARD_MODE `mode` with `kernel` tuned over `config` alone, on several row and column tiles of each class
+    (11 output rows, 70 columns) and a partial channel block (C = 40): every output written (the nan_outputs
+    fixture makes the output start as NaN) and equal to the formula's."""
+    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", mode)
+    monkeypatch.setattr(kernel, "configs", [config])
+    k, d, s1, s2, pad = geometry = GRAD_CONFIGS[config_name]
+    input1, input2 = make_inputs((1, 40, 11 * s1, 70), dtype, DEVICE, "channels_last")
+    out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
+                                      padding=pad, backend="triton")
+    ref = loop_reference(input1.double(), input2.double(), *geometry)
+    relative = 2e-6 if dtype == torch.float32 else 1e-2
+    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+
+
 @needs_triton_here
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("candidate", range(len(triton_correlation.ROW_CANDIDATES)))
 def test_every_row_tile_candidate_gives_the_formula(monkeypatch, nan_outputs, candidate, dtype):
-    """FORWARD_MODE "rows": each row-tile block shape its autotuner may pick, on several row and column tiles of
-    each class (FlowNetC's geometry, 11 output rows, 70 columns) and a partial channel block (C = 40), every output
-    written (the output starts as NaN)."""
-    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "rows")
-    monkeypatch.setattr(triton_correlation._correlation_forward_rows_kernel, "configs",
-                        [triton_correlation.ROW_CANDIDATES[candidate]])
-
-    input1, input2 = make_inputs((1, 40, 11, 70), dtype, DEVICE, "channels_last")
-    out = distancenet_ops.correlation(input1, input2, kernel_size=1, max_displacement=20, stride2=2, padding=20,
-                                      backend="triton")
-    ref = loop_reference(input1.double(), input2.double(), *GRAD_CONFIGS["flownetc"])
-    relative = 2e-6 if dtype == torch.float32 else 1e-2
-    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+    """FORWARD_MODE "rows": each row-tile block shape its autotuner may pick, at FlowNetC's geometry."""
+    assert_forward_gives_the_formula(monkeypatch, "rows", triton_correlation._correlation_forward_rows_kernel,
+                                     triton_correlation.ROW_CANDIDATES[candidate], "flownetc", dtype)
 
 
 @needs_triton_here
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("candidate", range(len(triton_correlation.FORWARD_CANDIDATES)))
 def test_every_one_row_tile_candidate_gives_the_formula(monkeypatch, nan_outputs, candidate, dtype):
-    """FORWARD_MODE "tiles": each one-row block shape (which "rows", the default, also tunes over), on the shapes
-    of the row-tile test above, every output written (the output starts as NaN)."""
-    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "tiles")
-    monkeypatch.setattr(triton_correlation._correlation_forward_kernel, "configs",
-                        [triton_correlation.FORWARD_CANDIDATES[candidate]])
-    input1, input2 = make_inputs((1, 40, 11, 70), dtype, DEVICE, "channels_last")
-    out = distancenet_ops.correlation(input1, input2, kernel_size=1, max_displacement=20, stride2=2, padding=20,
-                                      backend="triton")
-    ref = loop_reference(input1.double(), input2.double(), *GRAD_CONFIGS["flownetc"])
-    relative = 2e-6 if dtype == torch.float32 else 1e-2
-    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+    """FORWARD_MODE "tiles": each one-row block shape of the nested kernel (which "rows" and the default "flat"
+    also tune over), at FlowNetC's geometry."""
+    assert_forward_gives_the_formula(monkeypatch, "tiles", triton_correlation._correlation_forward_kernel,
+                                     triton_correlation.FORWARD_CANDIDATES[candidate], "flownetc", dtype)
 
 
 FLAT_CANDIDATES = (triton_correlation.FORWARD_CANDIDATES + triton_correlation.ROW_CANDIDATES
@@ -299,18 +297,10 @@ FLAT_CANDIDATES = (triton_correlation.FORWARD_CANDIDATES + triton_correlation.RO
 @pytest.mark.parametrize("config_name", ["flownetc", "k1s2s3", "k3d2s2s1pad0"])
 @pytest.mark.parametrize("candidate", range(len(FLAT_CANDIDATES)))
 def test_flat_forward_gives_the_formula(monkeypatch, nan_outputs, candidate, config_name, dtype):
-    """FORWARD_MODE "flat" (the default): the flattened loop with each block shape it tunes over, where a GEMM ends at the last
-    channel block of its last patch offset (k = 3: nine a GEMM; strides 2 and 3: h = 2, g = 3), every output
-    written (the output starts as NaN)."""
-    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "flat")
-    monkeypatch.setattr(triton_correlation._correlation_forward_flat_kernel, "configs", [FLAT_CANDIDATES[candidate]])
-    k, d, s1, s2, pad = config = GRAD_CONFIGS[config_name]
-    input1, input2 = make_inputs((1, 40, 11 * s1, 70), dtype, DEVICE, "channels_last")
-    out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
-                                      padding=pad, backend="triton")
-    ref = loop_reference(input1.double(), input2.double(), *config)
-    relative = 2e-6 if dtype == torch.float32 else 1e-2
-    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+    """FORWARD_MODE "flat" (the default): the flattened loop with each block shape it tunes over, where a GEMM
+    ends at the last channel block of its last patch offset (k = 3: nine a GEMM; strides 2 and 3: h = 2, g = 3)."""
+    assert_forward_gives_the_formula(monkeypatch, "flat", triton_correlation._correlation_forward_flat_kernel,
+                                     FLAT_CANDIDATES[candidate], config_name, dtype)
 
 
 WINDOW_APPLIES = {"flownetc": True, "d40": True, "k1s2s3": False, "k3d2s2s1pad0": False}  # stride1 | stride2

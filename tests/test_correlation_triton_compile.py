@@ -39,8 +39,7 @@ KERNELS = {"forward": triton_correlation._correlation_forward_kernel,
            "grad2": triton_correlation._correlation_grad2_kernel}
 CANDIDATES = {"forward": triton_correlation.GPU_FORWARD_CANDIDATES,
               "rows": triton_correlation.GPU_ROW_CANDIDATES,
-              "flat": (triton_correlation.GPU_FORWARD_CANDIDATES + triton_correlation.GPU_ROW_CANDIDATES
-                       + triton_correlation.GPU_FLAT_EXTRA_CANDIDATES),
+              "flat": triton_correlation.GPU_FLAT_CANDIDATES,
               "window": triton_correlation.GPU_WINDOW_CANDIDATES,
               "grad1": triton_correlation.GPU_BACKWARD_CANDIDATES,
               "grad2": triton_correlation.GPU_BACKWARD_CANDIDATES}

@@ -116,6 +116,7 @@ GPU_FLAT_EXTRA_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
 ]
+GPU_FLAT_CANDIDATES = GPU_FORWARD_CANDIDATES + GPU_ROW_CANDIDATES + GPU_FLAT_EXTRA_CANDIDATES
 GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
@@ -271,40 +272,27 @@ def _correlation_forward(
     pixel_ok = (y < Ho) & (x < Wo)
     r = tl.arange(0, BLOCK_P * BLOCK_N)
     kk = tl.arange(0, BLOCK_K).to(tl.int64)
-    SPAN = HSTEP * (BLOCK_X - 1) + D  # window columns the band of the tile touches
-    QSPAN = HSTEP * (BLOCK_Y - 1) + D  # f2 rows the band of the row tile touches
+    SPAN: tl.constexpr = HSTEP * (BLOCK_X - 1) + D  # window columns the band of the tile touches
+    QSPAN: tl.constexpr = HSTEP * (BLOCK_Y - 1) + D  # f2 rows the band of the row tile touches
     f1_offset = b.to(tl.int64) * s1b  # image b, in f1 and f1lo alike (and f2, f2lo)
     f2_offset = b.to(tl.int64) * s2b
     out_base = out_ptr + b.to(tl.int64) * sob
     for q0 in range(0, QSPAN, BLOCK_P):
         q = q0 + r // BLOCK_N
-        q_ok = q < QSPAN
         for n0 in range(0, SPAN, BLOCK_N):
             m = n0 + r % BLOCK_N
             acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
             for j in range(KSIZE):
-                rows1 = y * S1 + DISP + j - PAD  # f1 row of each output pixel
-                # f2 row q: displacement q - R of the f1 row of k = 0
-                _, _, row2, row2_ok = _patch_rows(y0, j, q, q_ok, H, S1, S2, DISP, PAD, R)
                 for ii in range(KSIZE):
-                    col1 = S1 * first_x + DISP + ii - PAD  # f1 column of i = 0
-                    cols1 = col1 + S1 * G * i
-                    cols2 = col1 + S2 * (m - R)
-                    ok1 = pixel_ok & (rows1 >= 0) & (rows1 < H) & (cols1 >= 0) & (cols1 < W)
-                    ok2 = row2_ok & (cols2 >= 0) & (cols2 < W)
-                    a_offsets = f1_offset + (rows1.to(tl.int64) * s1h + cols1 * s1w)[None, :] + kk[:, None] * s1c
-                    b_offsets = f2_offset + (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None] + kk[None, :] * s2c
+                    pixels1, ok1, pixels2, ok2 = _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W,
+                                                                s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN)
+                    a_offsets = f1_offset + pixels1[None, :] + kk[:, None] * s1c
+                    b_offsets = f2_offset + pixels2[:, None] + kk[None, :] * s2c
                     for c0 in range(0, C, BLOCK_K):
                         a_mask = ((c0 + kk) < C)[:, None] & ok1[None, :]
                         b_mask = ((c0 + kk) < C)[None, :] & ok2[:, None]
-                        a = tl.load(f1_ptr + a_offsets, mask=a_mask, other=0.0)
-                        bt = tl.load(f2_ptr + b_offsets, mask=b_mask, other=0.0)
-                        if PRECISION == "presplit":  # f1 / f2 hold the TF32 high parts, f1lo / f2lo the rest
-                            a_lo = tl.load(f1lo_ptr + a_offsets, mask=a_mask, other=0.0)
-                            bt_lo = tl.load(f2lo_ptr + b_offsets, mask=b_mask, other=0.0)
-                            acc = _dot3(bt, bt_lo, a, a_lo, acc)
-                        else:
-                            acc = _dot(bt, a, acc, PRECISION)
+                        acc = _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, a_mask, b_offsets, b_mask,
+                                         acc, PRECISION)
                         a_offsets += BLOCK_K * s1c
                         b_offsets += BLOCK_K * s2c
             # keep the band: p + R = q - h*k and o + R = m - h*i, both in [0, D)
@@ -357,26 +345,13 @@ def _correlation_forward_flat(
         ii = patch % KSIZE
         q = (gemm // PATCH // CHUNKS) * BLOCK_P + r // BLOCK_N
         m = (gemm // PATCH % CHUNKS) * BLOCK_N + r % BLOCK_N
-        rows1 = y * S1 + DISP + j - PAD
-        _, _, row2, row2_ok = _patch_rows(y0, j, q, q < QSPAN, H, S1, S2, DISP, PAD, R)
-        col1 = S1 * first_x + DISP + ii - PAD
-        cols1 = col1 + S1 * G * i
-        cols2 = col1 + S2 * (m - R)
+        pixels1, ok1, pixels2, ok2 = _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W,
+                                                    s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN)
         c_ok = (c0 + kk) < C
-        a_mask = c_ok[:, None] & (pixel_ok & (rows1 >= 0) & (rows1 < H) & (cols1 >= 0) & (cols1 < W))[None, :]
-        b_mask = c_ok[None, :] & (row2_ok & (cols2 >= 0) & (cols2 < W))[:, None]
-        a_offsets = (f1_offset + c0.to(tl.int64) * s1c + (rows1.to(tl.int64) * s1h + cols1 * s1w)[None, :]
-                     + a_channels)
-        b_offsets = (f2_offset + c0.to(tl.int64) * s2c + (row2.to(tl.int64) * s2h + cols2 * s2w)[:, None]
-                     + b_channels)
-        a = tl.load(f1_ptr + a_offsets, mask=a_mask, other=0.0)
-        bt = tl.load(f2_ptr + b_offsets, mask=b_mask, other=0.0)
-        if PRECISION == "presplit":
-            a_lo = tl.load(f1lo_ptr + a_offsets, mask=a_mask, other=0.0)
-            bt_lo = tl.load(f2lo_ptr + b_offsets, mask=b_mask, other=0.0)
-            acc = _dot3(bt, bt_lo, a, a_lo, acc)
-        else:
-            acc = _dot(bt, a, acc, PRECISION)
+        a_offsets = f1_offset + c0.to(tl.int64) * s1c + pixels1[None, :] + a_channels
+        b_offsets = f2_offset + c0.to(tl.int64) * s2c + pixels2[:, None] + b_channels
+        acc = _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, c_ok[:, None] & ok1[None, :],
+                         b_offsets, c_ok[None, :] & ok2[:, None], acc, PRECISION)
         if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
             _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
                         (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
@@ -468,6 +443,39 @@ def _correlation_forward_window_kernel(
         _store_window_band(out_base, acc2, 2, w, r, i, p_idx, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
     if KC > 3:
         _store_window_band(out_base, acc3, 3, w, r, i, p_idx, cls, scale, G, D, Wo, n_tiles, soc, sow, BLOCK_X)
+
+
+@triton.jit
+def _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W, s1h, s1w, s2h, s2w, S1: tl.constexpr,
+                   S2: tl.constexpr, DISP: tl.constexpr, PAD: tl.constexpr, R: tl.constexpr, G: tl.constexpr,
+                   QSPAN: tl.constexpr):
+    """(f1 offsets of the tile's output pixels, which of them exist, f2 offsets of the window's rows q and columns
+    m, which of them exist) at patch offset (j, ii), channel 0 of image 0: the operands of one GEMM of both tiles
+    kernels (_correlation_forward and _correlation_forward_flat)."""
+    rows1 = y * S1 + DISP + j - PAD  # f1 row of each output pixel
+    # f2 row q: displacement q - R of the f1 row of k = 0
+    _, _, row2, row2_ok = _patch_rows(y0, j, q, q < QSPAN, H, S1, S2, DISP, PAD, R)
+    col1 = S1 * first_x + DISP + ii - PAD  # f1 column of i = 0
+    cols1 = col1 + S1 * G * i
+    cols2 = col1 + S2 * (m - R)
+    ok1 = pixel_ok & (rows1 >= 0) & (rows1 < H) & (cols1 >= 0) & (cols1 < W)
+    ok2 = row2_ok & (cols2 >= 0) & (cols2 < W)
+    return rows1.to(tl.int64) * s1h + cols1 * s1w, ok1, row2.to(tl.int64) * s2h + cols2 * s2w, ok2
+
+
+@triton.jit
+def _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, a_mask, b_offsets, b_mask, acc,
+               PRECISION: tl.constexpr):
+    """acc + (f2 window block) @ (f1 tile block) for one channel block of the tiles kernels."""
+    a = tl.load(f1_ptr + a_offsets, mask=a_mask, other=0.0)
+    bt = tl.load(f2_ptr + b_offsets, mask=b_mask, other=0.0)
+    if PRECISION == "presplit":  # f1 / f2 hold the TF32 high parts, f1lo / f2lo the rest
+        a_lo = tl.load(f1lo_ptr + a_offsets, mask=a_mask, other=0.0)
+        bt_lo = tl.load(f2lo_ptr + b_offsets, mask=b_mask, other=0.0)
+        acc = _dot3(bt, bt_lo, a, a_lo, acc)
+    else:
+        acc = _dot(bt, a, acc, PRECISION)
+    return acc
 
 
 @triton.jit

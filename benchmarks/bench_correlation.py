@@ -81,7 +81,9 @@ def parse_args(argv=None):
                         "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers), "
                         "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), "
                         "cuda[f32mask] (the default split, named), cuda[cpasync] (the forward's stages copied by "
-                        "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named)")
+                        "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named), "
+                        "cuda[bwdg1] / cuda[bwdg2] (the backward with one or two channel groups of warps), cuda[bwd256] (256 "
+                        "gradient channels a backward block)")
     parser.add_argument("--passes", default=None,
                         help="comma-separated, of " + ", ".join(PASSES) + " (default: all three on cuda; forward "
                         "and forward+backward on cpu, where backward alone is not timed). A forward-only run "
@@ -204,8 +206,10 @@ def use_variant(backend):
             elif part in ("fwd1x3", "fwd2x3", "fwd2x2", "fwd1x3r168", "fwd2x3r168", "fwd1x3s3", "fwd1x3w",
                           "fwd2x3r168w"):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = part[3:]
-            elif part == "bwd64":
-                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = "64"
+            elif part in ("bwd64", "bwd256"):
+                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = part[3:]
+            elif part in ("bwdg1", "bwdg2"):  # the backward's channel groups (unset: the planner's rule)
+                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_GROUPS"] = part[4:]
             elif part in ("f32mask", "f32cvt"):
                 os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = part[3:]
             elif part in ("tiled", "aten"):  # tiled: the default, named so that earlier runs' commands still run
@@ -214,8 +218,8 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_COPY"] = "cp.async" if part == "cpasync" else part
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
-                         f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, f32mask, f32cvt, tiled, "
-                         f"aten, tma, cpasync, joined by +)")
+                         f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, bwd256, bwdg1, bwdg2, "
+                         f"f32mask, f32cvt, tiled, aten, tma, cpasync, joined by +)")
 
 
 def report_autotune():

@@ -271,7 +271,79 @@ def test_backward_tile_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     grad = torch.randn(corr(input1, input2, FLOWNETC).shape, device="cuda").to(torch.bfloat16)
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "32")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_CB must be 128 or 64"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_CB must be 128, 64 or 256, got '32'"):
+        grads(input1, input2, FLOWNETC, grad)
+
+
+def backward_kernel_names(input1, input2, config):
+    """The names of the CUDA kernels one backward call launches (the channels-last kernel's template arguments:
+    scalar type, KS, grad2, split, CB, NY, NG)."""
+    from torch.profiler import ProfilerActivity, profile
+    a, b = (t.detach().requires_grad_(True) for t in (input1, input2))
+    out = corr(a, b, config)
+    grad = torch.ones_like(out)
+    torch.autograd.grad(out, (a, b), grad, retain_graph=True)  # loads and sets the attributes outside the profile
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        torch.autograd.grad(out, (a, b), grad)
+        torch.cuda.synchronize()
+    return [event.name for event in prof.events() if event.device_type == torch.autograd.DeviceType.CUDA]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
+@pytest.mark.parametrize("case", list(NHWC_CASES))
+def test_backward_channel_tilings_match_float64_and_each_other_bit_for_bit(monkeypatch, dtype, case):
+    """DISTANCENET_OPS_CUDA_BACKWARD_GROUPS=1 / 2: the warps of a block split its 128 gradient channels one or two
+    ways; DISTANCENET_OPS_CUDA_BACKWARD_CB=256: 256 channels in two groups (16-bit; float32 falls back to 128).
+    Every gradient element is summed by the same mma sequence in all three, so the gradients must be identical
+    bit for bit, and within the float64 bounds."""
+    shape, config = NHWC_CASES[case]
+    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
+    grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
+    refs = grads(input1.double(), input2.double(), config, grad.double())
+    got = {}
+    for channels, groups in (("128", "1"), ("128", "2"), ("256", "auto")):
+        monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
+        monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", groups)
+        got[channels, groups] = grads(input1, input2, config, grad)
+        for value, ref in zip(got[channels, groups], refs):
+            assert value.dtype == dtype and max_error(value, ref) <= dtype_bound(ref, dtype), (channels, groups)
+    for tiling in (("128", "2"), ("256", "auto")):
+        for one, other in zip(got["128", "1"], got[tiling]):
+            assert torch.equal(one, other), (tiling, max_error(one, other))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
+def test_default_backward_groups_follow_the_shared_memory_rule(monkeypatch, dtype):
+    """Unset, the channels-last backward runs two channel groups where one block of one group fills the SM's
+    shared memory (float32 at FlowNetC on sm_90: 195 KB of the SM's 228 KB), else one (bfloat16: two blocks of
+    98 KB fit); 1 and 2 force it. The profiler's kernel names end in the group count."""
+    if torch.cuda.get_device_capability()[0] != 9:
+        pytest.skip("the rule's outcome at FlowNetC is worked out for sm_90's 228 KB of shared memory an SM")
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", raising=False)
+    input1, input2 = make_inputs((1, 256, 32, 96), dtype, "cuda", "channels_last")
+    auto = "2" if dtype == torch.float32 else "1"
+    for knob, groups in ((None, auto), ("1", "1"), ("2", "2"), ("auto", auto)):
+        if knob is None:
+            monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", raising=False)
+        else:
+            monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", knob)
+        names = [name for name in backward_kernel_names(input1, input2, FLOWNETC)
+                 if "correlation_backward_mma_nhwc" in name]
+        assert len(names) == 2 and all(f"128, 1, {groups}>" in name for name in names), (knob, names)
+    # 256 channels where 16-bit stages fit (two groups always), 128 for float32
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "256")
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS")
+    tiling = "128, 1, 2>" if dtype == torch.float32 else "256, 1, 2>"
+    names = [name for name in backward_kernel_names(input1, input2, FLOWNETC) if "correlation_backward_mma_nhwc" in name]
+    assert len(names) == 2 and all(tiling in name for name in names), names
+
+
+def test_backward_groups_knob_rejects_unknown_values(monkeypatch):
+    input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
+    grad = torch.randn(corr(input1, input2, FLOWNETC).shape, device="cuda").to(torch.bfloat16)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", "3")
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_GROUPS must be auto, 1 or 2, got '3'"):
         grads(input1, input2, FLOWNETC, grad)
 
 

@@ -618,9 +618,49 @@ bool forward_copy_tma(const at::Tensor& input1) {
 }
 
 // DISTANCENET_OPS_CUDA_BACKWARD_CB=64: the channels-last backward with 64 gradient channels and two input rows per
-// block instead of 128 and one (see kNhwcBwdCB in correlation_mma.cuh), the default until the H100 timed both.
+// block instead of 128 and one (see kNhwcBwdCB in correlation_mma.cuh), the default until the H100 timed both;
+// 256: 256 channels and one row in two channel groups, where its stages fit (else the call plans 128).
 int backward_channels_per_block() {
-  return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_CB", "128", "64") ? kNhwcBwdCBNarrow : kNhwcBwdCB;
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_BACKWARD_CB");
+  if (value == nullptr || std::strcmp(value, "128") == 0) return kNhwcBwdCB;
+  if (std::strcmp(value, "256") == 0) return kNhwcBwdCBWide;
+  TORCH_CHECK(std::strcmp(value, "64") == 0, "DISTANCENET_OPS_CUDA_BACKWARD_CB must be 128, 64 or 256, got '", value,
+              "'");
+  return kNhwcBwdCBNarrow;
+}
+
+// DISTANCENET_OPS_CUDA_BACKWARD_GROUPS: the channel groups of the channels-last backward (NG in
+// correlation_mma.cuh). Unset (or auto): two where one block of one group fills the SM's shared memory (float32 at
+// FlowNetC), else one (bfloat16 and float16 there: two blocks of six warps share an SM). 1 or 2 force it (2 falls
+// back to 1 where a block of two groups would pass kNhwcBwdGroupedThreads threads). Read on every call.
+std::optional<int> backward_groups_knob() {
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS");
+  if (value == nullptr || std::strcmp(value, "auto") == 0) return std::nullopt;
+  if (std::strcmp(value, "1") == 0) return 1;
+  TORCH_CHECK(std::strcmp(value, "2") == 0, "DISTANCENET_OPS_CUDA_BACKWARD_GROUPS must be auto, 1 or 2, got '",
+              value, "'");
+  return 2;
+}
+
+// The channels-last backward's tiling: CB from its knob, the channel groups from theirs or by the rule above.
+bool plan_backward_nhwc(const Geometry& g, int KS, const at::Tensor& input1, NhwcBackwardTiling& t) {
+  int CB = backward_channels_per_block();
+  const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
+  if (CB == kNhwcBwdCBWide) {
+    if (plan_backward_mma_nhwc(g, KS, CB, 2, element_size, smem_limit, t)) return true;
+    CB = kNhwcBwdCB;
+  }
+  if (!plan_backward_mma_nhwc(g, KS, CB, 1, element_size, smem_limit, t)) return false;
+  int groups = 1;
+  if (const auto forced = backward_groups_knob()) {
+    groups = *forced;
+  } else {
+    const cudaDeviceProp* prop = at::cuda::getDeviceProperties(input1.device().index());
+    if (2 * (t.smem + prop->reservedSharedMemPerBlock) > prop->sharedMemPerMultiprocessor) groups = 2;
+  }
+  NhwcBackwardTiling grouped;
+  if (groups == 2 && plan_backward_mma_nhwc(g, KS, CB, 2, element_size, smem_limit, grouped)) t = grouped;
+  return true;
 }
 
 // The channels-last copies of NCHW inputs: correlation_layout.cuh's tiled copy (the default since the H200 timed
@@ -710,10 +750,7 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   if (!nhwc_applies(input1, g)) return false;
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;
-  if (!plan_backward_mma_nhwc(g, KS, backward_channels_per_block(), input1.element_size(), block_smem_limit(input1),
-                              t)) {
-    return false;
-  }
+  if (!plan_backward_nhwc(g, KS, input1, t)) return false;
   const auto f1 = channels_last(input1, stream);
   const auto f2 = channels_last(input2, stream);
   if (!nhwc_chunks_aligned(f1, f2)) return false;

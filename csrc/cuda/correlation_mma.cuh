@@ -869,10 +869,22 @@ constexpr int kNhwcBwdCB = 128;
 constexpr int kNhwcBwdNY = 1;
 constexpr int kNhwcBwdCBNarrow = 64;
 constexpr int kNhwcBwdNYNarrow = 2;
+// 256 x 1 (DISTANCENET_OPS_CUDA_BACKWARD_CB=256, always two channel groups: 16 n-tiles a warp, as 128 x 1 in one):
+// the band of each row filled once where C = 256 instead of twice, for 16-bit types (float32's stages would not fit
+// a block's shared memory).
+constexpr int kNhwcBwdCBWide = 256;
 constexpr int kBandBatch = 8;  // grad_out loads in flight per thread while the bands are filled
 
+// Channel groups (NG): the warps of one (class, m-tile) split the block's CB gradient channels NG ways, so that a
+// block runs NG times the warps for the same staged rows and bands. One group of 6 warps (FlowNetC) at one block
+// per SM, which the float32 backward's 195 KB of stages force, left each scheduler 1.5 warps: the H100 profile of
+// 02430d2 (ncu, v44) issued an instruction every 3.4 cycles, most stalls waiting on fixed-latency dependencies
+// (the 3xTF32 splits and mma chains), where bfloat16, two blocks per SM, issued 1.77 a cycle.
+constexpr int kNhwcBwdGroupedThreads = 384;  // the most threads a block of two channel groups takes
+
 struct NhwcBackwardTiling {
-  int cb, ny;                                   // CB and NY of the instantiation to launch (NY follows CB)
+  int cb, ny, groups;                           // CB, NY and NG of the instantiation to launch (NY follows CB)
+  int k8;                                       // float32: k-steps of 8 window units the band needs (<= 2 * KS)
   int mt, u2, cols, threads, window;            // window: staged columns of the other input, s2 * u2
   int pitch_b, pitch_a;                         // bytes
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
@@ -884,15 +896,16 @@ __device__ __forceinline__ void ldmatrix_x4_trans_bytes(uint32_t (&r)[4], const 
   ldmatrix_x4_trans(r, reinterpret_cast<const uint16_t*>(p));
 }
 
-template <typename scalar_t, int KS, bool kGrad2, Tf32Split kSplit, int CB, int NY>
-__global__ void __launch_bounds__(kMaxThreads)
+template <typename scalar_t, int KS, bool kGrad2, Tf32Split kSplit, int CB, int NY, int NG>
+__global__ void __launch_bounds__(NG == 1 ? kMaxThreads : kNhwcBwdGroupedThreads)
 correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
                               scalar_t* __restrict__ out, Geometry g, NhwcBackwardTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
   using Mma = NhwcMma<scalar_t, kSplit>;
   constexpr bool kFloat = std::is_same_v<scalar_t, float>;
   constexpr int EPC = 16 / sizeof(scalar_t);
-  static_assert(CB % 16 == 0, "B fragments are loaded two n-tiles of 8 channels at a time");
+  constexpr int NPW = CB / 8 / NG;  // n-tiles of 8 channels a warp
+  static_assert(CB % (16 * NG) == 0, "B fragments are loaded two n-tiles of 8 channels at a time");
   constexpr int KSUB = kFloat ? 2 : 1;  // mma k-steps per 16 window units (k8 for tf32, k16 for 16-bit)
   extern __shared__ __align__(16) unsigned char smem_bytes[];
   unsigned char* as = smem_bytes + t.a_offset;                   // [NY][s2*mt][16][pitch_a]
@@ -900,7 +913,8 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
   scalar_t* os = reinterpret_cast<scalar_t*>(smem_bytes);        // epilogue [NY][CB][cols], over the B buffers
   const int s2 = g.s2, e = g.d - g.P;
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
-  const int q = warp % s2, mt = warp / s2, nwarps = blockDim.x / 32;
+  // warp (q, mt, cg): class q, m-tile mt, channel group cg (n-tiles n_first ... n_first + NPW - 1)
+  const int q = warp % s2, mt = warp / s2 % t.mt, n_first = warp / (s2 * t.mt) * NPW, nwarps = blockDim.x / 32;
   const int a_tiles = s2 * t.mt;
   const int64_t DD = int64_t(g.D) * g.D, plane = g.H * g.W;
   const float scale = g.inv_C;
@@ -943,11 +957,11 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
       cp_async_commit();
     };
 
-    float acc[NY][CB / 8][4];
+    float acc[NY][NPW][4];
 #pragma unroll
     for (int j = 0; j < NY; ++j)
 #pragma unroll
-      for (int n = 0; n < CB / 8; ++n)
+      for (int n = 0; n < NPW; ++n)
 #pragma unroll
         for (int r = 0; r < 4; ++r) acc[j][n][r] = 0.f;
 
@@ -1006,6 +1020,9 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
       for (int ks = 0; ks < KS; ++ks) {
 #pragma unroll
         for (int sub = 0; sub < KSUB; ++sub) {
+          // float32: the band of 16 + 2R units needs t.k8 k-steps of 8 (5 of KS = 3's 6 at R = 10); A is zero
+          // beyond them
+          if (kFloat && 2 * ks + sub >= t.k8) continue;
           const int kbyte = (kFloat ? 32 * (2 * ks + sub) : 32 * ks);  // 32 bytes per mma k-step
           typename Mma::A a[NY];
 #pragma unroll
@@ -1015,18 +1032,19 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
             a[j] = Mma::template split<4>(raw);
           }
 #pragma unroll
-          for (int n = 0; n < CB / 8; n += 2) {
+          for (int n = 0; n < NPW; n += 2) {
             uint32_t bq[4];
             if constexpr (kFloat) {
               // b0 = (k t, n g), b1 = (k t+4, n g) of n-tiles n and n+1
-              const unsigned char* base = bs + size_t(16 * ks + 8 * sub + tq) * t.pitch_b + 4 * (8 * n + gq);
+              const unsigned char* base =
+                  bs + size_t(16 * ks + 8 * sub + tq) * t.pitch_b + 4 * (8 * (n_first + n) + gq);
               bq[0] = *reinterpret_cast<const uint32_t*>(base);
               bq[1] = *reinterpret_cast<const uint32_t*>(base + 4 * t.pitch_b);
               bq[2] = *reinterpret_cast<const uint32_t*>(base + 32);
               bq[3] = *reinterpret_cast<const uint32_t*>(base + 4 * t.pitch_b + 32);
             } else {
               ldmatrix_x4_trans_bytes(bq, bs + size_t(16 * ks + b_krow) * t.pitch_b +
-                                              size_t(8 * (n + b_ntile)) * sizeof(scalar_t));
+                                              size_t(8 * (n_first + n + b_ntile)) * sizeof(scalar_t));
             }
             const typename Mma::B b_n = Mma::template split<2>(bq), b_n1 = Mma::template split<2>(bq + 2);
 #pragma unroll
@@ -1045,11 +1063,12 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
 #pragma unroll
     for (int j = 0; j < NY; ++j)
 #pragma unroll
-      for (int n = 0; n < CB / 8; ++n)
+      for (int n = 0; n < NPW; ++n)
 #pragma unroll
         for (int r = 0; r < 4; ++r) {
           const int col = q + s2 * (16 * mt + gq + 8 * (r >> 1));
-          os[(j * CB + 8 * n + 2 * tq + (r & 1)) * t.cols + col] = static_cast<scalar_t>(acc[j][n][r] * scale);
+          os[(j * CB + 8 * (n_first + n) + 2 * tq + (r & 1)) * t.cols + col] =
+              static_cast<scalar_t>(acc[j][n][r] * scale);
         }
     __syncthreads();
     for (int row = warp; row < NY * CB; row += nwarps) {
@@ -1067,17 +1086,24 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
 #endif
 }
 
-bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, size_t element_size, size_t smem_limit,
+// groups: the channel groups NG (1, or 2 with the 128-channel tile where the block stays within
+// kNhwcBwdGroupedThreads).
+bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, int groups, size_t element_size, size_t smem_limit,
                             NhwcBackwardTiling& t) {
   if (KS == 0 || g.s2 > 8) return false;
+  // the instantiated (CB, NG): (128, 1), (128, 2), (64, 1), (256, 2)
+  if (groups != (CB == kNhwcBwdCBWide ? 2 : 1) && !(CB == kNhwcBwdCB && groups == 2)) return false;
   t.cb = CB;
-  const int NY = t.ny = CB == kNhwcBwdCB ? kNhwcBwdNY : kNhwcBwdNYNarrow;  // the rows paired with CB
+  t.groups = groups;
+  const int NY = t.ny = CB == kNhwcBwdCBNarrow ? kNhwcBwdNYNarrow : kNhwcBwdNY;  // the rows paired with CB
   const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
   t.mt = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 16), 1, 8 / g.s2));
+  t.k8 = static_cast<int>(ceil_div(16 + 2 * int64_t(g.R), 8));
   t.u2 = 16 * (t.mt - 1) + 16 * KS;
   t.window = g.s2 * t.u2;
   t.cols = g.s2 * 16 * t.mt;
-  t.threads = 32 * g.s2 * t.mt;
+  t.threads = 32 * g.s2 * t.mt * groups;
+  if (t.threads > (groups == 1 ? kMaxThreads : kNhwcBwdGroupedThreads)) return false;
   // B rows: CB channels + 16 bytes (16-bit: ldmatrix phases on distinct bank groups) or + 32 bytes (float32:
   // 8 words mod 32, so the 32 lanes' (k, n) words fall on distinct banks); A rows: 16*KS units + 16 bytes.
   t.pitch_b = int(CB * element_size + (element_size == 4 ? 32 : 16));
@@ -1097,14 +1123,14 @@ bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, size_t element_si
   return true;
 }
 
-template <int KS, int CB, int NY, typename scalar_t>
+template <int KS, int CB, int NY, int NG, typename scalar_t>
 void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                               at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, const NhwcBackwardTiling& t,
                               cudaStream_t stream) {
   with_float32_split<scalar_t>([&](auto split) {
     constexpr Tf32Split kSplit = decltype(split)::value;
-    auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, kSplit, CB, NY>;
-    auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, kSplit, CB, NY>;
+    auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, kSplit, CB, NY, NG>;
+    auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, kSplit, CB, NY, NG>;
     C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
     C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
     kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
@@ -1118,15 +1144,19 @@ void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, cons
   });
 }
 
-// The instantiation a backward tiling names: KS from the band, (CB, NY) from the knob.
+// The instantiation a backward tiling names: KS from the band, (CB, NY) from the knob, NG from the planner.
 template <int KS, typename scalar_t>
 void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                                       at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
                                       const NhwcBackwardTiling& t, cudaStream_t stream) {
-  if (t.cb == kNhwcBwdCB) {
-    launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+  if (t.cb == kNhwcBwdCBWide) {
+    launch_backward_mma_nhwc<KS, kNhwcBwdCBWide, kNhwcBwdNY, 2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+  } else if (t.cb == kNhwcBwdCB && t.groups == 2) {
+    launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+  } else if (t.cb == kNhwcBwdCB) {
+    launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
   } else {
-    launch_backward_mma_nhwc<KS, kNhwcBwdCBNarrow, kNhwcBwdNYNarrow, scalar_t>(grad, f1, f2, grad1, grad2, g, t,
-                                                                              stream);
+    launch_backward_mma_nhwc<KS, kNhwcBwdCBNarrow, kNhwcBwdNYNarrow, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t,
+                                                                                 stream);
   }
 }

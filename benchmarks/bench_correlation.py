@@ -82,8 +82,9 @@ def parse_args(argv=None):
                         "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), "
                         "cuda[f32mask] (the default split, named), cuda[cpasync] (the forward's stages copied by "
                         "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named), "
-                        "cuda[bwdg1] / cuda[bwdg2] (the backward with one or two channel groups of warps), cuda[bwd256] (256 "
-                        "gradient channels a backward block)")
+                        "cuda[bwdg1] / cuda[bwdg2] (the backward with one or two channel groups of warps), "
+                        "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a backward block; the default: 256 where C > 128 "
+                        "and its stages fit)")
     parser.add_argument("--passes", default=None,
                         help="comma-separated, of " + ", ".join(PASSES) + " (default: all three on cuda; forward "
                         "and forward+backward on cpu, where backward alone is not timed). A forward-only run "
@@ -206,7 +207,7 @@ def use_variant(backend):
             elif part in ("fwd1x3", "fwd2x3", "fwd2x2", "fwd1x3r168", "fwd2x3r168", "fwd1x3s3", "fwd1x3w",
                           "fwd2x3r168w"):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_TILE"] = part[3:]
-            elif part in ("bwd64", "bwd256"):
+            elif part in ("bwd64", "bwd128", "bwd256"):
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = part[3:]
             elif part in ("bwdg1", "bwdg2"):  # the backward's channel groups (unset: the planner's rule)
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_GROUPS"] = part[4:]
@@ -218,8 +219,8 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_COPY"] = "cp.async" if part == "cpasync" else part
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
-                         f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, bwd256, bwdg1, bwdg2, "
-                         f"f32mask, f32cvt, tiled, aten, tma, cpasync, joined by +)")
+                         f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, bwd128, bwd256, bwdg1, "
+                         f"bwdg2, f32mask, f32cvt, tiled, aten, tma, cpasync, joined by +)")
 
 
 def report_autotune():

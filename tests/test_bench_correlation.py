@@ -19,6 +19,8 @@ CUDA_KNOBS = bench_correlation.CUDA_KNOBS
     ("cuda[nchw]", {"DISTANCENET_OPS_CUDA_LAYOUT": "nchw"}),
     ("cuda[fwd2x3+bwd64]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x3", "DISTANCENET_OPS_CUDA_BACKWARD_CB": "64"}),
     ("cuda[fwd1x3]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3"}),
+    ("cuda[bwd128+bwdg1]", {"DISTANCENET_OPS_CUDA_BACKWARD_CB": "128", "DISTANCENET_OPS_CUDA_BACKWARD_GROUPS": "1"}),
+    ("cuda[bwd256]", {"DISTANCENET_OPS_CUDA_BACKWARD_CB": "256"}),
     ("cuda[fwd2x2]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x2"}),
     ("cuda[fwd2x3r168]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x3r168"}),
     ("cuda[fwd1x3s3]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3s3"}),

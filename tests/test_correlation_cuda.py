@@ -271,7 +271,8 @@ def test_backward_tile_knob_rejects_unknown_values(monkeypatch):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     grad = torch.randn(corr(input1, input2, FLOWNETC).shape, device="cuda").to(torch.bfloat16)
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "32")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_CB must be 128, 64 or 256, got '32'"):
+    expected = "DISTANCENET_OPS_CUDA_BACKWARD_CB must be auto, 128, 64 or 256, got '32'"
+    with pytest.raises(RuntimeError, match=expected):
         grads(input1, input2, FLOWNETC, grad)
 
 
@@ -313,30 +314,45 @@ def test_backward_channel_tilings_match_float64_and_each_other_bit_for_bit(monke
             assert torch.equal(one, other), (tiling, max_error(one, other))
 
 
+def nhwc_backward_kernels(input1, input2):
+    return [name for name in backward_kernel_names(input1, input2, FLOWNETC) if "correlation_backward_mma_nhwc" in name]
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
-def test_default_backward_groups_follow_the_shared_memory_rule(monkeypatch, dtype):
-    """Unset, the channels-last backward runs two channel groups where one block of one group fills the SM's
-    shared memory (float32 at FlowNetC on sm_90: 195 KB of the SM's 228 KB), else one (bfloat16: two blocks of
-    98 KB fit); 1 and 2 force it. The profiler's kernel names end in the group count."""
+def test_default_backward_tiling_follows_the_shared_memory_rules(monkeypatch, dtype):
+    """With 128 channels a block, two channel groups where one block of one group fills the SM's shared memory
+    (float32 at FlowNetC on sm_90: 195 KB of the SM's 228 KB), else one (bfloat16: two blocks of 98 KB fit); 1 and
+    2 force it. Unset, the channels: 256 (two groups) where C > 128 and its stages fit (16-bit), else 128; a forced
+    single group keeps 128. The profiler's kernel names end in (CB, NY, NG)."""
     if torch.cuda.get_device_capability()[0] != 9:
-        pytest.skip("the rule's outcome at FlowNetC is worked out for sm_90's 228 KB of shared memory an SM")
-    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", raising=False)
+        pytest.skip("the rules' outcomes at FlowNetC are worked out for sm_90's 228 KB of shared memory an SM")
     input1, input2 = make_inputs((1, 256, 32, 96), dtype, "cuda", "channels_last")
-    auto = "2" if dtype == torch.float32 else "1"
+    sixteen_bit = dtype != torch.float32
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "128")
+    auto = "1" if sixteen_bit else "2"
     for knob, groups in ((None, auto), ("1", "1"), ("2", "2"), ("auto", auto)):
         if knob is None:
             monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", raising=False)
         else:
             monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", knob)
-        names = [name for name in backward_kernel_names(input1, input2, FLOWNETC)
-                 if "correlation_backward_mma_nhwc" in name]
+        names = nhwc_backward_kernels(input1, input2)
         assert len(names) == 2 and all(f"128, 1, {groups}>" in name for name in names), (knob, names)
-    # 256 channels where 16-bit stages fit (two groups always), 128 for float32
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "256")
-    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS")
-    tiling = "128, 1, 2>" if dtype == torch.float32 else "256, 1, 2>"
-    names = [name for name in backward_kernel_names(input1, input2, FLOWNETC) if "correlation_backward_mma_nhwc" in name]
-    assert len(names) == 2 and all(tiling in name for name in names), names
+    default = "256, 1, 2>" if sixteen_bit else "128, 1, 2>"
+    for channels, groups, tiling in ((None, None, default), ("auto", None, default), ("256", None, default),
+                                     (None, "1", "128, 1, 1>")):
+        for name, value in (("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels),
+                            ("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", groups)):
+            if value is None:
+                monkeypatch.delenv(name, raising=False)
+            else:
+                monkeypatch.setenv(name, value)
+        names = nhwc_backward_kernels(input1, input2)
+        assert len(names) == 2 and all(tiling in name for name in names), (channels, groups, names)
+    # C = 128: one channel tile of 128 already covers it
+    narrow1, narrow2 = make_inputs((1, 128, 32, 96), dtype, "cuda", "channels_last")
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", raising=False)
+    names = nhwc_backward_kernels(narrow1, narrow2)
+    assert len(names) == 2 and all(f"128, 1, {auto}>" in name for name in names), names
 
 
 def test_backward_groups_knob_rejects_unknown_values(monkeypatch):

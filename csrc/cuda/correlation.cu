@@ -617,15 +617,18 @@ bool forward_copy_tma(const at::Tensor& input1) {
   return tma && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
 }
 
-// DISTANCENET_OPS_CUDA_BACKWARD_CB=64: the channels-last backward with 64 gradient channels and two input rows per
-// block instead of 128 and one (see kNhwcBwdCB in correlation_mma.cuh), the default until the H100 timed both;
-// 256: 256 channels and one row in two channel groups, where its stages fit (else the call plans 128).
+// DISTANCENET_OPS_CUDA_BACKWARD_CB: the gradient channels of a channels-last backward block. Unset (or auto): 256
+// in two channel groups where C > 128 and its stages fit a block (16-bit at FlowNetC: each row's bands are filled
+// once for all 256 channels instead of twice; the H100, v50, at batch 36: bfloat16 1.638 against 1.876 ms), else
+// 128. 128, 256 (falling back to 128 where its stages do not fit) or 64 (64 channels and two input rows per block,
+// the default until the H100 timed it against 128) force it. Returns 0 for auto.
 int backward_channels_per_block() {
   const char* value = std::getenv("DISTANCENET_OPS_CUDA_BACKWARD_CB");
-  if (value == nullptr || std::strcmp(value, "128") == 0) return kNhwcBwdCB;
+  if (value == nullptr || std::strcmp(value, "auto") == 0) return 0;
+  if (std::strcmp(value, "128") == 0) return kNhwcBwdCB;
   if (std::strcmp(value, "256") == 0) return kNhwcBwdCBWide;
-  TORCH_CHECK(std::strcmp(value, "64") == 0, "DISTANCENET_OPS_CUDA_BACKWARD_CB must be 128, 64 or 256, got '", value,
-              "'");
+  TORCH_CHECK(std::strcmp(value, "64") == 0, "DISTANCENET_OPS_CUDA_BACKWARD_CB must be auto, 128, 64 or 256, got '",
+              value, "'");
   return kNhwcBwdCBNarrow;
 }
 
@@ -642,9 +645,11 @@ std::optional<int> backward_groups_knob() {
   return 2;
 }
 
-// The channels-last backward's tiling: CB from its knob, the channel groups from theirs or by the rule above.
+// The channels-last backward's tiling: CB and the channel groups from their knobs or by the rules above.
 bool plan_backward_nhwc(const Geometry& g, int KS, const at::Tensor& input1, NhwcBackwardTiling& t) {
+  const std::optional<int> forced_groups = backward_groups_knob();
   int CB = backward_channels_per_block();
+  if (CB == 0) CB = g.C > kNhwcBwdCB && forced_groups.value_or(2) == 2 ? kNhwcBwdCBWide : kNhwcBwdCB;
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
   if (CB == kNhwcBwdCBWide) {
     if (plan_backward_mma_nhwc(g, KS, CB, 2, element_size, smem_limit, t)) return true;
@@ -652,8 +657,8 @@ bool plan_backward_nhwc(const Geometry& g, int KS, const at::Tensor& input1, Nhw
   }
   if (!plan_backward_mma_nhwc(g, KS, CB, 1, element_size, smem_limit, t)) return false;
   int groups = 1;
-  if (const auto forced = backward_groups_knob()) {
-    groups = *forced;
+  if (forced_groups) {
+    groups = *forced_groups;
   } else {
     const cudaDeviceProp* prop = at::cuda::getDeviceProperties(input1.device().index());
     if (2 * (t.smem + prop->reservedSharedMemPerBlock) > prop->sharedMemPerMultiprocessor) groups = 2;

@@ -869,9 +869,9 @@ constexpr int kNhwcBwdCB = 128;
 constexpr int kNhwcBwdNY = 1;
 constexpr int kNhwcBwdCBNarrow = 64;
 constexpr int kNhwcBwdNYNarrow = 2;
-// 256 x 1 (DISTANCENET_OPS_CUDA_BACKWARD_CB=256, always two channel groups: 16 n-tiles a warp, as 128 x 1 in one):
-// the band of each row filled once where C = 256 instead of twice, for 16-bit types (float32's stages would not fit
-// a block's shared memory).
+// 256 x 1 (always two channel groups: 16 n-tiles a warp, as 128 x 1 in one), the default where C > 128 and its
+// stages fit (16-bit types; float32's would not fit a block's shared memory): the bands of each row are filled once
+// at C = 256 instead of twice. H100, FlowNetC, batch 36 (v50): bfloat16 1.638 ms against 128 x 1's 1.876.
 constexpr int kNhwcBwdCBWide = 256;
 constexpr int kBandBatch = 8;  // grad_out loads in flight per thread while the bands are filled
 
@@ -879,7 +879,9 @@ constexpr int kBandBatch = 8;  // grad_out loads in flight per thread while the 
 // block runs NG times the warps for the same staged rows and bands. One group of 6 warps (FlowNetC) at one block
 // per SM, which the float32 backward's 195 KB of stages force, left each scheduler 1.5 warps: the H100 profile of
 // 02430d2 (ncu, v44) issued an instruction every 3.4 cycles, most stalls waiting on fixed-latency dependencies
-// (the 3xTF32 splits and mma chains), where bfloat16, two blocks per SM, issued 1.77 a cycle.
+// (the 3xTF32 splits and mma chains), where bfloat16, two blocks per SM, issued 1.77 a cycle. Two groups (12 warps)
+// issue 1.87-1.92 a cycle there: float32 backward 3.604 ms against one group's 4.961 (v50, 8908a56). bfloat16 at
+// two blocks per SM loses with two groups (2.363 against 1.875 ms): it is not short of warps.
 constexpr int kNhwcBwdGroupedThreads = 384;  // the most threads a block of two channel groups takes
 
 struct NhwcBackwardTiling {

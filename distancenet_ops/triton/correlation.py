@@ -130,6 +130,11 @@ GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 64}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_C": 64}, num_warps=4, num_stages=3),
+    # eight warps on the same tiles, and 256 channels (the band of grad_out gathered once where C = 256): the CUDA
+    # backward's float32 kernels, one block of six warps an SM, issued an instruction every 3.4 cycles and ran 1.37x
+    # faster with twice the warps on the same staged rows (H100, v50)
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 256}, num_warps=8, num_stages=2),
 ]
 # The window kernel (FORWARD_MODES): BLOCK_X output columns per tile and per window chunk alike, BLOCK_P
 # displacements stacked along M, BLOCK_K channels; up to four tiles' accumulators of (BLOCK_P * BLOCK_X) x BLOCK_X.

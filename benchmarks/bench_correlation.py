@@ -83,8 +83,8 @@ def parse_args(argv=None):
                         "cuda[f32mask] (the default split, named), cuda[cpasync] (the forward's stages copied by "
                         "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named), "
                         "cuda[bwdg1] / cuda[bwdg2] (the backward with one or two channel groups of warps), "
-                        "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a backward block; the default: 256 where C > 128 "
-                        "and its stages fit)")
+                        "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a backward block; the default: "
+                        "256 where C > 128 and its stages fit)")
     parser.add_argument("--passes", default=None,
                         help="comma-separated, of " + ", ".join(PASSES) + " (default: all three on cuda; forward "
                         "and forward+backward on cpu, where backward alone is not timed). A forward-only run "
@@ -236,8 +236,12 @@ def report_autotune():
         if not timings:
             continue  # not run with this dtype (another forward tuner took the calls)
         ranked = sorted(timings.items(), key=lambda item: item[1])[:3]
+        # configs_timings holds the last tuning (one tuning key), best_config the last call's pick, which may be
+        # another key's from the tuner's cache: name both where they differ
+        last_call = getattr(kernel, "best_config", None)
+        also = "" if last_call is None or last_call == ranked[0][0] else f" (the last call ran {last_call})"
         # timings are [median, p20, p80] lists in ms
-        print(f"    autotune {name}: kept {getattr(kernel, 'best_config', None)}; best of {len(timings)}: "
+        print(f"    autotune {name}: last tuning of {len(timings)} kept {ranked[0][0]}{also}; best: "
               + "; ".join(f"{config} {t[0] if isinstance(t, (list, tuple)) else t:.3f} ms"
                           for config, t in ranked), flush=True)
 

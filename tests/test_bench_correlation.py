@@ -167,3 +167,21 @@ def test_a_file_that_is_not_this_benchs_is_refused_and_left_alone(tmp_path, cont
     with pytest.raises(ValueError, match=message):
         bench_correlation.append_csv(path, [_row(backend="cpu")])
     assert path.read_text() == content and [p.name for p in tmp_path.iterdir()] == ["rows.csv"]
+
+
+def test_autotune_report_names_the_last_tunings_pick_and_a_different_last_call(monkeypatch, capsys):
+    """configs_timings is the last tuning's (one tuning key), best_config the last call's pick, which may be another
+    key's: the report keeps the fastest of the timings and names the other pick beside it."""
+    triton = pytest.importorskip("triton")
+    from distancenet_ops.triton import correlation as triton_correlation
+    kernel = triton_correlation._correlation_grad1_kernel
+    fast, slow = kernel.configs[0], triton.Config({"BLOCK_X": 1, "BLOCK_N": 1, "BLOCK_P": 1, "BLOCK_C": 1})
+    monkeypatch.setattr(kernel, "configs_timings", {slow: [2.0, 1.9, 2.1], fast: [1.0, 0.9, 1.1]}, raising=False)
+    monkeypatch.setattr(kernel, "best_config", slow, raising=False)
+    bench_correlation.report_autotune()
+    line = next(line for line in capsys.readouterr().out.splitlines() if "_correlation_grad1_kernel" in line)
+    assert f"last tuning of 2 kept {fast} (the last call ran {slow})" in line
+    monkeypatch.setattr(kernel, "best_config", fast, raising=False)
+    bench_correlation.report_autotune()
+    line = next(line for line in capsys.readouterr().out.splitlines() if "_correlation_grad1_kernel" in line)
+    assert f"kept {fast}; best: {fast} 1.000 ms; {slow} 2.000 ms" in line

@@ -160,16 +160,22 @@ def test_other_forward_tiles_match_float64(monkeypatch, tile, dtype, case):
     assert out.dtype == dtype and out.is_contiguous() and max_error(out, ref) <= dtype_bound(ref, dtype)
 
 
-def forward_kernel_names(input1, input2, config):
-    """The names of the CUDA kernels one forward call launches, from the profiler (demangled, with the template
-    arguments of the channels-last kernel: scalar type, NT, split, NY, NP, MAXNREG, STAGES, PITCH, SWAP)."""
+def profiled_kernel_names(call):
+    """The names of the CUDA kernels one call() launches, from the profiler (demangled, with their template
+    arguments); call() runs once before, outside the profile, to load the module and set the kernels' attributes."""
     from torch.profiler import ProfilerActivity, profile
-    corr(input1, input2, config)  # loads the module and sets the kernels' attributes outside the profile
+    call()
     torch.cuda.synchronize()
     with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
-        corr(input1, input2, config)
+        call()
         torch.cuda.synchronize()
     return [event.name for event in prof.events() if event.device_type == torch.autograd.DeviceType.CUDA]
+
+
+def forward_kernel_names(input1, input2, config):
+    """The CUDA kernels of one forward call (the channels-last kernel's template arguments: scalar type, NT, split,
+    NY, NP, MAXNREG, STAGES, PITCH, SWAP)."""
+    return profiled_kernel_names(lambda: corr(input1, input2, config))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
@@ -277,18 +283,12 @@ def test_backward_tile_knob_rejects_unknown_values(monkeypatch):
 
 
 def backward_kernel_names(input1, input2, config):
-    """The names of the CUDA kernels one backward call launches (the channels-last kernel's template arguments:
-    scalar type, KS, grad2, split, CB, NY, NG)."""
-    from torch.profiler import ProfilerActivity, profile
+    """The CUDA kernels of one backward call (the channels-last kernel's template arguments: scalar type, KS, grad2,
+    split, CB, NY, NG)."""
     a, b = (t.detach().requires_grad_(True) for t in (input1, input2))
     out = corr(a, b, config)
     grad = torch.ones_like(out)
-    torch.autograd.grad(out, (a, b), grad, retain_graph=True)  # loads and sets the attributes outside the profile
-    torch.cuda.synchronize()
-    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
-        torch.autograd.grad(out, (a, b), grad)
-        torch.cuda.synchronize()
-    return [event.name for event in prof.events() if event.device_type == torch.autograd.DeviceType.CUDA]
+    return profiled_kernel_names(lambda: torch.autograd.grad(out, (a, b), grad, retain_graph=True))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])

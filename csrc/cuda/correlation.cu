@@ -583,15 +583,21 @@ std::optional<ForwardTile> forward_tile_knob() {
   return kForwardTileSquare;
 }
 
+// Whether the shared memory of two blocks of `smem` dynamic bytes each (and the per-block reserve) fits one SM of
+// t's device.
+bool two_blocks_fit_shared_memory(const at::Tensor& t, size_t smem) {
+  const cudaDeviceProp* prop = at::cuda::getDeviceProperties(t.device().index());
+  return 2 * (smem + prop->reservedSharedMemPerBlock) <= prop->sharedMemPerMultiprocessor;
+}
+
 // Whether two blocks of a planned forward with a register cap fit one SM, in shared memory and in registers (a
 // 168-register tile is only worth its 27 % fewer staged bytes a pair at two blocks per SM: one block of 2 x 3 was
 // slower than two of 1 x 3 on the H100).
 bool two_blocks_per_sm(const at::Tensor& t, const NhwcForwardTiling& tiling) {
   TORCH_INTERNAL_ASSERT(tiling.tile.maxnreg > 0, "two_blocks_per_sm counts the registers of a capped tile");
   const cudaDeviceProp* prop = at::cuda::getDeviceProperties(t.device().index());
-  const size_t smem = tiling.smem + prop->reservedSharedMemPerBlock;
   const int64_t registers = int64_t(tiling.tile.maxnreg) * tiling.threads;
-  return 2 * smem <= prop->sharedMemPerMultiprocessor && 2 * registers <= prop->regsPerMultiprocessor;
+  return two_blocks_fit_shared_memory(t, tiling.smem) && 2 * registers <= prop->regsPerMultiprocessor;
 }
 
 // The default forward tiling: 2x3r168w where two of its blocks fit one SM (sm_90: 2 x 101 KB at FlowNetC; on the
@@ -656,13 +662,7 @@ bool plan_backward_nhwc(const Geometry& g, int KS, const at::Tensor& input1, Nhw
     CB = kNhwcBwdCB;
   }
   if (!plan_backward_mma_nhwc(g, KS, CB, 1, element_size, smem_limit, t)) return false;
-  int groups = 1;
-  if (forced_groups) {
-    groups = *forced_groups;
-  } else {
-    const cudaDeviceProp* prop = at::cuda::getDeviceProperties(input1.device().index());
-    if (2 * (t.smem + prop->reservedSharedMemPerBlock) > prop->sharedMemPerMultiprocessor) groups = 2;
-  }
+  const int groups = forced_groups ? *forced_groups : two_blocks_fit_shared_memory(input1, t.smem) ? 1 : 2;
   NhwcBackwardTiling grouped;
   if (groups == 2 && plan_backward_mma_nhwc(g, KS, CB, 2, element_size, smem_limit, grouped)) t = grouped;
   return true;

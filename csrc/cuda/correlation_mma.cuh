@@ -1093,8 +1093,9 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
 bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, int groups, size_t element_size, size_t smem_limit,
                             NhwcBackwardTiling& t) {
   if (KS == 0 || g.s2 > 8) return false;
-  // the instantiated (CB, NG): (128, 1), (128, 2), (64, 1), (256, 2)
-  if (groups != (CB == kNhwcBwdCBWide ? 2 : 1) && !(CB == kNhwcBwdCB && groups == 2)) return false;
+  const bool instantiated = (CB == kNhwcBwdCB && (groups == 1 || groups == 2)) ||
+                            (CB == kNhwcBwdCBNarrow && groups == 1) || (CB == kNhwcBwdCBWide && groups == 2);
+  if (!instantiated) return false;  // launch_backward_mma_nhwc_planned has no kernel for it
   t.cb = CB;
   t.groups = groups;
   const int NY = t.ny = CB == kNhwcBwdCBNarrow ? kNhwcBwdNYNarrow : kNhwcBwdNY;  // the rows paired with CB

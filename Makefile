@@ -8,7 +8,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 SOURCES := setup.py $(wildcard csrc/*.cpp csrc/cpu/*.cpp csrc/cuda/*.cu csrc/cuda/*.cuh)
 
-.PHONY: all env build test test-fast demo bench info clean cuda-check cuda-check-run device-prebuild
+.PHONY: all env build test test-fast demo bench info clean cuda-check cuda-check-run device-prebuild peer-sdist
 
 all: build
 
@@ -89,6 +89,10 @@ $(DEVICE_VENV)/.env-ready:
 	$(DEVICE_PYTHON) -m venv $(DEVICE_VENV)
 	$(DEVICE_VENV)/bin/python -m pip install -q "$(DEVICE_TORCH_SPEC)" ninja pybind11 numpy "setuptools<82"
 	touch $@
+
+# the peer's sdist for the device's side-by-side benchmark (device_run.sh builds it when .carry/ holds it)
+peer-sdist:
+	python3 benchmarks/fetch_peer_sdist.py
 
 device-prebuild: $(DEVICE_VENV)/.env-ready
 	PREBUILD_PYTHON=$(CURDIR)/$(DEVICE_VENV)/bin/python bash benchmarks/device_run.sh prebuild

@@ -292,33 +292,15 @@ FLAT_CANDIDATES = (triton_correlation.FORWARD_CANDIDATES + triton_correlation.RO
                    + triton_correlation.FLAT_EXTRA_CANDIDATES)
 
 
-FLAT_KERNELS = {"flat": triton_correlation._correlation_forward_flat_kernel,
-                "sheared": triton_correlation._correlation_forward_sheared_kernel}
-
-
-def flat_cases():
-    """(mode, candidate, geometry, dtype) of test_flat_forward_gives_the_formula: every one on a GPU; under the
-    interpreter (~8 s a case) "sheared" in float32 only, on FlowNetC and on strides 2 and 3 (h = 2), the store
-    being the same for every dtype."""
-    for mode in FLAT_KERNELS:
-        for candidate in range(len(FLAT_CANDIDATES)):
-            for config_name in ("flownetc", "k1s2s3", "k3d2s2s1pad0"):
-                for dtype in (torch.float32, torch.bfloat16):
-                    if INTERPRETED and mode == "sheared" and (dtype != torch.float32 or config_name == "k3d2s2s1pad0"):
-                        continue
-                    yield pytest.param(mode, candidate, config_name, dtype,
-                                       id=f"{mode}-{candidate}-{config_name}-{str(dtype)[6:]}")
-
-
 @needs_triton_here
-@pytest.mark.parametrize("mode,candidate,config_name,dtype", list(flat_cases()))
-def test_flat_forward_gives_the_formula(monkeypatch, nan_outputs, mode, candidate, config_name, dtype):
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("config_name", ["flownetc", "k1s2s3", "k3d2s2s1pad0"])
+@pytest.mark.parametrize("candidate", range(len(FLAT_CANDIDATES)))
+def test_flat_forward_gives_the_formula(monkeypatch, nan_outputs, candidate, config_name, dtype):
     """FORWARD_MODE "flat" (the default): the flattened loop with each block shape it tunes over, where a GEMM
-    ends at the last channel block of its last patch offset (k = 3: nine a GEMM; strides 2 and 3: h = 2, g = 3);
-    and "sheared", the same loop storing each band through a cyclic shear of the accumulator, whose shifts h*k
-    and h*i wrap around BLOCK_P and BLOCK_N (h = 2 wraps twice as often)."""
-    assert_forward_gives_the_formula(monkeypatch, mode, FLAT_KERNELS[mode], FLAT_CANDIDATES[candidate],
-                                     config_name, dtype)
+    ends at the last channel block of its last patch offset (k = 3: nine a GEMM; strides 2 and 3: h = 2, g = 3)."""
+    assert_forward_gives_the_formula(monkeypatch, "flat", triton_correlation._correlation_forward_flat_kernel,
+                                     FLAT_CANDIDATES[candidate], config_name, dtype)
 
 
 WINDOW_APPLIES = {"flownetc": True, "d40": True, "k1s2s3": False, "k3d2s2s1pad0": False}  # stride1 | stride2

@@ -115,14 +115,6 @@ GPU_FLAT_EXTRA_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-    # Once the copies skip the window columns beyond the band (m >= SPAN: 28 of a 64-column chunk for 16-column
-    # tiles), a 64-column chunk costs a 16-column tile's 36 columns of L2 traffic, and row tiles with more rows q a
-    # GEMM re-read the f1 tile less often. Counted at FlowNetC per output row, in staged pixels of 256 channels:
-    # BLOCK_Y = 2, BLOCK_P = 2 stages 2376 f2 and 1056 f1 pixels; BLOCK_Y = 4, BLOCK_P = 4 1296 and 576 (the cuda
-    # forward's 1 x 3 tile: 2016 and 672).
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=8, num_stages=2),
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=8, num_stages=3),
 ]
 GPU_FLAT_CANDIDATES = GPU_FORWARD_CANDIDATES + GPU_ROW_CANDIDATES + GPU_FLAT_EXTRA_CANDIDATES
 GPU_BACKWARD_CANDIDATES = [
@@ -143,6 +135,14 @@ GPU_BACKWARD_CANDIDATES = [
     # faster with twice the warps on the same staged rows (H100, v50)
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=8, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 256}, num_warps=8, num_stages=2),
+    # wider column tiles: float32's three TF32 products split both operands on every k-step, the other input's tile
+    # (BLOCK_C x K) for BLOCK_X columns of products, so that the split costs 1/BLOCK_X of an operation per
+    # multiply-add (1/16 at the 16-column tiles above); 64 columns also read 84 window columns for 64 (36 for 16),
+    # at the price of one class of 48 columns in a 64-column tile (FlowNetC)
+    triton.Config({"BLOCK_X": 64, "BLOCK_N": 32, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=8, num_stages=2),
+    triton.Config({"BLOCK_X": 64, "BLOCK_N": 32, "BLOCK_P": 2, "BLOCK_C": 128}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 64, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 256}, num_warps=8, num_stages=2),
+    triton.Config({"BLOCK_X": 32, "BLOCK_N": 32, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=8, num_stages=2),
 ]
 # The window kernel (FORWARD_MODES): BLOCK_X output columns per tile and per window chunk alike, BLOCK_P
 # displacements stacked along M, BLOCK_K channels; up to four tiles' accumulators of (BLOCK_P * BLOCK_X) x BLOCK_X.
@@ -241,10 +241,10 @@ if F32_MODE not in F32_MODES:
 #       the KC f1 tiles whose bands meet it, so that every f2 column is loaded once per (y, p) instead of KC times
 #       (at FlowNetC 80 instead of 144 f2 columns per class row and p), at the price of the dots of tiles beyond
 #       the image edge; it needs stride1 to divide stride2 and D <= 3 * 16 + 1, else the flat kernel runs.
-#   "sheared": the flat kernel (its own tuner) storing each band through a cyclic shear of its accumulator
-#       (tl.gather, _store_band_sheared), so that a warp's stores run along x in one output channel instead of
-#       touching one channel per element along the band's diagonal.
-FORWARD_MODES = ("tiles", "windows", "rows", "flat", "sheared")
+# (A "sheared" flat kernel, which stored each band through a cyclic shear of its accumulator (tl.gather) so that a
+# warp's stores ran along x in one channel instead of one channel per element, lost everywhere on the H100 at
+# 15a9033: batch 36 forward 2.052 against 1.732 ms in float32, 1.237 against 1.197 in bfloat16; removed.)
+FORWARD_MODES = ("tiles", "windows", "rows", "flat")
 FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "flat")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
@@ -329,7 +329,7 @@ def _correlation_forward_flat(
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
         BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr,
-        BLOCK_K: tl.constexpr, SHEAR: tl.constexpr = False):
+        BLOCK_K: tl.constexpr):
     # _correlation_forward's tiles and GEMMs (FORWARD_MODES "flat"), its four nested loops (groups of rows q, window
     # chunks, patch offsets, channel blocks) run as one: step t is channel block t % k_steps of GEMM t // k_steps.
     # Nested, the software pipeline covers only the channel loop, C / BLOCK_K steps (4-8 at FlowNetC), and fills
@@ -359,10 +359,8 @@ def _correlation_forward_flat(
         patch = gemm % PATCH
         j = patch // KSIZE
         ii = patch % KSIZE
-        q0 = (gemm // PATCH // CHUNKS) * BLOCK_P
-        n0 = (gemm // PATCH % CHUNKS) * BLOCK_N
-        q = q0 + r // BLOCK_N
-        m = n0 + r % BLOCK_N
+        q = (gemm // PATCH // CHUNKS) * BLOCK_P + r // BLOCK_N
+        m = (gemm // PATCH % CHUNKS) * BLOCK_N + r % BLOCK_N
         pixels1, ok1, pixels2, ok2 = _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W,
                                                     s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN, SPAN)
         c_ok = (c0 + kk) < C
@@ -371,18 +369,12 @@ def _correlation_forward_flat(
         acc = _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, c_ok[:, None] & ok1[None, :],
                          b_offsets, c_ok[None, :] & ok2[:, None], acc, PRECISION)
         if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
-            if SHEAR:
-                _store_band_sheared(out_base, acc, q0, n0, r, k, i, (y.to(tl.int64) * soh + x * sow)[None, :],
-                                    pixel_ok[None, :], scale, D, soc, HSTEP, BLOCK_P, BLOCK_N)
-            else:
-                _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
-                            (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
+            _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
+                        (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
             acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
 
 
 _correlation_forward_flat_kernel = triton.autotune(configs=_FLAT_CONFIGS, key=_TUNE_KEY)(_correlation_forward_flat)
-# the same kernel with SHEAR=True ("sheared"), tuned on its own: its stores cost differently, so may its best shape
-_correlation_forward_sheared_kernel = triton.autotune(configs=_FLAT_CONFIGS, key=_TUNE_KEY)(_correlation_forward_flat)
 
 
 @triton.autotune(configs=_WINDOW_CONFIGS, key=_TUNE_KEY)
@@ -559,25 +551,6 @@ def _store_band(out_base, acc, p_idx, band, pixel, pixel_ok, scale, D: tl.conste
     keep = (p_idx >= 0) & (p_idx < D) & (band >= 0) & (band < D) & pixel_ok
     channel = (p_idx * D + band).to(tl.int64)
     tl.store(out_base + channel * soc + pixel, (acc * scale).to(out_base.dtype.element_ty), mask=keep)
-
-
-@triton.jit
-def _store_band_sheared(out_base, acc, q0, n0, r, k, i, pixel, pixel_ok, scale, D: tl.constexpr, soc,
-                        HSTEP: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_N: tl.constexpr):
-    """_store_band for the flat kernel's GEMM of rows q0 + r // BLOCK_N and window columns n0 + r % BLOCK_N by
-    pixels (k, i), its accumulator first sheared cyclically along the rows: slot (pl, ml) of column (k, i) takes
-    the entry of rows q = q0 + (pl + h*k) % BLOCK_P and m = n0 + (ml + h*i) % BLOCK_N. Unsheared, the band is a
-    diagonal (p + R = q - h*k, o + R = m - h*i): a row of the accumulator holds one output channel per pixel, so
-    a warp's store touches a sector per element. Sheared, a row holds p + R = q0 + pl and o + R = n0 + ml (less
-    BLOCK_P or BLOCK_N where the shift wrapped) for every pixel, so its stores run along x in at most four
-    channels. The shear is a permutation of each column: every entry is stored once, as before."""
-    pl = (r // BLOCK_N)[:, None]
-    ml = (r % BLOCK_N)[:, None]
-    q_local = (pl + HSTEP * k[None, :]) % BLOCK_P
-    m_local = (ml + HSTEP * i[None, :]) % BLOCK_N
-    sheared = tl.gather(acc, q_local * BLOCK_N + m_local, axis=0)
-    _store_band(out_base, sheared, q0 + q_local - HSTEP * k[None, :], n0 + m_local - HSTEP * i[None, :], pixel,
-                pixel_ok, scale, D, soc)
 
 
 @triton.jit
@@ -967,10 +940,9 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
             _launch(_correlation_forward_window_kernel, window_grid, *args, G=step, PRECISION=precision,
                     **geometry)
         else:
-            kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel,
-                      "sheared": _correlation_forward_sheared_kernel}.get(FORWARD_MODE, _correlation_forward_flat_kernel)
-            shear = dict(SHEAR=True) if FORWARD_MODE == "sheared" else {}
-            _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry, **shear)
+            kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
+                FORWARD_MODE, _correlation_forward_flat_kernel)
+            _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
     return target.contiguous() if target is not out else out
 
 

@@ -7,7 +7,8 @@
 # prebuild, which builds the extension (sm_90a) and the peer into .carry/prebuilt for a call that must not spend
 # its 100-180 s of device time compiling; the device uses them only where they match its tree and its torch.
 # (default: tests bench train; overhead times the host side of a call, bench_overhead.py; ddp runs
-# benchmarks/bench_ddp.py on 1, 2, 4 GPUs as present; ncu profiles each GPU kernel once with Nsight Compute)
+# benchmarks/bench_ddp.py on 1, 2, 4 GPUs as present; ncu profiles each GPU kernel once with Nsight Compute,
+# NCU_ARGS passing options to profile_correlation.py and NCU_TUNED=1 profiling the Triton shapes the tuner keeps)
 # Each stage has a timeout (TEST_TIMEOUT, BENCH_TIMEOUT, TRAIN_TIMEOUT seconds) so a call ends inside its limit;
 # BENCH_ARGS / TRAIN_ARGS pass options through. Logs and CSV rows go under $OUT (benchmarks/results/ without it).
 # DISTANCENET_GIT_SHA=<commit> names the commit in the CSV rows: the device machine's copy of the tree keeps an
@@ -150,11 +151,14 @@ if has ncu; then
     # (warps stalled for each reason per issued instruction). An ncu that lacks one of them refuses the whole list,
     # so the profile is repeated without it rather than lost.
     for metrics in "$stall_metrics" ""; do
-      DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --launch-count 12 --section SpeedOfLight --section LaunchStats \
+      # NCU_TUNED=1: the block shapes the Triton autotuner keeps (profile_correlation.py --tuned), else the first
+      if [ "${NCU_TUNED:-0}" = 1 ]; then tuned="--tuned" select="--nvtx --nvtx-include profiled/" autotune=1
+      else tuned="" select="" autotune=0; fi
+      DISTANCENET_OPS_TRITON_AUTOTUNE=$autotune timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --launch-count 12 $select --section SpeedOfLight --section LaunchStats \
         --section Occupancy --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
         --section SchedulerStats --section WarpStateStats ${metrics:+--metrics "$metrics"} \
         --kernel-name regex:"correlation|_corr" python3 benchmarks/profile_correlation.py --backend "$backend" \
-        > "$OUT/ncu_$log_name.log" 2>&1
+        $tuned ${NCU_ARGS:-} > "$OUT/ncu_$log_name.log" 2>&1
       grep -q "==ERROR==" "$OUT/ncu_$log_name.log" || break
       [ -z "$metrics" ] || log "ncu refused the stall metrics; again without them"
     done

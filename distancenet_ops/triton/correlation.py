@@ -116,6 +116,10 @@ GPU_FLAT_EXTRA_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
 ]
+# (Tried and dropped, H100, 15a9033: once the copies skip window columns beyond the band, row tiles of 16 columns in
+# 64-column chunks with more rows q a GEMM stage fewer bytes than the cuda forward's tile (BLOCK_Y = 4, BLOCK_P = 4:
+# 1296 f2 and 576 f1 pixels an output row, against 2016 and 672), but 4 x 2 and 4 x 4 (four and eight warps) and
+# 2 x 4 (eight) reached none of the three fastest in either dtype: the L2 traffic does not bound these kernels.)
 GPU_FLAT_CANDIDATES = GPU_FORWARD_CANDIDATES + GPU_ROW_CANDIDATES + GPU_FLAT_EXTRA_CANDIDATES
 GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
@@ -135,15 +139,10 @@ GPU_BACKWARD_CANDIDATES = [
     # faster with twice the warps on the same staged rows (H100, v50)
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=8, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 256}, num_warps=8, num_stages=2),
-    # wider column tiles: float32's three TF32 products split both operands on every k-step, the other input's tile
-    # (BLOCK_C x K) for BLOCK_X columns of products, so that the split costs 1/BLOCK_X of an operation per
-    # multiply-add (1/16 at the 16-column tiles above); 64 columns also read 84 window columns for 64 (36 for 16),
-    # at the price of one class of 48 columns in a 64-column tile (FlowNetC)
-    triton.Config({"BLOCK_X": 64, "BLOCK_N": 32, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=8, num_stages=2),
-    triton.Config({"BLOCK_X": 64, "BLOCK_N": 32, "BLOCK_P": 2, "BLOCK_C": 128}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_X": 64, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 256}, num_warps=8, num_stages=2),
-    triton.Config({"BLOCK_X": 32, "BLOCK_N": 32, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=8, num_stages=2),
 ]
+# (Tried and dropped, H200, 888c7d5: 64- and 32-column tiles, which split the other input's tile once for 64 or 32
+# columns of products in float32 instead of 16 and read 84 window columns for 64; none reached the three fastest of
+# either gradient at FlowNetC, batch 36, where the 256-channel 16-column tile took 2.975 / 2.955 ms.)
 # The window kernel (FORWARD_MODES): BLOCK_X output columns per tile and per window chunk alike, BLOCK_P
 # displacements stacked along M, BLOCK_K channels; up to four tiles' accumulators of (BLOCK_P * BLOCK_X) x BLOCK_X.
 GPU_WINDOW_CANDIDATES = [

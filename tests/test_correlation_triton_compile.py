@@ -329,3 +329,20 @@ def test_compile_threads_knob_refuses_what_is_not_a_count(value):
     out = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True, text=True,
                          env=dict(os.environ, DISTANCENET_OPS_TRITON_COMPILE_THREADS=value), check=True).stdout
     assert f"DISTANCENET_OPS_TRITON_COMPILE_THREADS must be a positive integer, got {value!r}" in out
+
+
+def test_no_kernel_parameter_has_a_default():
+    # torch.compile's Triton kernel wrapper (triton_op / wrap_triton) passes a launch's arguments only, and rejects a
+    # kernel with a defaulted constexpr that the launch leaves out ("Incorrect number of arguments passed to
+    # kernel"): an opt-in `SHEAR: tl.constexpr = False` on the flat forward broke torch.compile of the default
+    # path on the H100 (notes v3.16) while every eager test passed
+    import inspect
+    kernels = dict(KERNELS, channels_last=triton_correlation._correlation_channels_last_kernel,
+                   split=triton_correlation._split_kernel)
+    for name, kernel in kernels.items():
+        function = kernel
+        while hasattr(function, "fn"):  # autotuner -> JIT function -> the Python function
+            function = function.fn
+        defaulted = [parameter.name for parameter in inspect.signature(function).parameters.values()
+                     if parameter.default is not inspect.Parameter.empty]
+        assert not defaulted, f"{name}: parameters with defaults {defaulted}"

@@ -90,7 +90,7 @@ def compile_kernel(name, config, mode, arch, enable_fp_fusion=True):
     missing = set(kernel.arg_names) - set(signature)
     assert not missing, f"arguments the test does not know: {missing}"
     return lower(ASTSource(kernel, signature, constexprs, attrs), arch, enable_fp_fusion, num_warps=config.num_warps,
-                 num_stages=config.num_stages)
+                 num_stages=config.num_stages, **({"maxnreg": config.maxnreg} if config.maxnreg else {}))
 
 
 def lower(source, arch, enable_fp_fusion=True, **options):

@@ -115,6 +115,18 @@ GPU_FLAT_EXTRA_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    # More warps an SM: ncu of the tuned picks (H200, v54) found two blocks of four warps an SM, one instruction
+    # every 4.7 cycles a scheduler, in bfloat16 (84 KB of stages a block, 166 registers: shared memory allows two,
+    # registers three) and in float32 (249 registers: two). Capped registers (maxnreg) and two stages let three or
+    # four blocks share an SM.
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=2,
+                  maxnreg=128),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=2,
+                  maxnreg=128),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3,
+                  maxnreg=160),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3,
+                  maxnreg=168),
 ]
 # (Tried and dropped, H100, 15a9033: once the copies skip window columns beyond the band, row tiles of 16 columns in
 # 64-column chunks with more rows q a GEMM stage fewer bytes than the cuda forward's tile (BLOCK_Y = 4, BLOCK_P = 4:

@@ -115,23 +115,14 @@ GPU_FLAT_EXTRA_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-    # More warps an SM: ncu of the tuned picks (H200, v54) found two blocks of four warps an SM, one instruction
-    # every 4.7 cycles a scheduler, in bfloat16 (84 KB of stages a block, 166 registers: shared memory allows two,
-    # registers three) and in float32 (249 registers: two). Capped registers (maxnreg) and two stages let three or
-    # four blocks share an SM.
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=2,
-                  maxnreg=128),
-    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=2,
-                  maxnreg=128),
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3,
-                  maxnreg=160),
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3,
-                  maxnreg=168),
 ]
 # (Tried and dropped, H100, 15a9033: once the copies skip window columns beyond the band, row tiles of 16 columns in
 # 64-column chunks with more rows q a GEMM stage fewer bytes than the cuda forward's tile (BLOCK_Y = 4, BLOCK_P = 4:
 # 1296 f2 and 576 f1 pixels an output row, against 2016 and 672), but 4 x 2 and 4 x 4 (four and eight warps) and
 # 2 x 4 (eight) reached none of the three fastest in either dtype: the L2 traffic does not bound these kernels.)
+# (And on the H100 at 9c60b4e, for the occupancy ncu found, two blocks of four warps an SM (v54): the bfloat16 picks
+# with registers capped at 128 or 160 (maxnreg; spill-free, three or four blocks an SM) and two or three stages, and
+# float32's pick at 168: none reached the three fastest either, so more warps an SM do not speed the loop up.)
 GPU_FLAT_CANDIDATES = GPU_FORWARD_CANDIDATES + GPU_ROW_CANDIDATES + GPU_FLAT_EXTRA_CANDIDATES
 GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),

@@ -2,7 +2,7 @@
 # One call on the GPU machine: build the extension, build the peer (spatial-correlation-sampler, from a carried
 # sdist in .carry/) alongside, run the correlation tests on the GPU, and time every backend side by side (tests
 # first: a call cut short by its limit has checked correctness before it timed anything).
-# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [overhead] [train] [ddp] [ncu]
+# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [overhead] [train] [ddp] [ncu] [ncusrc]
 # or, on a machine without a GPU: PREBUILD_PYTHON=<python with the device's torch> bash benchmarks/device_run.sh
 # prebuild, which builds the extension (sm_90a) and the peer into .carry/prebuilt for a call that must not spend
 # its 100-180 s of device time compiling; the device uses them only where they match its tree and its torch.
@@ -166,5 +166,20 @@ if has ncu; then
       "$OUT/ncu_$log_name.log" | head -160
   done
   set +f
+fi
+if has ncusrc; then
+  # where the warps of one kernel wait, by SASS instruction (ncu's source counters; ncu_source_summary.py sums
+  # them): NCU_SOURCE_KERNEL (a regex) for each dtype of NCU_SOURCE_DTYPES, in the block shapes the tuner keeps
+  for dtype in ${NCU_SOURCE_DTYPES:-bfloat16 float32}; do
+    log "ncu source counters: ${NCU_SOURCE_KERNEL:-_correlation_forward_flat}, $dtype"
+    report="$OUT/ncu_source_$dtype"
+    timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --nvtx --nvtx-include profiled/ --launch-count 1 \
+      --kernel-name regex:"${NCU_SOURCE_KERNEL:-_correlation_forward_flat}" --section SourceCounters \
+      --section WarpStateStats --import-source no -f -o "$report" python3 benchmarks/profile_correlation.py \
+      --backend "${NCU_SOURCE_BACKEND:-triton}" --tuned --dtypes "$dtype" > "$report.log" 2>&1 || tail -5 "$report.log"
+    ncu -i "$report.ncu-rep" --page source --print-source sass --csv > "$report.csv" 2>&1 \
+      && python3 benchmarks/ncu_source_summary.py "$report.csv" --top 40 | tee "$report.txt"
+    rm -f "$report.ncu-rep"
+  done
 fi
 log "done"

@@ -254,14 +254,14 @@ def test_forward_row_tiles_write_every_output_of_the_formula(monkeypatch, nan_ou
     assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
 
 
-def assert_forward_gives_the_formula(monkeypatch, mode, kernel, config, config_name, dtype, channels=40):
+def assert_forward_gives_the_formula(monkeypatch, mode, kernel, config, config_name, dtype):
     """FORWARD_MODE `mode` with `kernel` tuned over `config` alone, on several row and column tiles of each class
-    (11 output rows, 70 columns) and, at C = 40, a partial channel block: every output written (the nan_outputs
+    (11 output rows, 70 columns) and a partial channel block (C = 40): every output written (the nan_outputs
     fixture makes the output start as NaN) and equal to the formula's."""
     monkeypatch.setattr(triton_correlation, "FORWARD_MODE", mode)
     monkeypatch.setattr(kernel, "configs", [config])
     k, d, s1, s2, pad = geometry = GRAD_CONFIGS[config_name]
-    input1, input2 = make_inputs((1, channels, 11 * s1, 70), dtype, DEVICE, "channels_last")
+    input1, input2 = make_inputs((1, 40, 11 * s1, 70), dtype, DEVICE, "channels_last")
     out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
                                       padding=pad, backend="triton")
     ref = loop_reference(input1.double(), input2.double(), *geometry)
@@ -301,37 +301,6 @@ def test_flat_forward_gives_the_formula(monkeypatch, nan_outputs, candidate, con
     ends at the last channel block of its last patch offset (k = 3: nine a GEMM; strides 2 and 3: h = 2, g = 3)."""
     assert_forward_gives_the_formula(monkeypatch, "flat", triton_correlation._correlation_forward_flat_kernel,
                                      FLAT_CANDIDATES[candidate], config_name, dtype)
-
-
-def lean_cases():
-    """(candidate, geometry, dtype) of test_lean_forward_gives_the_formula: every one on a GPU; under the interpreter
-    (~10 s a case) float32 on FlowNetC and on strides 2 and 3."""
-    for candidate in range(len(FLAT_CANDIDATES)):
-        for config_name in ("flownetc", "k1s2s3", "k3d2s2s1pad0"):
-            for dtype in (torch.float32, torch.bfloat16):
-                if INTERPRETED and (dtype != torch.float32 or config_name == "k3d2s2s1pad0"):
-                    continue
-                yield pytest.param(candidate, config_name, dtype, id=f"{candidate}-{config_name}-{str(dtype)[6:]}")
-
-
-@needs_triton_here
-@pytest.mark.parametrize("candidate,config_name,dtype", list(lean_cases()))
-def test_lean_forward_gives_the_formula(monkeypatch, nan_outputs, candidate, config_name, dtype):
-    """FORWARD_MODE "lean": the flat loop with each GEMM's operands computed once and advanced a channel block a
-    step, at C = 64 (which every candidate's channel block divides: lean applies), with each block shape."""
-    monkeypatch.setattr(triton_correlation, "_correlation_forward_flat_kernel", None)  # lean must not fall back
-    assert_forward_gives_the_formula(monkeypatch, "lean", triton_correlation._correlation_forward_lean_kernel,
-                                     FLAT_CANDIDATES[candidate], config_name, dtype, channels=64)
-
-
-def test_lean_applies_where_channel_blocks_divide_c_and_32_bit_offsets_reach():
-    def inputs(*shape):
-        return [torch.empty(shape, device="meta").contiguous(memory_format=torch.channels_last)] * 2
-
-    assert triton_correlation.lean_applies(*inputs(2, 64, 8, 8))
-    assert triton_correlation.lean_applies(*inputs(2, 256, 32, 96))
-    assert not triton_correlation.lean_applies(*inputs(2, 40, 8, 8))  # a partial channel block
-    assert not triton_correlation.lean_applies(*inputs(1, 64, 2 ** 12, 2 ** 12))  # 2^30 elements an image
 
 
 WINDOW_APPLIES = {"flownetc": True, "d40": True, "k1s2s3": False, "k3d2s2s1pad0": False}  # stride1 | stride2

@@ -34,30 +34,25 @@ GRAD_STRIDES = (256 * 32 * 96, 32 * 96, 96, 1)
 KERNELS = {"forward": triton_correlation._correlation_forward_kernel,
            "rows": triton_correlation._correlation_forward_rows_kernel,
            "flat": triton_correlation._correlation_forward_flat_kernel,
-           "lean": triton_correlation._correlation_forward_lean_kernel,
            "window": triton_correlation._correlation_forward_window_kernel,
            "grad1": triton_correlation._correlation_grad1_kernel,
            "grad2": triton_correlation._correlation_grad2_kernel}
 CANDIDATES = {"forward": triton_correlation.GPU_FORWARD_CANDIDATES,
               "rows": triton_correlation.GPU_ROW_CANDIDATES,
               "flat": triton_correlation.GPU_FLAT_CANDIDATES,
-              "lean": triton_correlation.GPU_FLAT_CANDIDATES,
               "window": triton_correlation.GPU_WINDOW_CANDIDATES,
               "grad1": triton_correlation.GPU_BACKWARD_CANDIDATES,
               "grad2": triton_correlation.GPU_BACKWARD_CANDIDATES}
-FORWARD_KERNELS = ("forward", "rows", "flat", "lean", "window")
 MODES = {"float32-tf32x3": ("fp32", "tf32x3"), "float32-presplit": ("fp32", "presplit"),
          "bfloat16": ("bf16", "native")}
 
 
 def kernel_arguments(name):
     """(pointer names, runtime scalars by name, constexprs beyond the geometry) of one kernel at the shapes above."""
-    if name in FORWARD_KERNELS:
-        constants = {"window": dict(G=2), "flat": dict(G=2, HSTEP=1, LEAN=False),
-                     "lean": dict(G=2, HSTEP=1, LEAN=True)}.get(name, dict(G=2, HSTEP=1))
+    if name in ("forward", "rows", "flat", "window"):
         return (["f1_ptr", "f2_ptr", "f1lo_ptr", "f2lo_ptr", "out_ptr"],
                 dict(SIZES, **named("s1", INPUT_STRIDES), **named("s2", INPUT_STRIDES), **named("so", OUTPUT_STRIDES)),
-                constants)
+                dict(G=2) if name == "window" else dict(G=2, HSTEP=1))
     other = "f2" if name == "grad1" else "f1"
     stride_name = "s2" if name == "grad1" else "s1"
     return (["go_ptr", f"{other}_ptr", f"{other}lo_ptr", f"g{name[-1]}_ptr"],
@@ -106,17 +101,14 @@ def lower(source, arch, enable_fp_fusion=True, **options):
 
 
 def cases():
-    # "lean" (the flat kernel computing its operands once a GEMM, an opt-in FORWARD_MODE) in the default precisions
-    # on sm_90 only: another 126 compiles would add ~80 s to CI
-    for arch in (90, 80):
-        for name, candidates in CANDIDATES.items():
-            for index in range(len(candidates)):
-                for mode in MODES:
-                    if name != "lean" or (arch == 90 and mode != "float32-presplit"):
-                        yield pytest.param(name, index, mode, arch, id=f"{name}-{index}-{mode}-{arch}")
+    for name, candidates in CANDIDATES.items():
+        for index in range(len(candidates)):
+            for mode in MODES:
+                yield pytest.param(name, index, mode, id=f"{name}-{index}-{mode}")
 
 
-@pytest.mark.parametrize("name,index,mode,arch", list(cases()))
+@pytest.mark.parametrize("arch", [90, 80])
+@pytest.mark.parametrize("name,index,mode", list(cases()))
 def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
     candidates = CANDIDATES[name]
     compiled = compile_kernel(name, candidates[index], mode, arch)
@@ -131,7 +123,7 @@ def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
     # are below cp.async's 4)
     ttgir = compiled.asm["ttgir"]
     assert "async_copy_global_to_local" in ttgir
-    assert ttgir.count("tt.load") <= (0 if name in FORWARD_KERNELS else 1)
+    assert ttgir.count("tt.load") <= (0 if name in ("forward", "rows", "flat", "window") else 1)
     print(f"{name} {candidates[index]} {mode} sm_{arch}: {compiled.metadata.shared} bytes of shared memory")
 
 

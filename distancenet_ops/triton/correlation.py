@@ -243,13 +243,10 @@ if F32_MODE not in F32_MODES:
 #       the KC f1 tiles whose bands meet it, so that every f2 column is loaded once per (y, p) instead of KC times
 #       (at FlowNetC 80 instead of 144 f2 columns per class row and p), at the price of the dots of tiles beyond
 #       the image edge; it needs stride1 to divide stride2 and D <= 3 * 16 + 1, else the flat kernel runs.
-#   "lean": the flat kernel computing each GEMM's operands once (32-bit offsets within the image, advanced a
-#       channel block a step) instead of every step, where every candidate's channel block divides C and 32-bit
-#       offsets reach (lean_applies); else "flat".
 # (A "sheared" flat kernel, which stored each band through a cyclic shear of its accumulator (tl.gather) so that a
 # warp's stores ran along x in one channel instead of one channel per element, lost everywhere on the H100 at
 # 15a9033: batch 36 forward 2.052 against 1.732 ms in float32, 1.237 against 1.197 in bfloat16; removed.)
-FORWARD_MODES = ("tiles", "windows", "rows", "flat", "lean")
+FORWARD_MODES = ("tiles", "windows", "rows", "flat")
 FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "flat")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
@@ -306,8 +303,7 @@ def _correlation_forward(
             for j in range(KSIZE):
                 for ii in range(KSIZE):
                     pixels1, ok1, pixels2, ok2 = _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W,
-                                                                s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN, SPAN,
-                                                                True)
+                                                                s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN, SPAN)
                     a_offsets = f1_offset + pixels1[None, :] + kk[:, None] * s1c
                     b_offsets = f2_offset + pixels2[:, None] + kk[None, :] * s2c
                     for c0 in range(0, C, BLOCK_K):
@@ -335,7 +331,7 @@ def _correlation_forward_flat(
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
         BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr,
-        BLOCK_K: tl.constexpr, LEAN: tl.constexpr):
+        BLOCK_K: tl.constexpr):
     # _correlation_forward's tiles and GEMMs (FORWARD_MODES "flat"), its four nested loops (groups of rows q, window
     # chunks, patch offsets, channel blocks) run as one: step t is channel block t % k_steps of GEMM t // k_steps.
     # Nested, the software pipeline covers only the channel loop, C / BLOCK_K steps (4-8 at FlowNetC), and fills
@@ -359,53 +355,28 @@ def _correlation_forward_flat(
     a_channels = kk.to(tl.int64)[:, None] * s1c
     b_channels = kk.to(tl.int64)[None, :] * s2c
     acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
-    if LEAN:
-        # (FORWARD_MODES "lean") each GEMM's operands computed once, in 32-bit offsets within the image, then
-        # advanced by BLOCK_K channels a step, no channel mask (BLOCK_K divides C): ncu's source counters of the
-        # bfloat16 flat loop (H100, c86ddf2) put 70 % of its stall samples on the integer work of recomputing them
-        # every step (IMAD, PRMT, IADD3, UMOV, SEL), 0.7 % on its tensor-core instructions
-        f1_ptr += f1_offset
-        f2_ptr += f2_offset
-        f1lo_ptr += f1_offset
-        f2lo_ptr += f2_offset
-        a_offsets, a_mask, b_offsets, b_mask = _lean_operands(
-            0, y, y0, first_x, i, pixel_ok, r, kk, H, W, s1c, s1h, s1w, s2c, s2h, s2w, S1, S2, DISP, PAD, R, G,
-            KSIZE, QSPAN, SPAN, CHUNKS, BLOCK_N, BLOCK_P)
     for t in range(0, GEMMS * k_steps):
         c0 = (t % k_steps) * BLOCK_K
         gemm = t // k_steps
         patch = gemm % PATCH
-        if LEAN:
-            if (t % k_steps == 0) & (t > 0):  # a GEMM's first block (the first GEMM's: before the loop)
-                a_offsets, a_mask, b_offsets, b_mask = _lean_operands(
-                    gemm, y, y0, first_x, i, pixel_ok, r, kk, H, W, s1c, s1h, s1w, s2c, s2h, s2w, S1, S2, DISP,
-                    PAD, R, G, KSIZE, QSPAN, SPAN, CHUNKS, BLOCK_N, BLOCK_P)
-            acc = _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, a_mask, b_offsets, b_mask, acc,
-                             PRECISION)
-            a_offsets += BLOCK_K * s1c
-            b_offsets += BLOCK_K * s2c
-        else:
-            q = (gemm // PATCH // CHUNKS) * BLOCK_P + r // BLOCK_N
-            m = (gemm // PATCH % CHUNKS) * BLOCK_N + r % BLOCK_N
-            pixels1, ok1, pixels2, ok2 = _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, patch // KSIZE,
-                                                        patch % KSIZE, H, W, s1h, s1w, s2h, s2w, S1, S2, DISP, PAD,
-                                                        R, G, QSPAN, SPAN, True)
-            c_ok = (c0 + kk) < C
-            a_offsets = f1_offset + c0.to(tl.int64) * s1c + pixels1[None, :] + a_channels
-            b_offsets = f2_offset + c0.to(tl.int64) * s2c + pixels2[:, None] + b_channels
-            acc = _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, c_ok[:, None] & ok1[None, :],
-                             b_offsets, c_ok[None, :] & ok2[:, None], acc, PRECISION)
+        j = patch // KSIZE
+        ii = patch % KSIZE
+        q = (gemm // PATCH // CHUNKS) * BLOCK_P + r // BLOCK_N
+        m = (gemm // PATCH % CHUNKS) * BLOCK_N + r % BLOCK_N
+        pixels1, ok1, pixels2, ok2 = _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W,
+                                                    s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN, SPAN)
+        c_ok = (c0 + kk) < C
+        a_offsets = f1_offset + c0.to(tl.int64) * s1c + pixels1[None, :] + a_channels
+        b_offsets = f2_offset + c0.to(tl.int64) * s2c + pixels2[:, None] + b_channels
+        acc = _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, c_ok[:, None] & ok1[None, :],
+                         b_offsets, c_ok[None, :] & ok2[:, None], acc, PRECISION)
         if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
-            q = (gemm // PATCH // CHUNKS) * BLOCK_P + r // BLOCK_N
-            m = (gemm // PATCH % CHUNKS) * BLOCK_N + r % BLOCK_N
             _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
                         (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
             acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
 
 
 _correlation_forward_flat_kernel = triton.autotune(configs=_FLAT_CONFIGS, key=_TUNE_KEY)(_correlation_forward_flat)
-# the flat kernel with LEAN=True (FORWARD_MODES "lean"), tuned on its own
-_correlation_forward_lean_kernel = triton.autotune(configs=_FLAT_CONFIGS, key=_TUNE_KEY)(_correlation_forward_flat)
 
 
 @triton.autotune(configs=_WINDOW_CONFIGS, key=_TUNE_KEY)
@@ -495,13 +466,12 @@ def _correlation_forward_window_kernel(
 @triton.jit
 def _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W, s1h, s1w, s2h, s2w, S1: tl.constexpr,
                    S2: tl.constexpr, DISP: tl.constexpr, PAD: tl.constexpr, R: tl.constexpr, G: tl.constexpr,
-                   QSPAN: tl.constexpr, SPAN: tl.constexpr, WIDE: tl.constexpr):
+                   QSPAN: tl.constexpr, SPAN: tl.constexpr):
     """(f1 offsets of the tile's output pixels, which of them exist, f2 offsets of the window's rows q and columns
     m, which of them exist and meet the band) at patch offset (j, ii), channel 0 of image 0: the operands of one
     GEMM of both tiles kernels (_correlation_forward and _correlation_forward_flat). Rows q >= QSPAN and columns
     m >= SPAN lie beyond the tile's band (p + R = q - h*k >= D, o + R = m - h*i >= D): masked, so that the copies
-    do not fetch them (at FlowNetC a 64-column chunk holds a 16-column tile's 36 and a 32-column tile's 52).
-    WIDE: 64-bit offsets; else 32-bit, for inputs whose images the wrapper found small enough (lean_applies)."""
+    do not fetch them (at FlowNetC a 64-column chunk holds a 16-column tile's 36 and a 32-column tile's 52)."""
     rows1 = y * S1 + DISP + j - PAD  # f1 row of each output pixel
     # f2 row q: displacement q - R of the f1 row of k = 0
     _, _, row2, row2_ok = _patch_rows(y0, j, q, q < QSPAN, H, S1, S2, DISP, PAD, R)
@@ -510,28 +480,7 @@ def _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W, s1h, s1w, s2h
     cols2 = col1 + S2 * (m - R)
     ok1 = pixel_ok & (rows1 >= 0) & (rows1 < H) & (cols1 >= 0) & (cols1 < W)
     ok2 = row2_ok & (m < SPAN) & (cols2 >= 0) & (cols2 < W)
-    if WIDE:
-        rows1 = rows1.to(tl.int64)
-        row2 = row2.to(tl.int64)
-    return rows1 * s1h + cols1 * s1w, ok1, row2 * s2h + cols2 * s2w, ok2
-
-
-@triton.jit
-def _lean_operands(gemm, y, y0, first_x, i, pixel_ok, r, kk, H, W, s1c, s1h, s1w, s2c, s2h, s2w, S1: tl.constexpr,
-                   S2: tl.constexpr, DISP: tl.constexpr, PAD: tl.constexpr, R: tl.constexpr, G: tl.constexpr,
-                   KSIZE: tl.constexpr, QSPAN: tl.constexpr, SPAN: tl.constexpr, CHUNKS: tl.constexpr,
-                   BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr):
-    """(f1 offsets, mask, f2 offsets, mask) of GEMM `gemm`'s first channel block in the flat kernel's "lean" form:
-    32-bit offsets within the image, masks of the full tile shapes (no channel mask: BLOCK_K divides C)."""
-    patch = gemm % (KSIZE * KSIZE)
-    q = (gemm // (KSIZE * KSIZE) // CHUNKS) * BLOCK_P + r // BLOCK_N
-    m = (gemm // (KSIZE * KSIZE) % CHUNKS) * BLOCK_N + r % BLOCK_N
-    pixels1, ok1, pixels2, ok2 = _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, patch // KSIZE, patch % KSIZE,
-                                                H, W, s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN, SPAN,
-                                                False)
-    all_channels = kk >= 0
-    return (pixels1[None, :] + kk[:, None] * s1c, all_channels[:, None] & ok1[None, :],
-            pixels2[:, None] + kk[None, :] * s2c, all_channels[None, :] & ok2[:, None])
+    return rows1.to(tl.int64) * s1h + cols1 * s1w, ok1, row2.to(tl.int64) * s2h + cols2 * s2w, ok2
 
 
 @triton.jit
@@ -943,20 +892,6 @@ def _window_chunks(block_x: int, side: int) -> int:
     return (2 * block_x - 2 + side) // block_x
 
 
-# the channel blocks of every flat candidate (BLOCK_K) divide a multiple of this
-_LEAN_CHANNELS = 64
-
-
-def lean_applies(input1: torch.Tensor, input2: torch.Tensor) -> bool:
-    """Whether the flat kernel's "lean" form computes these inputs: every candidate's channel block divides C, and
-    32-bit offsets reach every element of an image and the window positions around it that masked lanes compute
-    (four times an image's extent: the rows and columns beyond the edge are at most the image's own size)."""
-    if input1.shape[1] % _LEAN_CHANNELS:
-        return False
-    return all(4 * sum((size - 1) * abs(stride) for size, stride in zip(t.shape[1:], t.stride()[1:])) < 2 ** 31
-               for t in (input1, input2))
-
-
 def window_kernel_applies(params: CorrelationParams) -> bool:
     """Whether _correlation_forward_window_kernel computes this configuration with every candidate block shape:
     stride1 divides stride2 (tiles and window chunks advance alike) and no tile's band meets more than the four
@@ -1007,11 +942,9 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
             _launch(_correlation_forward_window_kernel, window_grid, *args, G=step, PRECISION=precision,
                     **geometry)
         else:
-            lean = FORWARD_MODE == "lean" and lean_applies(input1, input2)
             kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
-                FORWARD_MODE, _correlation_forward_lean_kernel if lean else _correlation_forward_flat_kernel)
-            flat = {} if FORWARD_MODE in ("rows", "tiles") else dict(LEAN=lean)
-            _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry, **flat)
+                FORWARD_MODE, _correlation_forward_flat_kernel)
+            _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
     return target.contiguous() if target is not out else out
 
 

@@ -145,15 +145,15 @@ if has ncu; then
       not_selected selected dispatch_stall no_instruction branch_resolving membar drain misc tex_throttle; do
     stall_metrics="$stall_metrics${stall_metrics:+,}smsp__average_warps_issue_stalled_${reason}_per_issue_active.ratio"
   done
+  # NCU_TUNED=1: the block shapes the Triton autotuner keeps (profile_correlation.py --tuned), else the first
+  if [ "${NCU_TUNED:-0}" = 1 ]; then tuned="--tuned" select="--nvtx --nvtx-include profiled/" autotune=1
+  else tuned="" select="" autotune=0; fi
   for backend in ${NCU_BACKENDS:-cuda triton}; do
     log_name=$(echo "$backend" | tr '[]+' '__-')
     # The WarpStateStats section names only the top stall reason in its rule text; the breakdown is these metrics
     # (warps stalled for each reason per issued instruction). An ncu that lacks one of them refuses the whole list,
     # so the profile is repeated without it rather than lost.
     for metrics in "$stall_metrics" ""; do
-      # NCU_TUNED=1: the block shapes the Triton autotuner keeps (profile_correlation.py --tuned), else the first
-      if [ "${NCU_TUNED:-0}" = 1 ]; then tuned="--tuned" select="--nvtx --nvtx-include profiled/" autotune=1
-      else tuned="" select="" autotune=0; fi
       DISTANCENET_OPS_TRITON_AUTOTUNE=$autotune timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --launch-count 12 $select --section SpeedOfLight --section LaunchStats \
         --section Occupancy --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
         --section SchedulerStats --section WarpStateStats ${metrics:+--metrics "$metrics"} \

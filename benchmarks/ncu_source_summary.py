@@ -41,10 +41,10 @@ def main(argv=None):
         raise SystemExit(f"no stall-sampling column among {columns}")
     by_opcode = collections.Counter()
     for row in rows:
-        opcode = row["Source"].split()[0] if row["Source"].split() else "?"
-        if opcode.startswith("@"):  # a predicate guard: the opcode follows it
-            opcode = row["Source"].split()[1] if len(row["Source"].split()) > 1 else "?"
-        by_opcode[opcode.split(".")[0]] += number(row[samples])
+        words = row["Source"].split()
+        if words and words[0].startswith("@"):  # a predicate guard: the opcode follows it
+            words = words[1:]
+        by_opcode[words[0].split(".")[0] if words else "?"] += number(row[samples])
     total = sum(by_opcode.values()) or 1.0
     print(f"{len(rows)} instructions, {total:.0f} stall samples ({samples})")
     for opcode, count in by_opcode.most_common(20):

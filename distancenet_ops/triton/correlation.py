@@ -303,7 +303,8 @@ def _correlation_forward(
             for j in range(KSIZE):
                 for ii in range(KSIZE):
                     pixels1, ok1, pixels2, ok2 = _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W,
-                                                                s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN, SPAN)
+                                                                s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN,
+                                                                SPAN)
                     a_offsets = f1_offset + pixels1[None, :] + kk[:, None] * s1c
                     b_offsets = f2_offset + pixels2[:, None] + kk[None, :] * s2c
                     for c0 in range(0, C, BLOCK_K):

@@ -229,6 +229,7 @@ def report_autotune():
     from distancenet_ops.triton import correlation as triton_correlation
     kernels = {name: getattr(triton_correlation, name) for name in (
         "_correlation_forward_kernel", "_correlation_forward_rows_kernel", "_correlation_forward_flat_kernel",
+        "_correlation_forward_tma_kernel",
         "_correlation_forward_window_kernel",
         "_correlation_grad1_kernel", "_correlation_grad2_kernel")}
     for name, kernel in kernels.items():  # (by the tuner's name: the two forward tuners share one kernel)

@@ -303,6 +303,80 @@ def test_flat_forward_gives_the_formula(monkeypatch, nan_outputs, candidate, con
                                      FLAT_CANDIDATES[candidate], config_name, dtype)
 
 
+# (B, C, H, W) where the TMA forward applies: H and W multiples of stride2 and lcm(stride1, stride2), two channel
+# blocks of the interpreter's BLOCK_K = 16, and several column tiles of each class (some partial)
+TMA_SHAPES = {"flownetc": (1, 32, 6, 48), "k1s2s3": (1, 32, 12, 36), "k3d2s2s1pad0": (1, 32, 8, 24)}
+
+
+def assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype, f32_mode="tf32x3"):
+    """FORWARD_MODE "tma" with one block shape: the TMA kernel takes the call (tma_forward_applies), every output
+    is written (it starts as NaN) and equals the formula's, the zero padding coming from the boxes' fill."""
+    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "tma")
+    monkeypatch.setattr(triton_correlation, "F32_MODE", f32_mode)
+    monkeypatch.setattr(triton_correlation._correlation_forward_tma_kernel, "configs", [config])
+    k, d, s1, s2, pad = geometry = GRAD_CONFIGS[config_name]
+    input1, input2 = make_inputs(TMA_SHAPES[config_name], dtype, DEVICE, "channels_last")
+    assert triton_correlation.tma_forward_applies(check_params(*geometry), input1, input2)
+    launched = []
+    real_launch = triton_correlation._launch
+    monkeypatch.setattr(triton_correlation, "_launch",
+                        lambda kernel, *a, **kw: (launched.append(kernel), real_launch(kernel, *a, **kw)))
+    out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
+                                      padding=pad, backend="triton")
+    assert launched == [triton_correlation._correlation_forward_tma_kernel]
+    ref = loop_reference(input1.double(), input2.double(), *geometry)
+    relative = 2e-6 if dtype == torch.float32 else 1e-2
+    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+
+
+@needs_triton_here
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("candidate", range(len(triton_correlation.TMA_CANDIDATES)))
+def test_every_tma_candidate_gives_the_formula(monkeypatch, nan_outputs, candidate, dtype):
+    """FORWARD_MODE "tma": each block shape its autotuner may pick, at FlowNetC's geometry."""
+    assert_tma_forward_gives_the_formula(monkeypatch, triton_correlation.TMA_CANDIDATES[candidate], "flownetc",
+                                         dtype)
+
+
+@needs_triton_here
+@pytest.mark.parametrize("config_name,dtype,f32_mode", [("k1s2s3", torch.bfloat16, "tf32x3"),
+                                                        ("k3d2s2s1pad0", torch.float32, "tf32x3"),
+                                                        ("flownetc", torch.float32, "presplit")])
+def test_tma_forward_gives_the_formula_for_other_geometries(monkeypatch, nan_outputs, config_name, dtype, f32_mode):
+    """The TMA forward where the classes of f1 and f2 differ (stride1 2, stride2 3: boxes of every 6th f1 column
+    and every 3rd f2 column, h = 2), with a 3 x 3 patch (nine box pairs a GEMM, stride1 2 over stride2 1), and
+    float32 presplit (four boxes a step)."""
+    config = triton_correlation.TMA_CANDIDATES[0]
+    assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype, f32_mode)
+
+
+def test_tma_forward_applies_only_where_boxes_cover_the_image_exactly():
+    """The TMA kernel's preconditions: channels-last inputs at aligned storage, stride2 and lcm(stride1, stride2)
+    dividing H and W, every candidate's BLOCK_K dividing C; any other call takes the flat kernel."""
+    params = check_params(*GRAD_CONFIGS["flownetc"])
+    odd = check_params(*GRAD_CONFIGS["k1s2s3"])  # classes of 3 and 6
+
+    def channels_last(*shape):
+        return torch.zeros(shape).contiguous(memory_format=torch.channels_last)
+
+    applies = triton_correlation.tma_forward_applies
+    if not (triton_correlation.INTERPRETED or torch.cuda.is_available()
+            and torch.cuda.get_device_capability()[0] >= 9):
+        pytest.skip("tma_forward_applies is False on a device without a TMA (before sm_90)")
+    device = DEVICE
+    assert applies(params, channels_last(2, 64, 32, 96).to(device))
+    assert not applies(params, torch.zeros(2, 64, 32, 96, device=device))  # NCHW
+    assert not applies(params, channels_last(2, 40, 32, 96).to(device))  # C not a multiple of BLOCK_K
+    assert not applies(params, channels_last(2, 64, 32, 95).to(device))  # W odd
+    assert not applies(params, channels_last(2, 64, 31, 96).to(device))  # H odd
+    assert applies(odd, channels_last(1, 64, 12, 36).to(device))
+    assert not applies(odd, channels_last(1, 64, 12, 33).to(device))  # a multiple of 3, not of lcm(2, 3) = 6
+    storage = torch.zeros(3 * 64 * 32 * 96, device=device)
+    unaligned = storage[1:].as_strided((2, 64, 32, 96), (64 * 32 * 96, 1, 96 * 64, 64))
+    assert unaligned.is_contiguous(memory_format=torch.channels_last)
+    assert not applies(params, unaligned)  # a 4-byte storage offset
+
+
 WINDOW_APPLIES = {"flownetc": True, "d40": True, "k1s2s3": False, "k3d2s2s1pad0": False}  # stride1 | stride2
 
 

@@ -60,16 +60,22 @@ def kernel_arguments(name):
                  **named("sx", GRAD_STRIDES)), {})
 
 
+def tma_arguments():
+    """The TMA forward's arguments: no input strides (its descriptors view dense channels-last inputs), the batch."""
+    return (["f1_ptr", "f2_ptr", "f1lo_ptr", "f2lo_ptr", "out_ptr"], dict(SIZES, B=36, **named("so", OUTPUT_STRIDES)),
+            dict(G=2, HSTEP=1))
+
+
 def named(prefix, strides):
     return {f"{prefix}{axis}": s for axis, s in zip("bchw", strides)}
 
 
 def compile_kernel(name, config, mode, arch, enable_fp_fusion=True):
-    kernel = KERNELS[name].fn
+    kernel = (triton_correlation._correlation_forward_tma_kernel if name == "tma" else KERNELS[name]).fn
     element, precision = MODES[mode]
-    pointers, scalars, extra_constants = kernel_arguments(name)
+    pointers, scalars, extra_constants = tma_arguments() if name == "tma" else kernel_arguments(name)
     constants = dict(GEOMETRY, PRECISION=precision, **extra_constants, **config.kwargs)
-    not_specialised = set(triton_correlation._SIZE_ARGS)
+    not_specialised = set(triton_correlation._SIZE_ARGS) | {"B"}
     signature, constexprs, attrs = {}, {}, {}
     for index, arg in enumerate(kernel.arg_names):
         if arg in pointers:
@@ -125,6 +131,26 @@ def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
     assert "async_copy_global_to_local" in ttgir
     assert ttgir.count("tt.load") <= (0 if name in ("forward", "rows", "flat", "window") else 1)
     print(f"{name} {candidates[index]} {mode} sm_{arch}: {compiled.metadata.shared} bytes of shared memory")
+
+
+@pytest.mark.parametrize("mode", list(MODES))
+@pytest.mark.parametrize("index", range(len(triton_correlation.GPU_TMA_CANDIDATES)))
+def test_tma_candidate_compiles_to_tensor_memory_copies(index, mode):
+    """Each block shape of the TMA forward compiles for sm_90 within its shared memory, its operand tiles copied
+    by the TMA in the software pipeline (no cp.async, no gather), and with one row q a GEMM (BLOCK_P = 1) both
+    16-bit operands go from shared memory to the tensor cores (no register round trip)."""
+    config = triton_correlation.GPU_TMA_CANDIDATES[index]
+    compiled = compile_kernel("tma", config, mode, 90)
+    assert compiled.asm.get("cubin"), "no cubin"
+    if mode != "float32-presplit":
+        assert compiled.metadata.shared <= SHARED_LIMIT[90]
+    ttgir = compiled.asm["ttgir"]
+    assert "async_tma_copy_global_to_local" in ttgir
+    assert "async_copy_global_to_local" not in ttgir.replace("async_tma_copy_global_to_local", "")
+    assert "tt.load" not in ttgir
+    if mode == "bfloat16" and config.kwargs["BLOCK_P"] == 1:
+        assert "ttg.local_load" not in ttgir
+    print(f"tma {config} {mode} sm_90: {compiled.metadata.shared} bytes of shared memory")
 
 
 @pytest.mark.parametrize("arch", [90, 80])

@@ -124,6 +124,22 @@ GPU_FLAT_EXTRA_CANDIDATES = [
 # with registers capped at 128 or 160 (maxnreg; spill-free, three or four blocks an SM) and two or three stages, and
 # float32's pick at 168: none reached the three fastest either, so more warps an SM do not speed the loop up.)
 GPU_FLAT_CANDIDATES = GPU_FORWARD_CANDIDATES + GPU_ROW_CANDIDATES + GPU_FLAT_EXTRA_CANDIDATES
+# The TMA forward (FORWARD_MODES "tma"): with one row q a GEMM (BLOCK_P = 1) both operands go from the copies' shared
+# memory to the tensor cores; with BLOCK_P rows stacked along M the f2 box's (BLOCK_P, BLOCK_N) merge is a register
+# reshape in Triton 3.6 (the sm_90 TTGIR), so those candidates read the f2 tile through registers.
+GPU_TMA_CANDIDATES = [
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 32}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 8, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 32}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 8, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 32}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+]
 GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=3),
     triton.Config({"BLOCK_X": 32, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
@@ -168,10 +184,12 @@ if INTERPRETED:
     WINDOW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_P": 32, "BLOCK_K": 16})]
     ROW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     FLAT_EXTRA_CANDIDATES = []
+    TMA_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 32, "BLOCK_P": 1, "BLOCK_K": 16}),
+                      triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 32, "BLOCK_P": 4, "BLOCK_K": 16})]
 else:
     FORWARD_CANDIDATES, BACKWARD_CANDIDATES = GPU_FORWARD_CANDIDATES, GPU_BACKWARD_CANDIDATES
     WINDOW_CANDIDATES, ROW_CANDIDATES = GPU_WINDOW_CANDIDATES, GPU_ROW_CANDIDATES
-    FLAT_EXTRA_CANDIDATES = GPU_FLAT_EXTRA_CANDIDATES
+    FLAT_EXTRA_CANDIDATES, TMA_CANDIDATES = GPU_FLAT_EXTRA_CANDIDATES, GPU_TMA_CANDIDATES
 # The autotuner times every candidate on a new key; DISTANCENET_OPS_TRITON_AUTOTUNE=0 keeps the first only, so that
 # test runs on a GPU compile each new configuration once instead of once per candidate (tests/test_correlation_triton
 # runs every candidate on its own).
@@ -184,6 +202,7 @@ _ROWS_CONFIGS = (FORWARD_CANDIDATES if AUTOTUNE and not INTERPRETED else []) + (
     ROW_CANDIDATES if AUTOTUNE else ROW_CANDIDATES[:1])
 # "flat" (the default) tunes over those and the deeper pipelines of FLAT_EXTRA_CANDIDATES
 _FLAT_CONFIGS = _ROWS_CONFIGS + (FLAT_EXTRA_CANDIDATES if AUTOTUNE else [])
+_TMA_CONFIGS = TMA_CANDIDATES if AUTOTUNE else TMA_CANDIDATES[:1]
 # Threads that compile an autotuned kernel's candidates for a new tuning key, all at once before the autotuner
 # times them (it compiles each when it first launches it, one after another: 12 candidates of the row tiles took
 # 8.3 s on one core, 4.8 s on two, for sm_90 without a GPU). 1 leaves it to the autotuner.
@@ -246,7 +265,10 @@ if F32_MODE not in F32_MODES:
 # (A "sheared" flat kernel, which stored each band through a cyclic shear of its accumulator (tl.gather) so that a
 # warp's stores ran along x in one channel instead of one channel per element, lost everywhere on the H100 at
 # 15a9033: batch 36 forward 2.052 against 1.732 ms in float32, 1.237 against 1.197 in bfloat16; removed.)
-FORWARD_MODES = ("tiles", "windows", "rows", "flat")
+#   "tma": _correlation_forward_tma, the flat kernel's tiles and loop with its operand tiles copied by the Tensor
+#       Memory Accelerator (sm_90+), where the inputs' channels-last copies can be viewed as boxes of one residue
+#       class (tma_forward_applies); elsewhere the flat kernel runs.
+FORWARD_MODES = ("tiles", "windows", "rows", "flat", "tma")
 FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "flat")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
@@ -378,6 +400,93 @@ def _correlation_forward_flat(
 
 
 _correlation_forward_flat_kernel = triton.autotune(configs=_FLAT_CONFIGS, key=_TUNE_KEY)(_correlation_forward_flat)
+
+
+@triton.jit(do_not_specialize=["B", *_SIZE_ARGS])
+def _correlation_forward_tma(
+        f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, out_ptr, scale,
+        B, C, H, W, Ho, Wo, sob, soc, soh, sow,
+        KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
+        R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
+        BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr,
+        BLOCK_K: tl.constexpr):
+    # _correlation_forward_flat's tiles, GEMMs and loop with its operands copied by the Tensor Memory Accelerator:
+    # one copy instruction a tile instead of a cp.async of 16 bytes, with its own 64-bit address, mask and
+    # register hazards, for each thread and row (the flat kernel's H100 profile spends ~70 % of its stall samples
+    # on that integer work and 2 % on its own copies). A tile's pixels are every S2-th (f2) or L-th (f1, L =
+    # lcm(stride1, stride2)) row and column of the image, so each input is viewed as (B, H/s, s, W/s, s*C) with
+    # s = S2 or L, where such a tile is one box: (b, row // s, row % s, column // s, (column % s) * C + channel).
+    # The box's rows and columns outside the image read as zeros (the copy's out-of-bounds fill), which is the
+    # op's zero padding; the host takes this kernel only where s divides H and W and BLOCK_K divides C, so that a
+    # box never reaches a neighbouring row class or the next column's channels (correlation_triton).
+    b, y0, first_x, n, y, x = _pixel_tile(Ho, Wo, G, BLOCK_Y, BLOCK_X)
+    k = n // BLOCK_X
+    i = n % BLOCK_X
+    pixel_ok = (y < Ho) & (x < Wo)
+    r = tl.arange(0, BLOCK_P * BLOCK_N)
+    L: tl.constexpr = S1 * G
+    SPAN: tl.constexpr = HSTEP * (BLOCK_X - 1) + D
+    QSPAN: tl.constexpr = HSTEP * (BLOCK_Y - 1) + D
+    CHUNKS: tl.constexpr = (SPAN + BLOCK_N - 1) // BLOCK_N
+    PATCH: tl.constexpr = KSIZE * KSIZE
+    GEMMS: tl.constexpr = (QSPAN + BLOCK_P - 1) // BLOCK_P * CHUNKS * PATCH
+    f1_desc = _class_view(f1_ptr, B, C, H, W, L, BLOCK_Y, BLOCK_X, BLOCK_K)
+    f2_desc = _class_view(f2_ptr, B, C, H, W, S2, BLOCK_P, BLOCK_N, BLOCK_K)
+    f1lo_desc = _class_view(f1lo_ptr, B, C, H, W, L, BLOCK_Y, BLOCK_X, BLOCK_K)
+    f2lo_desc = _class_view(f2lo_ptr, B, C, H, W, S2, BLOCK_P, BLOCK_N, BLOCK_K)
+    k_steps = C // BLOCK_K
+    out_base = out_ptr + b.to(tl.int64) * sob
+    acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
+    for t in range(0, GEMMS * k_steps):
+        c0 = (t % k_steps) * BLOCK_K
+        gemm = t // k_steps
+        patch = gemm % PATCH
+        j = patch // KSIZE
+        ii = patch % KSIZE
+        q0 = (gemm // PATCH // CHUNKS) * BLOCK_P
+        m0 = (gemm // PATCH % CHUNKS) * BLOCK_N
+        row1 = y0 * S1 + DISP + j - PAD  # f1 row of the tile's first output row, then of f2 row q0
+        col1 = S1 * first_x + DISP + ii - PAD  # f1 column of its first output column, then f2 column m0
+        a = _class_box(f1_desc, b, row1, col1, c0, C, L, BLOCK_Y * BLOCK_X, BLOCK_K)
+        bt = _class_box(f2_desc, b, row1 + S2 * (q0 - R), col1 + S2 * (m0 - R), c0, C, S2, BLOCK_P * BLOCK_N,
+                        BLOCK_K)
+        if PRECISION == "presplit":
+            a_lo = _class_box(f1lo_desc, b, row1, col1, c0, C, L, BLOCK_Y * BLOCK_X, BLOCK_K)
+            bt_lo = _class_box(f2lo_desc, b, row1 + S2 * (q0 - R), col1 + S2 * (m0 - R), c0, C, S2,
+                               BLOCK_P * BLOCK_N, BLOCK_K)
+            acc = _dot3(bt, bt_lo, a.T, a_lo.T, acc)
+        else:
+            acc = _dot(bt, a.T, acc, PRECISION)
+        if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
+            q = q0 + r // BLOCK_N
+            m = m0 + r % BLOCK_N
+            _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
+                        (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
+            acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
+
+
+_correlation_forward_tma_kernel = triton.autotune(configs=_TMA_CONFIGS, key=_TUNE_KEY)(_correlation_forward_tma)
+
+
+@triton.jit
+def _class_view(ptr, B, C, H, W, s: tl.constexpr, ROWS: tl.constexpr, COLUMNS: tl.constexpr,
+                BLOCK_K: tl.constexpr):
+    """A tensor descriptor of the contiguous channels-last image batch at ptr as (B, H/s, s, W/s, s*C), whose
+    boxes are ROWS rows and COLUMNS columns of one residue class mod s by BLOCK_K channels."""
+    row = W.to(tl.int64) * C  # (strides in 64 bits: a batch may hold more than 2**31 elements)
+    return tl.make_tensor_descriptor(ptr, shape=[B, H // s, s, W // s, s * C],
+                                     strides=[H * row, s * row, row, s * C, 1],
+                                     block_shape=[1, ROWS, 1, COLUMNS, BLOCK_K])
+
+
+@triton.jit
+def _class_box(desc, b, row, col, c0, C, s: tl.constexpr, PIXELS: tl.constexpr, BLOCK_K: tl.constexpr):
+    """The box of _class_view's descriptor whose first pixel is (row, col) (either may lie outside the image),
+    channels c0.., as a (pixels, channels) tile."""
+    row_class = (row % s + s) % s  # Triton's % truncates like C's; these are the floor residues
+    col_class = (col % s + s) % s
+    box = desc.load([b, (row - row_class) // s, row_class, (col - col_class) // s, col_class * C + c0])
+    return box.reshape(PIXELS, BLOCK_K)
 
 
 @triton.autotune(configs=_WINDOW_CONFIGS, key=_TUNE_KEY)
@@ -901,6 +1010,37 @@ def window_kernel_applies(params: CorrelationParams) -> bool:
     return params.stride2 % params.stride1 == 0 and _window_chunks(narrowest, params.side) <= 4
 
 
+def tma_forward_applies(params: CorrelationParams, *inputs: torch.Tensor) -> bool:
+    """Whether _correlation_forward_tma computes this call: a GPU with a Tensor Memory Accelerator (sm_90+; the
+    interpreter emulates one), inputs that are dense channels-last images at 16-byte aligned addresses, and sizes
+    where each input splits into whole residue classes (stride2 and lcm(stride1, stride2) divide H and W) of whole
+    channel blocks (every candidate's BLOCK_K divides C), so that a box's zero fill falls exactly outside the image."""
+    if INTERPRETED:
+        capable = True
+    else:
+        capable = inputs[0].is_cuda and torch.cuda.get_device_capability(inputs[0].device)[0] >= 9
+    _, channels, height, width = inputs[0].shape
+    classes = {params.stride2, math.lcm(params.stride1, params.stride2)}
+    # (the storage offset rather than data_ptr(), which fake tensors do not have: torch's allocations are aligned)
+    return (capable and all(t.is_contiguous(memory_format=torch.channels_last)
+                            and t.storage_offset() * t.element_size() % 16 == 0 for t in inputs)
+            and all(height % s == 0 and width % s == 0 for s in classes)
+            and all(channels % config.kwargs["BLOCK_K"] == 0 for config in TMA_CANDIDATES))
+
+
+def _scratch(size: int, alignment: int, stream):
+    """Global memory for the descriptors that Triton kernels build on the device (tl.make_tensor_descriptor)."""
+    return torch.empty(size, dtype=torch.int8, device="cuda")
+
+
+def _ensure_allocator():
+    """Give Triton an allocator for the TMA forward's descriptors where none is set (Triton's default raises), in
+    this thread's context: one the caller set is kept."""
+    from triton.runtime import _allocation
+    if isinstance(_allocation._allocator.get(), _allocation.NullAllocator):
+        triton.set_allocator(_scratch)
+
+
 @triton_op(_FORWARD_OP, mutates_args=())
 def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: int, max_displacement: int,
                        stride1: int, stride2: int, padding: int) -> torch.Tensor:
@@ -942,6 +1082,12 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
         if FORWARD_MODE == "windows" and window_kernel_applies(params):
             _launch(_correlation_forward_window_kernel, window_grid, *args, G=step, PRECISION=precision,
                     **geometry)
+        elif FORWARD_MODE == "tma" and tma_forward_applies(params, input1, input2, low1, low2):
+            if not INTERPRETED:
+                _ensure_allocator()
+            _launch(_correlation_forward_tma_kernel, grid, input1, input2, low1, low2, target, args[5], batch,
+                    channels, height, width, out_h, out_w, *target.stride(), G=step, HSTEP=h_step,
+                    PRECISION=precision, **geometry)
         else:
             kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
                 FORWARD_MODE, _correlation_forward_flat_kernel)

@@ -303,9 +303,11 @@ def test_flat_forward_gives_the_formula(monkeypatch, nan_outputs, candidate, con
                                      FLAT_CANDIDATES[candidate], config_name, dtype)
 
 
-# (B, C, H, W) where the TMA forward applies: H and W multiples of stride2 and lcm(stride1, stride2), two channel
-# blocks of the interpreter's BLOCK_K = 16, and several column tiles of each class (some partial)
-TMA_SHAPES = {"flownetc": (1, 32, 6, 48), "k1s2s3": (1, 32, 12, 36), "k3d2s2s1pad0": (1, 32, 8, 24)}
+# (B, C, H, W) where the TMA forward applies: H and W multiples of stride2 and lcm(stride1, stride2), C two channel
+# blocks of the largest BLOCK_K (the interpreter's 16, a GPU's 64), several column tiles of each class (some partial)
+TMA_CHANNELS = 2 * max(config.kwargs["BLOCK_K"] for config in triton_correlation.TMA_CANDIDATES)
+TMA_SHAPES = {"flownetc": (1, TMA_CHANNELS, 6, 48), "k1s2s3": (1, TMA_CHANNELS, 12, 36),
+              "k3d2s2s1pad0": (1, TMA_CHANNELS, 8, 24)}
 
 
 def assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype, f32_mode="tf32x3"):

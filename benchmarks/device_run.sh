@@ -2,7 +2,8 @@
 # One call on the GPU machine: build the extension, build the peer (spatial-correlation-sampler, from a carried
 # sdist in .carry/) alongside, run the correlation tests on the GPU, and time every backend side by side (tests
 # first: a call cut short by its limit has checked correctness before it timed anything).
-# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [overhead] [train] [ddp] [ncu] [ncusrc]
+# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [epilogue] [overhead] [train] [ddp]
+# [ncu] [ncusrc]
 # or, on a machine without a GPU: PREBUILD_PYTHON=<python with the device's torch> bash benchmarks/device_run.sh
 # prebuild, which builds the extension (sm_90a) and the peer into .carry/prebuilt for a call that must not spend
 # its 100-180 s of device time compiling; the device uses them only where they match its tree and its torch.
@@ -110,6 +111,10 @@ if has bench; then
   log "bench correlation"
   timeout "${BENCH_TIMEOUT:-900}" python3 benchmarks/bench_correlation.py --device cuda ${BENCH_ARGS:-} \
     --csv "$OUT/correlation.csv" 2>&1 | tee "$OUT/bench.log" | tail -40
+fi
+if has epilogue; then
+  log "Triton TMA forward with and without its band stores (bench_triton_epilogue.py)"
+  timeout "${EPILOGUE_TIMEOUT:-200}" python3 benchmarks/bench_triton_epilogue.py 2>&1 | tee "$OUT/epilogue.log" | tail -8
 fi
 if has overhead; then
   log "host time a call (bench_overhead.py)"

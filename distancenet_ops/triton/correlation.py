@@ -408,8 +408,10 @@ def _correlation_forward_tma(
         B, C, H, W, Ho, Wo, sob, soc, soh, sow,
         KSIZE: tl.constexpr, DISP: tl.constexpr, S1: tl.constexpr, S2: tl.constexpr, PAD: tl.constexpr,
         R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
-        BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_P: tl.constexpr,
-        BLOCK_K: tl.constexpr):
+        STORE: tl.constexpr, BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_N: tl.constexpr,
+        BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
+    # STORE: True in the op; False (benchmarks/bench_triton_epilogue.py) keeps the loop and its dots but no band
+    # stores (one accumulator over all GEMMs, its sum stored once a program), to time the loop without its epilogues.
     # _correlation_forward_flat's tiles, GEMMs and loop with its operands copied by the Tensor Memory Accelerator:
     # one copy instruction a tile instead of a cp.async of 16 bytes, with its own 64-bit address, mask and
     # register hazards, for each thread and row (the flat kernel's H100 profile spends ~70 % of its stall samples
@@ -457,12 +459,16 @@ def _correlation_forward_tma(
             acc = _dot3(bt, bt_lo, a.T, a_lo.T, acc)
         else:
             acc = _dot(bt, a.T, acc, PRECISION)
-        if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
-            q = q0 + r // BLOCK_N
-            m = m0 + r % BLOCK_N
-            _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
-                        (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
-            acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
+        if STORE:
+            if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
+                q = q0 + r // BLOCK_N
+                m = m0 + r % BLOCK_N
+                _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
+                            (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
+                acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
+    if not STORE:
+        total = tl.sum(tl.sum(acc, axis=1), axis=0)
+        tl.store(out_base + y0 * soh + first_x * sow, total.to(out_ptr.dtype.element_ty))
 
 
 _correlation_forward_tma_kernel = triton.autotune(configs=_TMA_CONFIGS, key=_TUNE_KEY)(_correlation_forward_tma)
@@ -1087,7 +1093,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
                 _ensure_allocator()
             _launch(_correlation_forward_tma_kernel, grid, input1, input2, low1, low2, target, args[5], batch,
                     channels, height, width, out_h, out_w, *target.stride(), G=step, HSTEP=h_step,
-                    PRECISION=precision, **geometry)
+                    PRECISION=precision, STORE=True, **geometry)
         else:
             kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
                 FORWARD_MODE, _correlation_forward_flat_kernel)

@@ -24,7 +24,8 @@ def time_epilogue(batch, dtype):
     """(kept config, ms with stores, ms without) for one dtype."""
     first, second = (torch.randn(batch, 256, 32, 96, device="cuda", dtype=dtype)
                      .contiguous(memory_format=torch.channels_last) for _ in range(2))
-    reference = distancenet_ops.correlation(first, second, *FLOWNETC.as_args(), backend="triton")  # tunes
+    reference = distancenet_ops.correlation(first, second, kernel_size=1, max_displacement=20, stride1=1,
+                                            stride2=2, padding=20, backend="triton")  # tunes
     kernel = triton_correlation._correlation_forward_tma_kernel
     config = kernel.best_config
     geometry, step, h_step = triton_correlation._geometry(FLOWNETC)

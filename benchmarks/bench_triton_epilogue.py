@@ -1,8 +1,8 @@
 """How much of the Triton TMA forward is its per-GEMM epilogue (the band's masked stores and the accumulator's
-reset): the kernel in the block shape the autotuner keeps, timed with its stores (STORE 1, the op's "tma"), with
-their index arithmetic hoisted out of the loop (STORE 2, "tma-hoisted") and without them (STORE 0: the same loop,
-copies and dots into one accumulator whose sum each program stores once), at FlowNetC's DistanceNet shape on the
-GPU. Medians of triton.testing.do_bench, all in the same run; STORE 1 and 2 are checked against the op first.
+reset): the kernel in the block shape the autotuner keeps, timed with its stores (STORE=True, the op's "tma") and
+without them (STORE=False: the same loop, copies and dots into one accumulator whose sum each program stores once),
+at FlowNetC's DistanceNet shape on the GPU. Medians of triton.testing.do_bench, both in the same run; the raw
+launch with stores is checked against the op first.
 
     python benchmarks/bench_triton_epilogue.py [--batch 36] [--dtypes float32,bfloat16]
 
@@ -45,13 +45,12 @@ def time_epilogue(batch, dtype):
                         out_w, *target.stride(), G=step, HSTEP=h_step, PRECISION=precision, STORE=store,
                         **geometry, **config.all_kwargs())
 
-    for store in (1, 2):  # the raw launch is the op's kernel, and hoisting changes no result
-        target.fill_(float("nan"))
-        launch(store)
-        torch.cuda.synchronize()
-        torch.testing.assert_close(target, reference, rtol=0, atol=0)
+    target.fill_(float("nan"))
+    launch(True)
+    torch.cuda.synchronize()
+    torch.testing.assert_close(target, reference, rtol=0, atol=0)  # the raw launch is the op's kernel
     times = [triton.testing.do_bench(lambda: launch(store), warmup=25, rep=200, return_mode="median")
-             for store in (1, 2, 0)]
+             for store in (True, False)]
     return config, times
 
 
@@ -63,10 +62,9 @@ def main(argv=None):
     triton_correlation.FORWARD_MODE = "tma"
     print(torch.cuda.get_device_name(), "torch", torch.__version__, "triton", triton.__version__)
     for name in args.dtypes.split(","):
-        config, (stores, hoisted, without) = time_epilogue(args.batch, getattr(torch, name))
+        config, (stores, without) = time_epilogue(args.batch, getattr(torch, name))
         print(f"{name:9} batch {args.batch}  {config}\n"
-              f"    band stores {stores:.3f} ms   hoisted {hoisted:.3f} ms   none {without:.3f} ms   "
-              f"epilogue share {1 - without / stores:.0%}")
+              f"    band stores {stores:.3f} ms   none {without:.3f} ms   epilogue share {1 - without / stores:.0%}")
 
 
 if __name__ == "__main__":

@@ -310,11 +310,11 @@ TMA_SHAPES = {"flownetc": (1, TMA_CHANNELS, 6, 48), "k1s2s3": (1, TMA_CHANNELS, 
               "k3d2s2s1pad0": (1, TMA_CHANNELS, 8, 24)}
 
 
-def assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype, f32_mode="tf32x3", mode="tma"):
-    """FORWARD_MODE "tma" (or "tma-hoisted") with one block shape: the TMA kernel takes the call
-    (tma_forward_applies), every output is written (it starts as NaN) and equals the formula's, the zero padding
-    coming from the boxes' fill."""
-    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", mode)
+def assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype, f32_mode="tf32x3"):
+    """FORWARD_MODE "tma" with one block shape: the TMA kernel takes the call (tma_forward_applies) with its band
+    stores, every output is written (it starts as NaN) and equals the formula's, the zero padding coming from the
+    boxes' fill."""
+    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "tma")
     monkeypatch.setattr(triton_correlation, "F32_MODE", f32_mode)
     monkeypatch.setattr(triton_correlation._correlation_forward_tma_kernel, "configs", [config])
     k, d, s1, s2, pad = geometry = GRAD_CONFIGS[config_name]
@@ -327,7 +327,7 @@ def assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype
                                                   real_launch(kernel, *a, **kw)))
     out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
                                       padding=pad, backend="triton")
-    assert launched == [(triton_correlation._correlation_forward_tma_kernel, 2 if mode == "tma-hoisted" else 1)]
+    assert launched == [(triton_correlation._correlation_forward_tma_kernel, True)]
     ref = loop_reference(input1.double(), input2.double(), *geometry)
     relative = 2e-6 if dtype == torch.float32 else 1e-2
     assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
@@ -340,16 +340,6 @@ def test_every_tma_candidate_gives_the_formula(monkeypatch, nan_outputs, candida
     """FORWARD_MODE "tma": each block shape its autotuner may pick, at FlowNetC's geometry."""
     assert_tma_forward_gives_the_formula(monkeypatch, triton_correlation.TMA_CANDIDATES[candidate], "flownetc",
                                          dtype)
-
-
-@needs_triton_here
-@pytest.mark.parametrize("config_name,dtype", [("flownetc", torch.bfloat16), ("k1s2s3", torch.float32)])
-@pytest.mark.parametrize("candidate", [0, len(triton_correlation.TMA_CANDIDATES) - 1])
-def test_tma_forward_with_hoisted_stores_gives_the_formula(monkeypatch, nan_outputs, candidate, config_name, dtype):
-    """FORWARD_MODE "tma-hoisted": the band stores' indices and offsets computed once before the loop, with one
-    row q a GEMM and with several (BLOCK_P > 1), where f1 and f2 classes differ (k1s2s3: h = 2)."""
-    assert_tma_forward_gives_the_formula(monkeypatch, triton_correlation.TMA_CANDIDATES[candidate], config_name,
-                                         dtype, mode="tma-hoisted")
 
 
 @needs_triton_here

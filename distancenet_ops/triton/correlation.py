@@ -267,10 +267,13 @@ if F32_MODE not in F32_MODES:
 # 15a9033: batch 36 forward 2.052 against 1.732 ms in float32, 1.237 against 1.197 in bfloat16; removed.)
 #   "tma": _correlation_forward_tma, the flat kernel's tiles and loop with its operand tiles copied by the Tensor
 #       Memory Accelerator (sm_90+), where the inputs' channels-last copies can be viewed as boxes of one residue
-#       class (tma_forward_applies); elsewhere the flat kernel runs;
-#   "tma-hoisted": the TMA forward with its band stores' index arithmetic hoisted out of the loop (STORE 2), where
-#       an image's output has fewer than 2**31 elements (32-bit offsets), else as "tma".
-FORWARD_MODES = ("tiles", "windows", "rows", "flat", "tma", "tma-hoisted")
+#       class (tma_forward_applies); elsewhere the flat kernel runs. Not faster than "flat" on the H100 (batch 36,
+#       float32 1.965 against 1.731 ms, bfloat16 1.209 against 1.207; correlation_gpu_h100_v58.log): the copies do
+#       not bound the loop. Without its band stores it takes 0.822 / 0.530 ms against 1.813 / 1.124 with them
+#       (bench_triton_epilogue.py, v60): the per-GEMM epilogue is half of the forward. Hoisting the stores' index
+#       arithmetic out of the loop did not change that (bfloat16 1.133 against 1.124 ms; removed), so what costs is
+#       the stores themselves: one 2- or 4-byte store a band element, each its own 32-byte sector of the output.
+FORWARD_MODES = ("tiles", "windows", "rows", "flat", "tma")
 FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "flat")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
@@ -412,11 +415,9 @@ def _correlation_forward_tma(
         R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
         STORE: tl.constexpr, BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_N: tl.constexpr,
         BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
-    # STORE: 1 in the op, the flat kernel's band store; 2 the same stores with their index arithmetic hoisted out of
-    # the loop (each element's displacement indices and 32-bit offset within the image computed once, a GEMM adding
-    # scalars; the host passes 2 only where an image's output has fewer than 2**31 elements); 0 no band stores (one
-    # accumulator over all GEMMs, its sum stored once a program), to time the loop without its epilogues
-    # (benchmarks/bench_triton_epilogue.py times all three).
+    # STORE: True in the op; False keeps the loop, its copies and its dots but no band stores (one accumulator over
+    # all GEMMs, its sum stored once a program), to time the loop without its epilogues
+    # (benchmarks/bench_triton_epilogue.py: on the H100 they are 53-55 % of the kernel's time).
     # _correlation_forward_flat's tiles, GEMMs and loop with its operands copied by the Tensor Memory Accelerator:
     # one copy instruction a tile instead of a cp.async of 16 bytes, with its own 64-bit address, mask and
     # register hazards, for each thread and row (the flat kernel's H100 profile spends ~70 % of its stall samples
@@ -443,11 +444,6 @@ def _correlation_forward_tma(
     f2lo_desc = _class_view(f2lo_ptr, B, C, H, W, S2, BLOCK_P, BLOCK_N, BLOCK_K)
     k_steps = C // BLOCK_K
     out_base = out_ptr + b.to(tl.int64) * sob
-    # (STORE 2) acc[r, n] is displacement (q0 + p_rel, m0 + o_rel) of pixel n; its offset is (q0 * D + m0) * soc
-    # + rel_offset
-    p_rel = (r // BLOCK_N)[:, None] - HSTEP * k[None, :]
-    o_rel = (r % BLOCK_N)[:, None] - HSTEP * i[None, :]
-    rel_offset = (p_rel * D + o_rel) * soc + (y * soh + x * sow)[None, :]
     acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
     for t in range(0, GEMMS * k_steps):
         c0 = (t % k_steps) * BLOCK_K
@@ -469,27 +465,19 @@ def _correlation_forward_tma(
             acc = _dot3(bt, bt_lo, a.T, a_lo.T, acc)
         else:
             acc = _dot(bt, a.T, acc, PRECISION)
-        if STORE == 1:
+        if STORE:
             if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
                 q = q0 + r // BLOCK_N
                 m = m0 + r % BLOCK_N
                 _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
                             (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
                 acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
-        elif STORE == 2:
-            if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):
-                keep = ((p_rel >= -q0) & (p_rel < D - q0) & (o_rel >= -m0) & (o_rel < D - m0)
-                        & pixel_ok[None, :])
-                tl.store(out_base + (q0 * D + m0) * soc + rel_offset,
-                         (acc * scale).to(out_base.dtype.element_ty), mask=keep)
-                acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
-    if STORE == 0:
+    if not STORE:
         total = tl.sum(tl.sum(acc, axis=1), axis=0)
         tl.store(out_base + y0 * soh + first_x * sow, total.to(out_ptr.dtype.element_ty))
 
 
-_correlation_forward_tma_kernel = triton.autotune(configs=_TMA_CONFIGS, key=_TUNE_KEY + ["STORE"])(
-    _correlation_forward_tma)
+_correlation_forward_tma_kernel = triton.autotune(configs=_TMA_CONFIGS, key=_TUNE_KEY)(_correlation_forward_tma)
 
 
 @triton.jit
@@ -1106,13 +1094,12 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
         if FORWARD_MODE == "windows" and window_kernel_applies(params):
             _launch(_correlation_forward_window_kernel, window_grid, *args, G=step, PRECISION=precision,
                     **geometry)
-        elif FORWARD_MODE in ("tma", "tma-hoisted") and tma_forward_applies(params, input1, input2, low1, low2):
+        elif FORWARD_MODE == "tma" and tma_forward_applies(params, input1, input2, low1, low2):
             if not INTERPRETED:
                 _ensure_allocator()
-            hoisted = FORWARD_MODE == "tma-hoisted" and out[0].numel() < 2 ** 31  # (target: dense, ours)
             _launch(_correlation_forward_tma_kernel, grid, input1, input2, low1, low2, target, args[5], batch,
                     channels, height, width, out_h, out_w, *target.stride(), G=step, HSTEP=h_step,
-                    PRECISION=precision, STORE=2 if hoisted else 1, **geometry)
+                    PRECISION=precision, STORE=True, **geometry)
         else:
             kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
                 FORWARD_MODE, _correlation_forward_flat_kernel)

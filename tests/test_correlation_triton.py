@@ -354,6 +354,28 @@ def test_tma_forward_gives_the_formula_for_other_geometries(monkeypatch, nan_out
     assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype, f32_mode)
 
 
+@pytest.mark.skipif(INTERPRETED or not torch.cuda.is_available()
+                    or torch.cuda.get_device_capability()[0] < 9, reason="needs a GPU with a TMA (sm_90+)")
+def test_tma_forward_under_torch_compile(monkeypatch):
+    """The TMA forward inside a compiled graph (inductor launches it with its own scratch for the descriptors) gives
+    the eager result bit for bit, and its gradients flow."""
+    monkeypatch.setattr(triton_correlation, "FORWARD_MODE", "tma")
+    k, d, s1, s2, pad = GRAD_CONFIGS["flownetc"]
+    input1, input2 = make_inputs((2, 128, 6, 48), torch.bfloat16, "cuda", "channels_last")
+    assert triton_correlation.tma_forward_applies(check_params(k, d, s1, s2, pad), input1, input2)
+
+    def correlate(a, b):
+        return distancenet_ops.correlation(a, b, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
+                                           padding=pad, backend="triton")
+
+    eager = correlate(input1, input2)
+    a, b = (t.detach().clone().requires_grad_() for t in (input1, input2))
+    compiled = torch.compile(correlate, fullgraph=True)(a, b)
+    assert torch.equal(compiled, eager)
+    compiled.float().square().sum().backward()
+    assert a.grad is not None and b.grad is not None and a.grad.abs().sum() > 0
+
+
 def test_tma_forward_applies_only_where_boxes_cover_the_image_exactly():
     """The TMA kernel's preconditions: channels-last inputs at aligned storage, stride2 and lcm(stride1, stride2)
     dividing H and W, every candidate's BLOCK_K dividing C; any other call takes the flat kernel."""

@@ -1,12 +1,17 @@
-"""How much of the Triton TMA forward is its per-GEMM epilogue (the band's masked stores and the accumulator's
-reset): the kernel in the block shape the autotuner keeps, timed with its stores (STORE=True, the op's "tma") and
-without them (STORE=False: the same loop, copies and dots into one accumulator whose sum each program stores once),
-at FlowNetC's DistanceNet shape on the GPU. Medians of triton.testing.do_bench, both in the same run; the raw
-launch with stores is checked against the op first.
+"""Where the Triton TMA forward's per-GEMM epilogue (the band's masked stores and the accumulator's reset) spends its
+time: the kernel in the block shape the autotuner keeps, at FlowNetC's DistanceNet shape on the GPU, timed as
+
+    stores        STORE 1, the op's "tma": the band stored into the NCHW output (one 2- or 4-byte store an element,
+                  a diagonal of the accumulator: no two lanes of a warp on neighbouring addresses of a channel)
+    nhwc          STORE 1 into a channels-last output: the same instructions, a warp's lanes now on consecutive
+                  channels of one pixel (coalesced)
+    masked off    STORE 2: every store instruction and the layout conversion, with the mask off (no memory traffic)
+    none          STORE 0: the same loop, copies and dots into one accumulator whose sum each program stores once
 
     python benchmarks/bench_triton_epilogue.py [--batch 36] [--dtypes float32,bfloat16]
 
-(device_run.sh stage `epilogue`.)
+Medians of triton.testing.do_bench, all in one run; "stores" and "nhwc" are checked against the op bit for bit
+first. (device_run.sh stage `epilogue`.)
 """
 
 import argparse
@@ -18,10 +23,11 @@ import distancenet_ops
 from distancenet_ops.triton import correlation as triton_correlation
 
 FLOWNETC = distancenet_ops.CorrelationParams(kernel_size=1, max_displacement=20, stride1=1, stride2=2, padding=20)
+VARIANTS = ("stores", "nhwc", "masked off", "none")
 
 
 def time_epilogue(batch, dtype):
-    """(kept config, ms with stores, ms without) for one dtype."""
+    """(kept config, {variant: ms}) for one dtype."""
     first, second = (torch.randn(batch, 256, 32, 96, device="cuda", dtype=dtype)
                      .contiguous(memory_format=torch.channels_last) for _ in range(2))
     reference = distancenet_ops.correlation(first, second, kernel_size=1, max_displacement=20, stride1=1,
@@ -35,23 +41,27 @@ def time_epilogue(batch, dtype):
         (first, low1), (second, low2) = (triton_correlation._split_tf32(t) for t in (first, second))
     _, channels, height, width = first.shape
     out_h, out_w = reference.shape[2:]
-    target = torch.empty_like(reference)
+    targets = {"stores": torch.empty_like(reference),
+               "nhwc": torch.empty_like(reference, memory_format=torch.channels_last)}
+    targets["masked off"] = targets["none"] = targets["stores"]
+    store = {"stores": 1, "nhwc": 1, "masked off": 2, "none": 0}
     grid = (batch * step * triton.cdiv(triton.cdiv(out_h, step), config.kwargs["BLOCK_Y"]),
             step * triton.cdiv(triton.cdiv(out_w, step), config.kwargs["BLOCK_X"]))
     triton_correlation._ensure_allocator()
 
-    def launch(store):
+    def launch(variant):
+        target = targets[variant]
         kernel.fn[grid](first, second, low1, low2, target, 1.0 / channels, batch, channels, height, width, out_h,
-                        out_w, *target.stride(), G=step, HSTEP=h_step, PRECISION=precision, STORE=store,
+                        out_w, *target.stride(), G=step, HSTEP=h_step, PRECISION=precision, STORE=store[variant],
                         **geometry, **config.all_kwargs())
 
-    target.fill_(float("nan"))
-    launch(True)
-    torch.cuda.synchronize()
-    torch.testing.assert_close(target, reference, rtol=0, atol=0)  # the raw launch is the op's kernel
-    times = [triton.testing.do_bench(lambda: launch(store), warmup=25, rep=200, return_mode="median")
-             for store in (True, False)]
-    return config, times
+    for variant in ("stores", "nhwc"):  # the raw launch is the op's kernel, in either output layout
+        targets[variant].fill_(float("nan"))
+        launch(variant)
+        torch.cuda.synchronize()
+        torch.testing.assert_close(targets[variant], reference, rtol=0, atol=0)
+    return config, {variant: triton.testing.do_bench(lambda: launch(variant), warmup=25, rep=200,
+                                                     return_mode="median") for variant in VARIANTS}
 
 
 def main(argv=None):
@@ -62,9 +72,10 @@ def main(argv=None):
     triton_correlation.FORWARD_MODE = "tma"
     print(torch.cuda.get_device_name(), "torch", torch.__version__, "triton", triton.__version__)
     for name in args.dtypes.split(","):
-        config, (stores, without) = time_epilogue(args.batch, getattr(torch, name))
-        print(f"{name:9} batch {args.batch}  {config}\n"
-              f"    band stores {stores:.3f} ms   none {without:.3f} ms   epilogue share {1 - without / stores:.0%}")
+        config, times = time_epilogue(args.batch, getattr(torch, name))
+        print(f"{name:9} batch {args.batch}  {config}\n    "
+              + "   ".join(f"{variant} {ms:.3f} ms" for variant, ms in times.items())
+              + f"   epilogue share {1 - times['none'] / times['stores']:.0%}")
 
 
 if __name__ == "__main__":

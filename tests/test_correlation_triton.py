@@ -327,7 +327,7 @@ def assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype
                                                   real_launch(kernel, *a, **kw)))
     out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
                                       padding=pad, backend="triton")
-    assert launched == [(triton_correlation._correlation_forward_tma_kernel, True)]
+    assert launched == [(triton_correlation._correlation_forward_tma_kernel, 1)]
     ref = loop_reference(input1.double(), input2.double(), *geometry)
     relative = 2e-6 if dtype == torch.float32 else 1e-2
     assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()

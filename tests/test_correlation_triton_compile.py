@@ -63,7 +63,7 @@ def kernel_arguments(name):
 def tma_arguments():
     """The TMA forward's arguments: no input strides (its descriptors view dense channels-last inputs), the batch."""
     return (["f1_ptr", "f2_ptr", "f1lo_ptr", "f2lo_ptr", "out_ptr"], dict(SIZES, B=36, **named("so", OUTPUT_STRIDES)),
-            dict(G=2, HSTEP=1, STORE=True))
+            dict(G=2, HSTEP=1, STORE=1))
 
 
 def named(prefix, strides):

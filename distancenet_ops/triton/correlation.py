@@ -415,9 +415,10 @@ def _correlation_forward_tma(
         R: tl.constexpr, D: tl.constexpr, G: tl.constexpr, HSTEP: tl.constexpr, PRECISION: tl.constexpr,
         STORE: tl.constexpr, BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_N: tl.constexpr,
         BLOCK_P: tl.constexpr, BLOCK_K: tl.constexpr):
-    # STORE: True in the op; False keeps the loop, its copies and its dots but no band stores (one accumulator over
-    # all GEMMs, its sum stored once a program), to time the loop without its epilogues
-    # (benchmarks/bench_triton_epilogue.py: on the H100 they are 53-55 % of the kernel's time).
+    # STORE: 1 in the op. For benchmarks/bench_triton_epilogue.py, which times where the epilogue's cost lies: 0 keeps
+    # the loop, its copies and its dots but no band stores (one accumulator over all GEMMs, its sum stored once a
+    # program; on the H100 the epilogues are 53-55 % of the kernel's time), 2 runs every band store with its mask
+    # off (the instructions and the layout conversion without the memory traffic).
     # _correlation_forward_flat's tiles, GEMMs and loop with its operands copied by the Tensor Memory Accelerator:
     # one copy instruction a tile instead of a cp.async of 16 bytes, with its own 64-bit address, mask and
     # register hazards, for each thread and row (the flat kernel's H100 profile spends ~70 % of its stall samples
@@ -465,14 +466,15 @@ def _correlation_forward_tma(
             acc = _dot3(bt, bt_lo, a.T, a_lo.T, acc)
         else:
             acc = _dot(bt, a.T, acc, PRECISION)
-        if STORE:
+        if STORE != 0:
             if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
                 q = q0 + r // BLOCK_N
                 m = m0 + r % BLOCK_N
+                stored = pixel_ok if STORE == 1 else pixel_ok & (scale < 0.0)  # (scale > 0: nothing, unknown here)
                 _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
-                            (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
+                            (y.to(tl.int64) * soh + x * sow)[None, :], stored[None, :], scale, D, soc)
                 acc = tl.zeros((BLOCK_P * BLOCK_N, BLOCK_Y * BLOCK_X), dtype=tl.float32)
-    if not STORE:
+    if STORE == 0:
         total = tl.sum(tl.sum(acc, axis=1), axis=0)
         tl.store(out_base + y0 * soh + first_x * sow, total.to(out_ptr.dtype.element_ty))
 
@@ -1099,7 +1101,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
                 _ensure_allocator()
             _launch(_correlation_forward_tma_kernel, grid, input1, input2, low1, low2, target, args[5], batch,
                     channels, height, width, out_h, out_w, *target.stride(), G=step, HSTEP=h_step,
-                    PRECISION=precision, STORE=True, **geometry)
+                    PRECISION=precision, STORE=1, **geometry)
         else:
             kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
                 FORWARD_MODE, _correlation_forward_flat_kernel)

@@ -1005,6 +1005,23 @@ def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _channels_first(tensor: torch.Tensor) -> torch.Tensor:
+    """The NCHW-contiguous copy of a dense channels-last tensor (layout "nhwc-all"'s outputs and gradients):
+    _correlation_channels_last_kernel with the roles of channels and pixels swapped (channels-last is an NCHW
+    tensor of HW "channels" and C "pixels"), or torch's copy where TRANSPOSE is "aten"."""
+    if TRANSPOSE == "aten" or not tensor.is_contiguous(memory_format=torch.channels_last):
+        return tensor.contiguous()
+    out = torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device)
+    batch, channels, height, width = tensor.shape
+    pixels = height * width
+    if out.numel() and _launches(tensor):
+        tiles = batch * triton.cdiv(channels, _TRANSPOSE_BLOCK) * triton.cdiv(pixels, _TRANSPOSE_BLOCK)
+        with _device_guard(tensor):
+            wrap_triton(_correlation_channels_last_kernel)[(tiles,)](
+                tensor, out, pixels, channels, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
+    return out
+
+
 def _geometry(params: CorrelationParams):
     k, d, s1, s2, pad = params.as_args()
     gcd = math.gcd(s1, s2)
@@ -1075,7 +1092,8 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     low1, low2 = input1, input2  # read only by "presplit"
     if precision == "presplit":
         (input1, low1), (input2, low2) = _split_tf32(input1), _split_tf32(input2)
-    target = out.contiguous(memory_format=torch.channels_last) if LAYOUT == "nhwc-all" else out
+    # (nhwc-all: a fresh channels-last buffer, not a copy of the empty output)
+    target = torch.empty_like(out, memory_format=torch.channels_last) if LAYOUT == "nhwc-all" else out
 
     def tiles(meta):  # column tiles of one class
         return triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"])
@@ -1106,7 +1124,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
             kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
                 FORWARD_MODE, _correlation_forward_flat_kernel)
             _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
-    return target.contiguous() if target is not out else out
+    return _channels_first(target) if target is not out else out
 
 
 @triton_op(_BACKWARD_OP, mutates_args=())
@@ -1153,7 +1171,8 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
                 grad_output, input1, low1, grad2, scale, channels, height, width, out_h, out_w,
                 *grad_output.stride(), *input1.stride(), *grad2.stride(), PRECISION=precision, **geometry)
     if LAYOUT == "nhwc-all":
-        grad1, grad2 = grad1.contiguous(memory_format=formats[0]), grad2.contiguous(memory_format=formats[1])
+        grad1, grad2 = (_channels_first(g) if f == torch.contiguous_format else g
+                        for g, f in zip((grad1, grad2), formats))
     return grad1, grad2
 
 

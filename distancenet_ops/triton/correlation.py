@@ -226,10 +226,13 @@ COMPILE_THREADS = _compile_threads()
 #       On an H100 at FlowNetC, batch 36, it beat "given" in every case: float32 forward 4.47 vs 5.78 ms, backward
 #       13.9 vs 18.2 ms; bfloat16 forward 2.40 vs 3.05 ms, backward 3.74 vs 7.82 ms (benchmarks/results/).
 #   "given": the tensors as they come.
-#   "nhwc-all": also the output and the gradients written channels-last, then converted to the caller's layout.
-# All three pass the test suite (the interpreter runs it for each); DISTANCENET_OPS_TRITON_LAYOUT picks one, and
+#   "nhwc-all": also the output and the gradients written channels-last, then converted to the caller's layout;
+#   "nhwc-out": the output alone written channels-last, then converted: a band is a diagonal of a forward GEMM's
+#       accumulator, so its NCHW stores are one element a sector, where channels-last puts the band of a pixel in
+#       consecutive channels.
+# All pass the test suite (the interpreter runs it for each); DISTANCENET_OPS_TRITON_LAYOUT picks one, and
 # benchmarks/bench_correlation.py --variants times them side by side.
-LAYOUTS = ("given", "nhwc", "nhwc-all")
+LAYOUTS = ("given", "nhwc", "nhwc-all", "nhwc-out")
 LAYOUT = os.environ.get("DISTANCENET_OPS_TRITON_LAYOUT", "nhwc")
 if LAYOUT not in LAYOUTS:
     raise ValueError(f"DISTANCENET_OPS_TRITON_LAYOUT must be one of {LAYOUTS}, got {LAYOUT!r}")
@@ -277,7 +280,7 @@ FORWARD_MODES = ("tiles", "windows", "rows", "flat", "tma")
 FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "flat")
 if FORWARD_MODE not in FORWARD_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_FORWARD must be one of {FORWARD_MODES}, got {FORWARD_MODE!r}")
-# How an NCHW tensor becomes the channels-last copy the kernels read (layouts "nhwc" and "nhwc-all"):
+# How an NCHW tensor becomes the channels-last copy the kernels read (every layout but "given"):
 #   "tiled" (default): _correlation_channels_last_kernel, one program per 64 x 64 tile of an image's channels x
 #       pixels. On the H200 at FlowNetC, batch 36, it copies a float32 input in ~55 us under ncu (~3.6 TB/s), and
 #       the calls went from 2.942 to 2.676 ms (float32) and 1.488 to 1.223 ms (bfloat16) forward, 7.065 to 6.601
@@ -1006,9 +1009,9 @@ def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
 
 
 def _channels_first(tensor: torch.Tensor) -> torch.Tensor:
-    """The NCHW-contiguous copy of a dense channels-last tensor (layout "nhwc-all"'s outputs and gradients):
-    _correlation_channels_last_kernel with the roles of channels and pixels swapped (channels-last is an NCHW
-    tensor of HW "channels" and C "pixels"), or torch's copy where TRANSPOSE is "aten"."""
+    """The NCHW-contiguous copy of a dense channels-last tensor (the outputs of layouts "nhwc-all" and "nhwc-out",
+    the gradients of "nhwc-all"): _correlation_channels_last_kernel with the roles of channels and pixels swapped
+    (channels-last is an NCHW tensor of HW "channels" and C "pixels"), or torch's copy where TRANSPOSE is "aten"."""
     if TRANSPOSE == "aten" or not tensor.is_contiguous(memory_format=torch.channels_last):
         return tensor.contiguous()
     out = torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device)
@@ -1093,7 +1096,8 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     if precision == "presplit":
         (input1, low1), (input2, low2) = _split_tf32(input1), _split_tf32(input2)
     # (nhwc-all: a fresh channels-last buffer, not a copy of the empty output)
-    target = torch.empty_like(out, memory_format=torch.channels_last) if LAYOUT == "nhwc-all" else out
+    target = (torch.empty_like(out, memory_format=torch.channels_last) if LAYOUT in ("nhwc-all", "nhwc-out")
+              else out)
 
     def tiles(meta):  # column tiles of one class
         return triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"])

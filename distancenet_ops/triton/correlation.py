@@ -220,20 +220,24 @@ def _compile_threads() -> int:
 
 COMPILE_THREADS = _compile_threads()
 # How the kernels see their tensors (the kernels take any strides; this picks what the wrappers hand them):
-#   "nhwc" (default): the inputs and grad_output in channels-last layout, so that each tile column a kernel loads
+#   "nhwc": the inputs and grad_output in channels-last layout, so that each tile column a kernel loads
 #       is one contiguous run of channels (NCHW rows are read at stride s2, wasting half of every sector, and the
 #       backward's band of grad_out gathers one element per channel plane); a conversion is one pass over a tensor.
 #       On an H100 at FlowNetC, batch 36, it beat "given" in every case: float32 forward 4.47 vs 5.78 ms, backward
 #       13.9 vs 18.2 ms; bfloat16 forward 2.40 vs 3.05 ms, backward 3.74 vs 7.82 ms (benchmarks/results/).
 #   "given": the tensors as they come.
-#   "nhwc-all": also the output and the gradients written channels-last, then converted to the caller's layout;
-#   "nhwc-out": the output alone written channels-last, then converted: a band is a diagonal of a forward GEMM's
-#       accumulator, so its NCHW stores are one element a sector, where channels-last puts the band of a pixel in
-#       consecutive channels.
+#   "nhwc-all" (default): also the output and the gradients written channels-last, then converted to the
+#       caller's layout by the tiled transpose (_channels_first). A band is a diagonal of a forward GEMM's
+#       accumulator, so its NCHW stores are one element a 32-byte sector and no lanes of a warp meet; channels-last
+#       puts the band of a pixel in consecutive channels, and the stores coalesce. On the H100 at FlowNetC, batch 36
+#       (correlation_gpu_h100_v61.log, one run), against "nhwc": forward 1.443 vs 1.710 ms float32, 0.687 vs 1.207
+#       bfloat16; backward 5.506 vs 6.087 and 1.477 vs 2.121. (v48, 08e2869, it had lost: it then copied the
+#       empty output into a channels-last buffer and converted with torch's permuted copies.)
+#   "nhwc-out": the output alone written channels-last (the forward as "nhwc-all", the backward as "nhwc").
 # All pass the test suite (the interpreter runs it for each); DISTANCENET_OPS_TRITON_LAYOUT picks one, and
 # benchmarks/bench_correlation.py --variants times them side by side.
 LAYOUTS = ("given", "nhwc", "nhwc-all", "nhwc-out")
-LAYOUT = os.environ.get("DISTANCENET_OPS_TRITON_LAYOUT", "nhwc")
+LAYOUT = os.environ.get("DISTANCENET_OPS_TRITON_LAYOUT", "nhwc-all")
 if LAYOUT not in LAYOUTS:
     raise ValueError(f"DISTANCENET_OPS_TRITON_LAYOUT must be one of {LAYOUTS}, got {LAYOUT!r}")
 # How float32 reaches float32 accuracy on TF32 tensor cores (both three TF32 products per multiply-add):

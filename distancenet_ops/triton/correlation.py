@@ -279,7 +279,9 @@ if F32_MODE not in F32_MODES:
 #       not bound the loop. Without its band stores it takes 0.822 / 0.530 ms against 1.813 / 1.124 with them
 #       (bench_triton_epilogue.py, v60): the per-GEMM epilogue is half of the forward. Hoisting the stores' index
 #       arithmetic out of the loop did not change that (bfloat16 1.133 against 1.124 ms; removed), so what costs is
-#       the stores themselves: one 2- or 4-byte store a band element, each its own 32-byte sector of the output.
+#       the stores themselves: one 2- or 4-byte store a band element, each its own 32-byte sector of the NCHW
+#       output (v61: into a channels-last output the bfloat16 stores cost 4 % of the kernel; hence LAYOUT
+#       "nhwc-all"). Under "nhwc-out" it timed 1.889 / 0.712 ms against the flat kernel's 1.443 / 0.684.
 FORWARD_MODES = ("tiles", "windows", "rows", "flat", "tma")
 FORWARD_MODE = os.environ.get("DISTANCENET_OPS_TRITON_FORWARD", "flat")
 if FORWARD_MODE not in FORWARD_MODES:

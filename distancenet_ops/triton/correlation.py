@@ -431,9 +431,10 @@ def _correlation_forward_tma(
     # _correlation_forward_flat's tiles, GEMMs and loop with its operands copied by the Tensor Memory Accelerator:
     # one copy instruction a tile instead of a cp.async of 16 bytes, with its own 64-bit address, mask and
     # register hazards, for each thread and row (the flat kernel's H100 profile spends ~70 % of its stall samples
-    # on that integer work and 2 % on its own copies). A tile's pixels are every S2-th (f2) or L-th (f1, L =
-    # lcm(stride1, stride2)) row and column of the image, so each input is viewed as (B, H/s, s, W/s, s*C) with
-    # s = S2 or L, where such a tile is one box: (b, row // s, row % s, column // s, (column % s) * C + channel).
+    # on that integer work and 2 % on its own copies; that was not the bound: FORWARD_MODES "tma" has the timings).
+    # A tile's pixels are every S2-th (f2) or L-th (f1, L = lcm(stride1, stride2)) row and column of the image, so
+    # each input is viewed as (B, H/s, s, W/s, s*C) with s = S2 or L, where such a tile is one box:
+    # (b, row // s, row % s, column // s, (column % s) * C + channel).
     # The box's rows and columns outside the image read as zeros (the copy's out-of-bounds fill), which is the
     # op's zero padding; the host takes this kernel only where s divides H and W and BLOCK_K divides C, so that a
     # box never reaches a neighbouring row class or the next column's channels (correlation_triton).

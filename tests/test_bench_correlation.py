@@ -75,7 +75,7 @@ def test_triton_variants_set_layout_and_float32_mode(monkeypatch):
     bench_correlation.use_variant("triton[given+presplit]")
     assert (triton_correlation.LAYOUT, triton_correlation.F32_MODE) == ("given", "presplit")
     bench_correlation.use_variant("triton")
-    assert (triton_correlation.LAYOUT, triton_correlation.F32_MODE) == ("nhwc", "tf32x3")
+    assert (triton_correlation.LAYOUT, triton_correlation.F32_MODE) == ("nhwc-all", "tf32x3")
     bench_correlation.use_variant("triton[aten]")
     assert triton_correlation.TRANSPOSE == "aten"
     bench_correlation.use_variant("triton")

@@ -1004,31 +1004,30 @@ def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
     if (TRANSPOSE == "aten" or tensor.is_contiguous(memory_format=torch.channels_last)
             or not tensor.is_contiguous()):
         return tensor.contiguous(memory_format=torch.channels_last)
-    out = torch.empty_like(tensor, memory_format=torch.channels_last)
-    batch, channels, height, width = tensor.shape
-    pixels = height * width
-    if out.numel() and _launches(tensor):
-        tiles = batch * triton.cdiv(channels, _TRANSPOSE_BLOCK) * triton.cdiv(pixels, _TRANSPOSE_BLOCK)
-        with _device_guard(tensor):
-            wrap_triton(_correlation_channels_last_kernel)[(tiles,)](
-                tensor, out, channels, pixels, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
-    return out
+    _, channels, height, width = tensor.shape
+    return _transpose_images(tensor, torch.empty_like(tensor, memory_format=torch.channels_last), channels,
+                             height * width)
 
 
 def _channels_first(tensor: torch.Tensor) -> torch.Tensor:
     """The NCHW-contiguous copy of a dense channels-last tensor (the outputs of layouts "nhwc-all" and "nhwc-out",
-    the gradients of "nhwc-all"): _correlation_channels_last_kernel with the roles of channels and pixels swapped
-    (channels-last is an NCHW tensor of HW "channels" and C "pixels"), or torch's copy where TRANSPOSE is "aten"."""
+    the gradients of "nhwc-all"): the same transpose with the roles of channels and pixels swapped (channels-last
+    is an NCHW tensor of HW "channels" and C "pixels"), or torch's copy where TRANSPOSE is "aten"."""
     if TRANSPOSE == "aten" or not tensor.is_contiguous(memory_format=torch.channels_last):
         return tensor.contiguous()
-    out = torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device)
-    batch, channels, height, width = tensor.shape
-    pixels = height * width
-    if out.numel() and _launches(tensor):
-        tiles = batch * triton.cdiv(channels, _TRANSPOSE_BLOCK) * triton.cdiv(pixels, _TRANSPOSE_BLOCK)
-        with _device_guard(tensor):
+    _, channels, height, width = tensor.shape
+    return _transpose_images(tensor, torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device),
+                             height * width, channels)
+
+
+def _transpose_images(source: torch.Tensor, out: torch.Tensor, rows: int, columns: int) -> torch.Tensor:
+    """out[b, j, i] = source[b, i, j] for each image's rows x columns matrix, by _correlation_channels_last_kernel
+    (its C and HW); returns out."""
+    if out.numel() and _launches(source):
+        tiles = source.shape[0] * triton.cdiv(rows, _TRANSPOSE_BLOCK) * triton.cdiv(columns, _TRANSPOSE_BLOCK)
+        with _device_guard(source):
             wrap_triton(_correlation_channels_last_kernel)[(tiles,)](
-                tensor, out, pixels, channels, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
+                source, out, rows, columns, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
     return out
 
 

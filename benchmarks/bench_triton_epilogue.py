@@ -45,8 +45,7 @@ def time_epilogue(batch, dtype):
                "nhwc": torch.empty_like(reference, memory_format=torch.channels_last)}
     targets["masked off"] = targets["none"] = targets["stores"]
     store = {"stores": 1, "nhwc": 1, "masked off": 2, "none": 0}
-    grid = (batch * step * triton.cdiv(triton.cdiv(out_h, step), config.kwargs["BLOCK_Y"]),
-            step * triton.cdiv(triton.cdiv(out_w, step), config.kwargs["BLOCK_X"]))
+    grid = triton_correlation.tile_grid(batch, out_h, out_w, step, config.kwargs["BLOCK_Y"], config.kwargs["BLOCK_X"])
     triton_correlation._ensure_allocator()
 
     def launch(variant):

@@ -254,6 +254,14 @@ def test_forward_row_tiles_write_every_output_of_the_formula(monkeypatch, nan_ou
     assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
 
 
+def assert_every_output_is_the_formulas(out, input1, input2, geometry, dtype):
+    """No output left unwritten (the nan_outputs fixture makes it start as NaN), and every one equal to the float64
+    formula's at the dtype's error (16-bit: rounded once to the input dtype, 8 significant bits for bfloat16)."""
+    ref = loop_reference(input1.double(), input2.double(), *geometry)
+    relative = 2e-6 if dtype == torch.float32 else 1e-2
+    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+
+
 def assert_forward_gives_the_formula(monkeypatch, mode, kernel, config, config_name, dtype):
     """FORWARD_MODE `mode` with `kernel` tuned over `config` alone, on several row and column tiles of each class
     (11 output rows, 70 columns) and a partial channel block (C = 40): every output written (the nan_outputs
@@ -264,9 +272,7 @@ def assert_forward_gives_the_formula(monkeypatch, mode, kernel, config, config_n
     input1, input2 = make_inputs((1, 40, 11 * s1, 70), dtype, DEVICE, "channels_last")
     out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
                                       padding=pad, backend="triton")
-    ref = loop_reference(input1.double(), input2.double(), *geometry)
-    relative = 2e-6 if dtype == torch.float32 else 1e-2
-    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+    assert_every_output_is_the_formulas(out, input1, input2, geometry, dtype)
 
 
 @needs_triton_here
@@ -328,9 +334,7 @@ def assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype
     out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
                                       padding=pad, backend="triton")
     assert launched == [(triton_correlation._correlation_forward_tma_kernel, 1)]
-    ref = loop_reference(input1.double(), input2.double(), *geometry)
-    relative = 2e-6 if dtype == torch.float32 else 1e-2
-    assert not out.isnan().any() and (out.double() - ref).abs().max().item() <= relative * ref.abs().max().item()
+    assert_every_output_is_the_formulas(out, input1, input2, geometry, dtype)
 
 
 @needs_triton_here

@@ -1081,6 +1081,13 @@ def _ensure_allocator():
         triton.set_allocator(_scratch)
 
 
+def tile_grid(batch: int, out_h: int, out_w: int, step: int, block_y: int, block_x: int) -> tuple:
+    """The program grid of the tiles forward kernels (flat, rows, tiles, tma): (b, row class, row tile) by
+    (column class, column tile), classes mod step = stride2 / gcd(stride1, stride2)."""
+    row_tiles = triton.cdiv(triton.cdiv(out_h, step), block_y)
+    return (batch * step * row_tiles, step * triton.cdiv(triton.cdiv(out_w, step), block_x))
+
+
 @triton_op(_FORWARD_OP, mutates_args=())
 def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: int, max_displacement: int,
                        stride1: int, stride2: int, padding: int) -> torch.Tensor:
@@ -1108,9 +1115,8 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     def tiles(meta):  # column tiles of one class
         return triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"])
 
-    def grid(meta):  # (b, row class, row tile) by (column class, column tile)
-        row_tiles = triton.cdiv(triton.cdiv(out_h, step), meta["BLOCK_Y"])
-        return (batch * step * row_tiles, step * tiles(meta))
+    def grid(meta):
+        return tile_grid(batch, out_h, out_w, step, meta["BLOCK_Y"], meta["BLOCK_X"])
 
     def window_grid(meta):
         chunks = tiles(meta) + _window_chunks(meta["BLOCK_X"], params.side) - 1
@@ -1118,7 +1124,8 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
 
     if not _launches(input1):
         return out
-    args = (input1, input2, low1, low2, target, 1.0 / (kernel_size ** 2 * channels),
+    scale = 1.0 / (kernel_size ** 2 * channels)
+    args = (input1, input2, low1, low2, target, scale,
             channels, height, width, out_h, out_w, *input1.stride(), *input2.stride(), *target.stride())
     with _device_guard(input1):
         if FORWARD_MODE == "windows" and window_kernel_applies(params):
@@ -1127,7 +1134,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
         elif FORWARD_MODE == "tma" and tma_forward_applies(params, input1, input2, low1, low2):
             if not INTERPRETED:
                 _ensure_allocator()
-            _launch(_correlation_forward_tma_kernel, grid, input1, input2, low1, low2, target, args[5], batch,
+            _launch(_correlation_forward_tma_kernel, grid, input1, input2, low1, low2, target, scale, batch,
                     channels, height, width, out_h, out_w, *target.stride(), G=step, HSTEP=h_step,
                     PRECISION=precision, STORE=1, **geometry)
         else:

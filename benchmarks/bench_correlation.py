@@ -177,6 +177,17 @@ def split_variant(backend):
 CUDA_KNOBS = tuple(knob for knob in KNOBS if knob.startswith("DISTANCENET_OPS_CUDA_"))
 
 
+_triton_settings = None  # the Triton module settings the tuners' picks were made with
+
+
+def forget_tunings(module):
+    """Clear every Triton autotuner's picks in `module`, so that its next call tunes again."""
+    import triton
+    for value in vars(module).values():
+        if isinstance(value, triton.runtime.Autotuner):
+            value.cache.clear()
+
+
 def use_variant(backend):
     """Make the backend's kernels run in its variant (the triton layout) until the next call."""
     name, variant = split_variant(backend)
@@ -198,6 +209,15 @@ def use_variant(backend):
                          f"a float32 mode of {triton_correlation.F32_MODES}, a forward of "
                          f"{triton_correlation.FORWARD_MODES} or a transpose of {triton_correlation.TRANSPOSES}, "
                          f"joined by +)")
+        settings = (triton_correlation.LAYOUT, triton_correlation.F32_MODE, triton_correlation.FORWARD_MODE,
+                    triton_correlation.TRANSPOSE)
+        global _triton_settings
+        if settings != _triton_settings:
+            # The tuners' key holds neither the layout nor the modes (the op runs one set a process), so without
+            # this a variant would run the block shapes tuned for the one before it: in v61 "nhwc-all" ran the
+            # picks of "nhwc", whose NCHW band stores favour other shapes.
+            forget_tunings(triton_correlation)
+            _triton_settings = settings
     if name == "cuda":  # the extension reads these on every call
         for knob in CUDA_KNOBS:
             os.environ.pop(knob, None)

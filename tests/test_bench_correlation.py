@@ -84,6 +84,25 @@ def test_triton_variants_set_layout_and_float32_mode(monkeypatch):
         bench_correlation.use_variant("triton[nchw]")
 
 
+def test_a_new_triton_variant_tunes_again(monkeypatch):
+    """The tuners' key holds no layout: a variant must not run the block shapes picked under the one before it,
+    while the same variant at the next shape keeps its picks (the tuners key on C, D and the geometry only)."""
+    triton_correlation = pytest.importorskip("distancenet_ops.triton.correlation")
+    tuner = triton_correlation._correlation_forward_flat_kernel
+    monkeypatch.setattr(tuner, "cache", {})
+    bench_correlation.use_variant("triton")
+    tuner.cache[("picked",)] = "a config"
+    bench_correlation.use_variant("triton")
+    assert tuner.cache == {("picked",): "a config"}
+    bench_correlation.use_variant("triton[nhwc]")
+    assert tuner.cache == {}
+    tuner.cache[("picked",)] = "a config"
+    bench_correlation.use_variant("cuda")
+    bench_correlation.use_variant("triton[nhwc]")
+    assert tuner.cache == {("picked",): "a config"}
+    bench_correlation.use_variant("triton")
+
+
 def test_batches_take_sizes_and_whole_shapes_in_order():
     args = bench_correlation.parse_args(["--batches", "36,8x256x48x64,9"])
     assert bench_correlation.shapes_for(args) == [(36, 256, 32, 96), (8, 256, 48, 64), (9, 256, 32, 96)]

@@ -294,19 +294,15 @@ def test_every_one_row_tile_candidate_gives_the_formula(monkeypatch, nan_outputs
                                      triton_correlation.FORWARD_CANDIDATES[candidate], "flownetc", dtype)
 
 
-FLAT_CANDIDATES = (triton_correlation.FORWARD_CANDIDATES + triton_correlation.ROW_CANDIDATES
-                   + triton_correlation.FLAT_EXTRA_CANDIDATES)
-
-
 @needs_triton_here
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("config_name", ["flownetc", "k1s2s3", "k3d2s2s1pad0"])
-@pytest.mark.parametrize("candidate", range(len(FLAT_CANDIDATES)))
+@pytest.mark.parametrize("candidate", range(len(triton_correlation.FLAT_CANDIDATES)))
 def test_flat_forward_gives_the_formula(monkeypatch, nan_outputs, candidate, config_name, dtype):
     """FORWARD_MODE "flat" (the default): the flattened loop with each block shape it tunes over, where a GEMM
     ends at the last channel block of its last patch offset (k = 3: nine a GEMM; strides 2 and 3: h = 2, g = 3)."""
     assert_forward_gives_the_formula(monkeypatch, "flat", triton_correlation._correlation_forward_flat_kernel,
-                                     FLAT_CANDIDATES[candidate], config_name, dtype)
+                                     triton_correlation.FLAT_CANDIDATES[candidate], config_name, dtype)
 
 
 # (B, C, H, W) where the TMA forward applies: H and W multiples of stride2 and lcm(stride1, stride2), C two channel

@@ -101,21 +101,6 @@ GPU_ROW_CANDIDATES = [
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 8, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 64}, num_warps=8, num_stages=3),
 ]
-# The flat kernel tunes over both lists above and these deeper pipelines: the H100 profile of its first row tile
-# (70c9501, ncu) showed a latency-bound loop, 0.17 eligible warps a scheduler of 3 resident, most stalls waiting on
-# the tile copies, which more copies in flight can hide (its loop no longer drains between GEMMs, so the stages fill).
-GPU_FLAT_EXTRA_CANDIDATES = [
-    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
-    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=5),
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=5),
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=4),
-    # bfloat16 kept the 32-column tile (H100, 5fad2ad), whose second tile of each 48-column class is half empty:
-    # these pair 16-column tiles (three to a class, none empty) in 64-column window chunks over two and four rows,
-    # the same GEMM shapes (128 x 32, 64 x 64) for a quarter fewer programs
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
-    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 64, "BLOCK_P": 1, "BLOCK_K": 64}, num_warps=4, num_stages=3),
-]
 # (Tried and dropped, H100, 15a9033: once the copies skip window columns beyond the band, row tiles of 16 columns in
 # 64-column chunks with more rows q a GEMM stage fewer bytes than the cuda forward's tile (BLOCK_Y = 4, BLOCK_P = 4:
 # 1296 f2 and 576 f1 pixels an output row, against 2016 and 672), but 4 x 2 and 4 x 4 (four and eight warps) and
@@ -123,7 +108,33 @@ GPU_FLAT_EXTRA_CANDIDATES = [
 # (And on the H100 at 9c60b4e, for the occupancy ncu found, two blocks of four warps an SM (v54): the bfloat16 picks
 # with registers capped at 128 or 160 (maxnreg; spill-free, three or four blocks an SM) and two or three stages, and
 # float32's pick at 168: none reached the three fastest either, so more warps an SM do not speed the loop up.)
-GPU_FLAT_CANDIDATES = GPU_FORWARD_CANDIDATES + GPU_ROW_CANDIDATES + GPU_FLAT_EXTRA_CANDIDATES
+# The flat kernel (the default forward) tunes over its own list. Of the 21 it tuned over until 8c5f386 (the one-row
+# and row tiles above and four deeper pipelines) it keeps the nine that reached the tuner's three fastest in some
+# H100 or H200 run at FlowNetC (v45-v61: batches 36, 9 and 8x256x48x64, both dtypes, NCHW band stores) and the
+# first, the tests' and DISTANCENET_OPS_TRITON_AUTOTUNE=0's, small enough for every architecture and float32 mode;
+# the other eleven never ranked, and each cost a compile per tuning key.
+GPU_FLAT_CANDIDATES = [
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 32, "BLOCK_Y": 1, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 32}, num_warps=4, num_stages=5),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 64, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 64}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=8, num_stages=4),
+    triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 16, "BLOCK_P": 8, "BLOCK_K": 32}, num_warps=4, num_stages=3),
+    # 8-column tiles in one 32-column window chunk, for the channels-last output of LAYOUT "nhwc-all": the share
+    # of useful products is D^2 / (padded QSPAN x padded SPAN), at FlowNetC 441 / (28 x 32) = 49 % over 8 rows and
+    # 441 / (24 x 32) = 57 % over 4, against 441 / (24 x 48) = 38 % for float32's 16 x 4 pick and 441 / (22 x 64)
+    # = 31 % for bfloat16's 32 x 1; and a pixel's band row, 21 consecutive output channels there, is one run of a
+    # warp's lanes in one GEMM, where 16-column chunks split it over two or three GEMMs. (sm_90, Triton 3.6: with
+    # eight warps the float32 128 x 64 ones need no spills, with four they spill.)
+    triton.Config({"BLOCK_X": 8, "BLOCK_Y": 8, "BLOCK_N": 32, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 8, "BLOCK_Y": 8, "BLOCK_N": 32, "BLOCK_P": 4, "BLOCK_K": 32}, num_warps=8, num_stages=4),
+    triton.Config({"BLOCK_X": 8, "BLOCK_Y": 4, "BLOCK_N": 32, "BLOCK_P": 4, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 8, "BLOCK_Y": 8, "BLOCK_N": 32, "BLOCK_P": 2, "BLOCK_K": 64}, num_warps=4, num_stages=4),
+]
 # The TMA forward (FORWARD_MODES "tma"): with one row q a GEMM (BLOCK_P = 1) both operands go from the copies' shared
 # memory to the tensor cores; with BLOCK_P rows stacked along M the f2 box's (BLOCK_P, BLOCK_N) merge is a register
 # reshape in Triton 3.6 (the sm_90 TTGIR), so those candidates read the f2 tile through registers.
@@ -183,13 +194,15 @@ if INTERPRETED:
     BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
     WINDOW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_P": 32, "BLOCK_K": 16})]
     ROW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
-    FLAT_EXTRA_CANDIDATES = []
+    # (the op runs the first; the tests also run the 8-column tile, whose band fits one window chunk)
+    FLAT_CANDIDATES = [ROW_CANDIDATES[0],
+                       triton.Config({"BLOCK_X": 8, "BLOCK_Y": 4, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     TMA_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 32, "BLOCK_P": 1, "BLOCK_K": 16}),
                       triton.Config({"BLOCK_X": 16, "BLOCK_Y": 2, "BLOCK_N": 32, "BLOCK_P": 4, "BLOCK_K": 16})]
 else:
     FORWARD_CANDIDATES, BACKWARD_CANDIDATES = GPU_FORWARD_CANDIDATES, GPU_BACKWARD_CANDIDATES
     WINDOW_CANDIDATES, ROW_CANDIDATES = GPU_WINDOW_CANDIDATES, GPU_ROW_CANDIDATES
-    FLAT_EXTRA_CANDIDATES, TMA_CANDIDATES = GPU_FLAT_EXTRA_CANDIDATES, GPU_TMA_CANDIDATES
+    FLAT_CANDIDATES, TMA_CANDIDATES = GPU_FLAT_CANDIDATES, GPU_TMA_CANDIDATES
 # The autotuner times every candidate on a new key; DISTANCENET_OPS_TRITON_AUTOTUNE=0 keeps the first only, so that
 # test runs on a GPU compile each new configuration once instead of once per candidate (tests/test_correlation_triton
 # runs every candidate on its own).
@@ -200,8 +213,8 @@ _WINDOW_CONFIGS = WINDOW_CANDIDATES if AUTOTUNE else WINDOW_CANDIDATES[:1]
 # "rows" tunes over the one-row tiles and the row tiles together (the interpreter: the row tile alone)
 _ROWS_CONFIGS = (FORWARD_CANDIDATES if AUTOTUNE and not INTERPRETED else []) + (
     ROW_CANDIDATES if AUTOTUNE else ROW_CANDIDATES[:1])
-# "flat" (the default) tunes over those and the deeper pipelines of FLAT_EXTRA_CANDIDATES
-_FLAT_CONFIGS = _ROWS_CONFIGS + (FLAT_EXTRA_CANDIDATES if AUTOTUNE else [])
+# "flat" (the default) tunes over its own list (the interpreter runs its first)
+_FLAT_CONFIGS = FLAT_CANDIDATES if AUTOTUNE and not INTERPRETED else FLAT_CANDIDATES[:1]
 _TMA_CONFIGS = TMA_CANDIDATES if AUTOTUNE else TMA_CANDIDATES[:1]
 # Threads that compile an autotuned kernel's candidates for a new tuning key, all at once before the autotuner
 # times them (it compiles each when it first launches it, one after another: 12 candidates of the row tiles took
@@ -257,7 +270,7 @@ if F32_MODE not in F32_MODES:
 # Which forward kernel takes the calls it applies to:
 #   "flat" (default): _correlation_forward_flat, the tiles kernel's GEMMs with its four loops (groups of rows q,
 #       window chunks, patch offsets, channel blocks) flattened into one, so that the software pipeline does not
-#       drain between GEMMs, tuned over one-row tiles, row tiles and deeper pipelines (_FLAT_CONFIGS). On the H100
+#       drain between GEMMs, tuned over its own block shapes (GPU_FLAT_CANDIDATES, _FLAT_CONFIGS). On the H100
 #       at FlowNetC (run of 70c9501, forward ms, "flat" / "rows" / "tiles"): float32 batch 36 1.785 / 2.004 / 2.657,
 #       batch 9 0.519 / 0.580 / 0.707; bfloat16 batch 36 1.213 / 1.289 / 1.296, batch 9 0.292 / 0.348 / 0.349;
 #   "rows": _correlation_forward_kernel (nested loops) tuned over one-row tiles (FORWARD_CANDIDATES) and row tiles

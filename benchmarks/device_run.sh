@@ -2,8 +2,8 @@
 # One call on the GPU machine: build the extension, build the peer (spatial-correlation-sampler, from a carried
 # sdist in .carry/) alongside, run the correlation tests on the GPU, and time every backend side by side (tests
 # first: a call cut short by its limit has checked correctness before it timed anything).
-# Usage (repo root, on the device): bash benchmarks/device_run.sh [tests] [bench] [epilogue] [overhead] [train] [ddp]
-# [ncu] [ncusrc]
+# Usage (repo root, on the device): bash benchmarks/device_run.sh [f32dot] [tests] [bench] [epilogue] [overhead] [train]
+# [ddp] [ncu] [ncusrc]
 # or, on a machine without a GPU: PREBUILD_PYTHON=<python with the device's torch> bash benchmarks/device_run.sh
 # prebuild, which builds the extension (sm_90a) and the peer into .carry/prebuilt for a call that must not spend
 # its 100-180 s of device time compiling; the device uses them only where they match its tree and its torch.
@@ -101,6 +101,10 @@ if [ -n "$peer" ]; then
 fi
 export PYTHONPATH="$PYTHONPATH:$peer_dir"
 
+if has f32dot; then
+  log "Triton float32-accurate dots, one GEMM tile a program (bench_triton_f32_dot.py)"
+  timeout "${F32DOT_TIMEOUT:-120}" python3 benchmarks/bench_triton_f32_dot.py 2>&1 | tee "$OUT/f32dot.log" | tail -20
+fi
 if has tests; then
   log "tests (GPU cases; CI runs the CPU ones)"
   # one Triton block shape per configuration keeps the compile time of the many test configurations short

@@ -122,16 +122,14 @@ def triton_and_formula(input1, input2, config):
 
 
 @needs_triton_here
-@pytest.mark.parametrize("f32_mode", ["presplit", "split4"])
 @pytest.mark.parametrize("layout", ["given", "nhwc"])
 @pytest.mark.parametrize("config_name", list(GRAD_CONFIGS))
-def test_presplit_float32_matches_the_float64_formula(monkeypatch, config_name, layout, f32_mode):
-    """DISTANCENET_OPS_TRITON_F32=presplit (the inputs split into TF32 high parts and rests before the kernels) and
-    =split4 (input1 as (high, low) pairs, one dot over four products a channel in the flat forward; tf32x3 in the
-    backward): output and both gradients at float32-level error, whatever layout the kernels are handed."""
-    monkeypatch.setattr(triton_correlation, "F32_MODE", f32_mode)
+def test_presplit_float32_matches_the_float64_formula(monkeypatch, config_name, layout):
+    """DISTANCENET_OPS_TRITON_F32=presplit (the inputs split into TF32 high parts and rests before the kernels):
+    output and both gradients at float32-level error, whatever layout the kernels are handed."""
+    monkeypatch.setattr(triton_correlation, "F32_MODE", "presplit")
     monkeypatch.setattr(triton_correlation, "LAYOUT", layout)
-    assert triton_correlation.dot_precision(torch.float32) == f32_mode
+    assert triton_correlation.dot_precision(torch.float32) == "presplit"
     config = GRAD_CONFIGS[config_name]
     input1, input2 = float32_inputs_for(config)
     out, ref, got, want = triton_and_formula(input1, input2, config)
@@ -140,23 +138,6 @@ def test_presplit_float32_matches_the_float64_formula(monkeypatch, config_name, 
     assert (out.double() - ref).abs().max().item() <= 4e-6 * ref.abs().max().item()
     for g, w in zip(got, want):
         assert (g.double() - w).abs().max().item() <= 4e-6 * w.abs().max().item()
-
-
-@pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last], ids=["nchw", "nhwc"])
-def test_tf32_pairs_add_up_and_the_high_part_is_tf32(memory_format):
-    """split4's form of input1: channels 2c and 2c + 1 of a channels-last tensor hold channel c's TF32 high part
-    (rounded to nearest) and float32 rest, from an NCHW or a channels-last input, across partial tiles."""
-    x = (torch.randn(2, 70, 9, 10, device=DEVICE) * torch.logspace(-20, 20, 10, device=DEVICE)).contiguous(
-        memory_format=memory_format)
-    if not RUNS_HERE:
-        pytest.skip("the pairs kernel needs a GPU or TRITON_INTERPRET=1")
-    pairs = triton_correlation._tf32_pairs(x)
-    assert pairs.shape == (2, 140, 9, 10) and pairs.is_contiguous(memory_format=torch.channels_last)
-    high, low = pairs[:, 0::2], pairs[:, 1::2]
-    assert torch.equal(high + low, x)
-    assert torch.equal(high.contiguous().view(torch.int32) & 0x1FFF, torch.zeros(x.shape, dtype=torch.int32,
-                                                                                  device=DEVICE))
-    assert (low.abs() <= x.abs() * 2.0 ** -11).all()
 
 
 def test_split_tf32_parts_add_up_and_the_high_part_is_tf32():

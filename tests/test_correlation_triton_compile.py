@@ -44,13 +44,7 @@ CANDIDATES = {"forward": triton_correlation.GPU_FORWARD_CANDIDATES,
               "grad1": triton_correlation.GPU_BACKWARD_CANDIDATES,
               "grad2": triton_correlation.GPU_BACKWARD_CANDIDATES}
 MODES = {"float32-tf32x3": ("fp32", "tf32x3"), "float32-presplit": ("fp32", "presplit"),
-         "float32-split4": ("fp32", "split4"), "bfloat16": ("bf16", "native")}
-# the kernels that take each mode (split4: the flat forward alone)
-MODE_KERNELS = {"float32-split4": ("flat",)}
-
-
-def modes_for(name):
-    return [mode for mode in MODES if name in MODE_KERNELS.get(mode, (name,))]
+         "bfloat16": ("bf16", "native")}
 
 
 def kernel_arguments(name):
@@ -115,7 +109,7 @@ def lower(source, arch, enable_fp_fusion=True, **options):
 def cases():
     for name, candidates in CANDIDATES.items():
         for index in range(len(candidates)):
-            for mode in modes_for(name):
+            for mode in MODES:
                 yield pytest.param(name, index, mode, id=f"{name}-{index}-{mode}")
 
 
@@ -126,9 +120,9 @@ def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
     compiled = compile_kernel(name, candidates[index], mode, arch)
     assert compiled.asm.get("cubin"), "no cubin"
     # more than the limit is what the autotuner skips at launch on that GPU; every candidate must fit the H100 in the
-    # default modes (presplit's doubled tiles and split4's quadrupled f1 tile may not: the tuner then keeps another),
-    # and the first (the one tests and DISTANCENET_OPS_TRITON_AUTOTUNE=0 use) every architecture in every mode
-    if (arch == 90 and mode not in ("float32-presplit", "float32-split4")) or index == 0:
+    # default modes (presplit's doubled tiles may not: the tuner then keeps another), and the first (the one tests
+    # and DISTANCENET_OPS_TRITON_AUTOTUNE=0 use) every architecture in every mode
+    if (arch == 90 and mode != "float32-presplit") or index == 0:
         assert compiled.metadata.shared <= SHARED_LIMIT[arch]
     # the input tiles go through the software pipeline as asynchronous copies (they did not for 16-bit inputs while
     # C was a runtime unknown); only the backward's band of grad_out may stay a plain gather (its 2-byte elements
@@ -139,7 +133,7 @@ def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
     print(f"{name} {candidates[index]} {mode} sm_{arch}: {compiled.metadata.shared} bytes of shared memory")
 
 
-@pytest.mark.parametrize("mode", modes_for("tma"))
+@pytest.mark.parametrize("mode", list(MODES))
 @pytest.mark.parametrize("index", range(len(triton_correlation.GPU_TMA_CANDIDATES)))
 def test_tma_candidate_compiles_to_tensor_memory_copies(index, mode):
     """Each block shape of the TMA forward compiles for sm_90 within its shared memory, its operand tiles copied
@@ -206,8 +200,7 @@ def sass(compiled):
             for line in listing.splitlines() if line.strip().startswith("/*") and ";" in line]
 
 
-@pytest.mark.parametrize("name,mode", [(name, mode) for name in KERNELS for mode in modes_for(name)]
-                         + [("split", None)])
+@pytest.mark.parametrize("name,mode", [(name, mode) for name in KERNELS for mode in MODES] + [("split", None)])
 def test_fp_fusion_does_not_change_the_machine_code(name, mode):
     # Triton 3.9 warns that its FP-fusion default (on) turns off in 3.10. The kernels have no separate multiply and
     # add that ptxas could contract (the products are tensor-core dots; the TF32 split is integer bit operations and

@@ -261,16 +261,15 @@ if LAYOUT not in LAYOUTS:
 #       operands go straight from memory to the tensor cores; the gathered grad_out band is split in registers.
 #       Slower on the H100 at FlowNetC, batch 36: forward 2.776 vs 2.622 ms, backward 11.57 vs 6.43 ms
 #       (benchmarks/results/correlation_gpu_h100_v43.log), so tf32x3 stays the default.
-#   "split4" (the flat forward only; elsewhere tf32x3): input1 written once as (TF32 high part, float32 rest) pairs,
-#       channels-last (2x its bytes), and each k-step of a GEMM ONE plain TF32 dot over 4 x BLOCK_K: the f2 tile
-#       split in registers and joined to (high, high, low, low) for every channel, times the f1 tile read from the
-#       pairs as (high, low, high, low), the four products of (h + l)(h' + l') (lo x lo included, which 3xTF32
-#       drops) for 4/3 of its tensor work. Why: on sm_90 Triton 3.6 waits for each of tf32x3's three dots before
-#       the next (warp_group_dot_wait pendings = 0 after every one), where a loop of one dot keeps its wgmmas in
-#       flight (benchmarks/bench_triton_f32_dot.py times the two side by side).
+# (Tried and removed, H100 at f1defec, correlation_gpu_h100_v62.log: "split4", input1 written once as (high, rest)
+# pairs and each k-step of the flat forward ONE TF32 dot over 4 x BLOCK_K, the f2 tile split in registers and joined
+# to (h, h, l, l) against the pairs read as (h', l', h', l'). On sm_90 Triton 3.6 waits for each of tf32x3's three
+# dots before the next (warp_group_dot_wait pendings = 0 after every one), and a loop of one dot keeps its wgmmas in
+# flight, but the joined register operand costs more than the waits: batch 36 forward 2.040 against tf32x3's 1.181
+# ms, and in benchmarks/bench_triton_f32_dot.py's tile GEMMs 1.13 against 0.55 ms.)
 # (The precision is in the autotune key: presplit stages twice the bytes per tile, so a block shape tuned for tf32x3
 # may not even fit its shared memory, and plain tf32 is limited elsewhere than tf32x3; each precision tunes its own.)
-F32_MODES = ("tf32x3", "presplit", "split4")
+F32_MODES = ("tf32x3", "presplit")
 F32_MODE = os.environ.get("DISTANCENET_OPS_TRITON_F32", "tf32x3")
 if F32_MODE not in F32_MODES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_F32 must be one of {F32_MODES}, got {F32_MODE!r}")
@@ -423,14 +422,10 @@ def _correlation_forward_flat(
         pixels1, ok1, pixels2, ok2 = _gemm_operands(y, y0, first_x, i, pixel_ok, q, m, j, ii, H, W,
                                                     s1h, s1w, s2h, s2w, S1, S2, DISP, PAD, R, G, QSPAN, SPAN)
         c_ok = (c0 + kk) < C
+        a_offsets = f1_offset + c0.to(tl.int64) * s1c + pixels1[None, :] + a_channels
         b_offsets = f2_offset + c0.to(tl.int64) * s2c + pixels2[:, None] + b_channels
-        if PRECISION == "split4":  # f1 holds (high, low) pairs: channel c's at 2c and 2c + 1
-            acc = _split4_step(f1_ptr, f2_ptr, f1_offset + pixels1, ok1, b_offsets, c_ok[None, :] & ok2[:, None],
-                               acc, c0, C, s1c, BLOCK_K)
-        else:
-            a_offsets = f1_offset + c0.to(tl.int64) * s1c + pixels1[None, :] + a_channels
-            acc = _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, c_ok[:, None] & ok1[None, :],
-                             b_offsets, c_ok[None, :] & ok2[:, None], acc, PRECISION)
+        acc = _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, c_ok[:, None] & ok1[None, :],
+                         b_offsets, c_ok[None, :] & ok2[:, None], acc, PRECISION)
         if (t % k_steps == k_steps - 1) & (patch == PATCH - 1):  # the GEMM's last block: its band is done
             _store_band(out_base, acc, q[:, None] - HSTEP * k[None, :], m[:, None] - HSTEP * i[None, :],
                         (y.to(tl.int64) * soh + x * sow)[None, :], pixel_ok[None, :], scale, D, soc)
@@ -657,25 +652,6 @@ def _gemm_step(f1_ptr, f2_ptr, f1lo_ptr, f2lo_ptr, a_offsets, a_mask, b_offsets,
 
 
 @triton.jit
-def _split4_step(pairs_ptr, f2_ptr, pixels1, ok1, b_offsets, b_mask, acc, c0, C, s1c, BLOCK_K: tl.constexpr):
-    """acc + (f2 window block) @ (f1 tile block) for one channel block of float32 "split4": one TF32 dot over
-    k' = 4k + s. The f2 block is split in registers into its TF32 high part h and rest l, joined as (h, h, l, l);
-    the f1 block comes from input1's (high, low) pairs as (h', l', h', l') (pair element s % 2): the four products
-    of (h + l)(h' + l')."""
-    k4 = tl.arange(0, 4 * BLOCK_K)
-    channel = c0 + k4 // 4
-    a4 = tl.load(pairs_ptr + pixels1[None, :] + ((2 * channel + k4 % 2) * s1c)[:, None],
-                 mask=(channel < C)[:, None] & ok1[None, :], other=0.0)
-    bt = tl.load(f2_ptr + b_offsets, mask=b_mask, other=0.0)
-    high = _tf32_high(bt)
-    pair = tl.join(high, bt - high)
-    # (tl.join's new axis is the last: join(pair, pair)[m, k, j, i] = pair[m, k, j], so k' = 4k + 2j + i holds
-    # h, h, l, l)
-    bt4 = tl.reshape(tl.join(pair, pair), (bt.shape[0], 4 * BLOCK_K))
-    return tl.dot(bt4, a4, acc, input_precision="tf32")
-
-
-@triton.jit
 def _patch_rows(y, j, p_idx, p_ok, H, S1: tl.constexpr, S2: tl.constexpr, DISP: tl.constexpr, PAD: tl.constexpr,
                 R: tl.constexpr):
     """(f1 row, inside the image, f2 rows, inside the image) of patch row j for output row y and the
@@ -748,27 +724,6 @@ def _correlation_channels_last_kernel(x_ptr, y_ptr, C, HW, BLOCK_C: tl.constexpr
     ok = (c < C)[:, None] & (p < HW)[None, :]
     tile = tl.load(x_ptr + image + c[:, None].to(tl.int64) * HW + p[None, :], mask=ok)
     tl.store(y_ptr + image + p[None, :].to(tl.int64) * C + c[:, None], tile, mask=ok)
-
-
-@triton.jit
-def _correlation_tf32_pairs_kernel(x_ptr, y_ptr, C, HW, sxb, sxc, sxp, BLOCK_C: tl.constexpr,
-                                   BLOCK_P: tl.constexpr):
-    """y[b, p, 2c + j] = (TF32 high part, float32 rest)[j] of x[b, c, p] (H and W flattened to p, with stride sxp:
-    an NCHW-contiguous or a channels-last x): float32 "split4"'s pairs of input1, channels-last, in one pass over
-    x (the tiled transpose's programs; loads along p for NCHW, stores along c)."""
-    pid = tl.program_id(0)
-    p_tiles = tl.cdiv(HW, BLOCK_P)
-    c_tiles = tl.cdiv(C, BLOCK_C)
-    p = (pid % p_tiles) * BLOCK_P + tl.arange(0, BLOCK_P)
-    c = (pid // p_tiles % c_tiles) * BLOCK_C + tl.arange(0, BLOCK_C)
-    image = (pid // p_tiles // c_tiles).to(tl.int64)
-    ok = (c < C)[:, None] & (p < HW)[None, :]
-    x = tl.load(x_ptr + image * sxb + c[:, None].to(tl.int64) * sxc + p[None, :].to(tl.int64) * sxp, mask=ok)
-    high = _tf32_high(x)
-    pairs = tl.join(high, x - high)
-    j = tl.arange(0, 2)
-    offsets = (image * 2 * C * HW + p[None, :].to(tl.int64) * 2 * C + 2 * c[:, None])[:, :, None] + j[None, None, :]
-    tl.store(y_ptr + offsets, pairs, mask=ok[:, :, None])
 
 
 @triton.jit
@@ -971,7 +926,7 @@ def dot_precision(dtype: torch.dtype) -> str:
         return "native"
     if torch.get_float32_matmul_precision() != "highest":
         return "tf32"
-    return F32_MODE
+    return "presplit" if F32_MODE == "presplit" else "tf32x3"
 
 
 _SPLIT_BLOCK = 1024
@@ -986,25 +941,6 @@ def _split_tf32(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             wrap_triton(_split_kernel)[(triton.cdiv(tensor.numel(), _SPLIT_BLOCK),)](
                 tensor, high, low, tensor.numel(), BLOCK=_SPLIT_BLOCK)
     return high, low
-
-
-def _tf32_pairs(tensor: torch.Tensor) -> torch.Tensor:
-    """float32 "split4"'s form of input1: a channels-last tensor of 2C channels holding each channel's (TF32 high
-    part, float32 rest) pair at channels 2c and 2c + 1 (_correlation_tf32_pairs_kernel)."""
-    if not (tensor.is_contiguous() or tensor.is_contiguous(memory_format=torch.channels_last)):
-        tensor = tensor.contiguous(memory_format=torch.channels_last)
-    batch, channels, height, width = tensor.shape
-    pairs = torch.empty((batch, 2 * channels, height, width), dtype=tensor.dtype, device=tensor.device,
-                        memory_format=torch.channels_last)
-    if pairs.numel() and _launches(tensor):
-        # (a 1-channel or 1x1 tensor is both contiguous and channels-last: the strides say which it is read as)
-        pixel_stride = tensor.stride(3)
-        tiles = batch * triton.cdiv(height * width, _TRANSPOSE_BLOCK) * triton.cdiv(channels, _TRANSPOSE_BLOCK)
-        with _device_guard(tensor):
-            wrap_triton(_correlation_tf32_pairs_kernel)[(tiles,)](
-                tensor, pairs, channels, height * width, tensor.stride(0), tensor.stride(1), pixel_stride,
-                BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
-    return pairs
 
 
 def _check_supported(input1: torch.Tensor, input2: torch.Tensor) -> None:
@@ -1186,12 +1122,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
         return out  # no launch with an empty grid
     geometry, step, h_step = _geometry(params)
     precision = dot_precision(input1.dtype)
-    if precision == "split4" and FORWARD_MODE != "flat":
-        precision = "tf32x3"  # (split4 is the flat kernel's alone)
-    if precision == "split4":
-        input1 = _tf32_pairs(input1)  # (both layouts' strides are the kernels' arguments)
-        input2 = _channels_last(input2) if LAYOUT != "given" else input2
-    elif LAYOUT != "given":
+    if LAYOUT != "given":
         input1, input2 = _channels_last(input1), _channels_last(input2)
     low1, low2 = input1, input2  # read only by "presplit"
     if precision == "presplit":
@@ -1255,8 +1186,6 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
         grad_output, input1, input2 = (_channels_last(t) for t in (grad_output, input1, input2))
     scale = 1.0 / (kernel_size ** 2 * channels)
     precision = dot_precision(input1.dtype)
-    if precision == "split4":
-        precision = "tf32x3"  # (split4 is the flat forward's alone)
     low1, low2 = input1, input2  # read only by "presplit"
     if precision == "presplit":
         # Split again rather than keep the forward's parts: at FlowNetC's batch 36 the parts of both inputs are

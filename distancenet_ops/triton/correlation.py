@@ -948,7 +948,7 @@ def _split_tf32(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     high, low = torch.empty_like(tensor), torch.empty_like(tensor)
     if tensor.numel() and _launches(tensor):
         with _device_guard(tensor):
-            wrap_triton(_split_kernel)[(triton.cdiv(tensor.numel(), _SPLIT_BLOCK),)](
+            wrap_triton(_split_kernel)[(_ceil_div(tensor.numel(), _SPLIT_BLOCK),)](
                 tensor, high, low, tensor.numel(), BLOCK=_SPLIT_BLOCK)
     return high, low
 
@@ -983,6 +983,12 @@ def _launches(tensor: torch.Tensor) -> bool:
     interpreted kernel through unwrapped, and it would read the fake tensors' memory. On a GPU wrap_triton records
     the launch for fake tensors instead, so there it always launches."""
     return not (INTERPRETED and torch._subclasses.fake_tensor.is_fake(tensor))
+
+
+def _ceil_div(a, b):
+    """ceil(a / b) for the launchers' grids: triton.cdiv is a ConstexprFunction, 4-6 us a call from Python (Triton
+    3.6 and 3.9), and a FlowNetC forward and backward in layout "nhwc-all" compute 26."""
+    return (a + b - 1) // b
 
 
 _compiled_keys = set()
@@ -1053,7 +1059,7 @@ def _transpose_images(source: torch.Tensor, out: torch.Tensor, rows: int, column
     """out[b, j, i] = source[b, i, j] for each image's rows x columns matrix, by _correlation_channels_last_kernel
     (its C and HW); returns out."""
     if out.numel() and _launches(source):
-        tiles = source.shape[0] * triton.cdiv(rows, _TRANSPOSE_BLOCK) * triton.cdiv(columns, _TRANSPOSE_BLOCK)
+        tiles = source.shape[0] * _ceil_div(rows, _TRANSPOSE_BLOCK) * _ceil_div(columns, _TRANSPOSE_BLOCK)
         with _device_guard(source):
             wrap_triton(_correlation_channels_last_kernel)[(tiles,)](
                 source, out, rows, columns, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
@@ -1113,8 +1119,8 @@ def _ensure_allocator():
 def tile_grid(batch: int, out_h: int, out_w: int, step: int, block_y: int, block_x: int) -> tuple:
     """The program grid of the tiles forward kernels (flat, rows, tiles, tma): (b, row class, row tile) by
     (column class, column tile), classes mod step = stride2 / gcd(stride1, stride2)."""
-    row_tiles = triton.cdiv(triton.cdiv(out_h, step), block_y)
-    return (batch * step * row_tiles, step * triton.cdiv(triton.cdiv(out_w, step), block_x))
+    row_tiles = _ceil_div(_ceil_div(out_h, step), block_y)
+    return (batch * step * row_tiles, step * _ceil_div(_ceil_div(out_w, step), block_x))
 
 
 @triton_op(_FORWARD_OP, mutates_args=())
@@ -1142,14 +1148,14 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
               else out)
 
     def tiles(meta):  # column tiles of one class
-        return triton.cdiv(triton.cdiv(out_w, step), meta["BLOCK_X"])
+        return _ceil_div(_ceil_div(out_w, step), meta["BLOCK_X"])
 
     def grid(meta):
         return tile_grid(batch, out_h, out_w, step, meta["BLOCK_Y"], meta["BLOCK_X"])
 
     def window_grid(meta):
         chunks = tiles(meta) + _window_chunks(meta["BLOCK_X"], params.side) - 1
-        return (batch * out_h, step * chunks, triton.cdiv(params.side, meta["BLOCK_P"]))
+        return (batch * out_h, step * chunks, _ceil_div(params.side, meta["BLOCK_P"]))
 
     if not _launches(input1):
         return out
@@ -1204,8 +1210,8 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
         (input1, low1), (input2, low2) = _split_tf32(input1), _split_tf32(input2)
 
     def grid(meta):
-        return (batch * height, stride2 * triton.cdiv(triton.cdiv(width, stride2), meta["BLOCK_X"]),
-                triton.cdiv(channels, meta["BLOCK_C"]))
+        return (batch * height, stride2 * _ceil_div(_ceil_div(width, stride2), meta["BLOCK_X"]),
+                _ceil_div(channels, meta["BLOCK_C"]))
 
     if not _launches(input1):
         return grad1, grad2

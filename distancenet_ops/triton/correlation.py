@@ -999,12 +999,13 @@ def _launch(kernel, grid, *args, **meta):
     COMPILE_THREADS threads where this is a tuning key it has not seen (where the eager op launches it: under
     tracing wrap_triton only records the launch)."""
     if (COMPILE_THREADS > 1 and not INTERPRETED and isinstance(kernel, triton.runtime.Autotuner)
-            and len(kernel.configs) > 1 and not torch.compiler.is_compiling()
-            and not any(isinstance(a, torch.Tensor) and torch._subclasses.fake_tensor.is_fake(a) for a in args)):
+            and len(kernel.configs) > 1 and not torch.compiler.is_compiling()):
         named = dict(zip(kernel.arg_names, args), **meta)
         key = (kernel.base_fn.__name__, id(kernel), *(named.get(name) for name in kernel.keys),
                *(str(a.dtype) for a in args if isinstance(a, torch.Tensor)))
-        if key not in _compiled_keys:
+        # (the key first: is_fake takes ~10 us a tensor, and a call with a known key needs none of it)
+        if key not in _compiled_keys and not any(
+                isinstance(a, torch.Tensor) and torch._subclasses.fake_tensor.is_fake(a) for a in args):
             _compiled_keys.add(key)
             compile_candidates(kernel, grid, args, meta)
     wrap_triton(kernel)[grid](*args, **meta)

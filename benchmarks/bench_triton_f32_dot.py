@@ -26,6 +26,8 @@ import torch
 import triton
 import triton.language as tl
 
+from distancenet_ops.triton.correlation import _tf32_high  # the kernels' own split, rounded to nearest
+
 VARIANTS = ("tf32x3", "presplit", "split4", "tf32", "bf16")
 # (BLOCK_M, BLOCK_N, BLOCK_K, warps): the float32 and bfloat16 forward picks' GEMM shapes; each runs with three
 # stages where its shared memory fits, else two (split4's 4 x BLOCK_K rows of B)
@@ -34,13 +36,6 @@ CONFIGS = {
     "128x64k32": (128, 64, 32, 8),
     "128x32k64": (128, 32, 64, 4),
 }
-
-
-@triton.jit
-def _tf32_high(x):
-    """x rounded to TF32 (as the correlation kernels' split)."""
-    bits = x.to(tl.uint32, bitcast=True)
-    return ((bits + 0x1000) & 0xFFFFE000).to(tl.float32, bitcast=True)
 
 
 @triton.jit

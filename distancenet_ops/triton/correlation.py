@@ -169,6 +169,14 @@ GPU_BACKWARD_CANDIDATES = [
     # faster with twice the warps on the same staged rows (H100, v50)
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 128}, num_warps=8, num_stages=3),
     triton.Config({"BLOCK_X": 16, "BLOCK_N": 16, "BLOCK_P": 4, "BLOCK_C": 256}, num_warps=8, num_stages=2),
+    # 8-column tiles in one 32-column window chunk: a column's band of D = 21 window columns is 66 % of the chunk
+    # (33 % for 32-column tiles in 64-column chunks, 44 % for 16 in 16), and a GEMM 8 columns wide is below
+    # Triton's wgmma (sm_90, Triton 3.6 lowers it to mma.sync), whose three tf32x3 dots wait for each other
+    # (benchmarks/device_cuda_notes.md v3.18); 85-171 registers in float32, no spills
+    triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 2, "BLOCK_C": 128}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 2, "BLOCK_C": 256}, num_warps=8, num_stages=2),
+    triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 1, "BLOCK_C": 128}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
 ]
 # (Tried and dropped, H200, 888c7d5: 64- and 32-column tiles, which split the other input's tile once for 64 or 32
 # columns of products in float32 instead of 16 and read 84 window columns for 64; none reached the three fastest of
@@ -191,7 +199,9 @@ GPU_WINDOW_CANDIDATES = [
 # tests).
 if INTERPRETED:
     FORWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 1, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
-    BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
+    # (the op runs the first; the tests also run the 8-column tile, whose band fits one window chunk)
+    BACKWARD_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16}),
+                           triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_C": 16})]
     WINDOW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_P": 32, "BLOCK_K": 16})]
     ROW_CANDIDATES = [triton.Config({"BLOCK_X": 16, "BLOCK_Y": 4, "BLOCK_N": 32, "BLOCK_P": 32, "BLOCK_K": 16})]
     # (the op runs the first; the tests also run the 8-column tile, whose band fits one window chunk)
@@ -208,7 +218,7 @@ else:
 # runs every candidate on its own).
 AUTOTUNE = os.environ.get("DISTANCENET_OPS_TRITON_AUTOTUNE", "1") != "0"
 _FORWARD_CONFIGS = FORWARD_CANDIDATES if AUTOTUNE else FORWARD_CANDIDATES[:1]
-_BACKWARD_CONFIGS = BACKWARD_CANDIDATES if AUTOTUNE else BACKWARD_CANDIDATES[:1]
+_BACKWARD_CONFIGS = BACKWARD_CANDIDATES if AUTOTUNE and not INTERPRETED else BACKWARD_CANDIDATES[:1]
 _WINDOW_CONFIGS = WINDOW_CANDIDATES if AUTOTUNE else WINDOW_CANDIDATES[:1]
 # "rows" tunes over the one-row tiles and the row tiles together (the interpreter: the row tile alone)
 _ROWS_CONFIGS = (FORWARD_CANDIDATES if AUTOTUNE and not INTERPRETED else []) + (

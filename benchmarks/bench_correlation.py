@@ -89,6 +89,10 @@ def parse_args(argv=None):
                         help="comma-separated, of " + ", ".join(PASSES) + " (default: all three on cuda; forward "
                         "and forward+backward on cpu, where backward alone is not timed). A forward-only run "
                         "checks and times a forward change without compiling the Triton backward's candidates")
+    parser.add_argument("--graph", action="store_true",
+                        help="on cuda, also time each pass as a CUDA graph of one call per input pair, replayed "
+                        "(rows with pass PASS@graph): the GPU's time for a call without the host's Python and "
+                        "launches, which the eager rows include wherever the host falls behind the GPU")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -105,6 +109,8 @@ def parse_args(argv=None):
         if args.device == "cpu" and "backward" in named:
             parser.error("--passes: backward alone is timed on cuda only (on the CPU it is forward+backward)")
         args.passes = named
+    if args.graph and args.device != "cuda":
+        parser.error("--graph times CUDA graphs: it needs --device cuda")
     return args
 
 
@@ -403,7 +409,8 @@ def rotating_inputs(shape, dtype, device, requires_grad):
     return pairs
 
 
-def time_pass(forward, pass_name, pairs, device, repeats, warmup):
+def _pass_function(forward, pass_name, pairs):
+    """A function doing one call of the pass on the next input pair (cycling through them)."""
     state = {"i": 0}
 
     def next_pair():
@@ -429,6 +436,11 @@ def time_pass(forward, pass_name, pairs, device, repeats, warmup):
         def fn():
             i = state["i"] = (state["i"] + 1) % len(pairs)
             torch.autograd.grad(outs[i], pairs[i], grads[i], retain_graph=True)
+    return fn
+
+
+def time_pass(forward, pass_name, pairs, device, repeats, warmup):
+    fn = _pass_function(forward, pass_name, pairs)
     if device == "cpu" or pass_name != "forward":
         return median_time(fn, device, repeats, warmup)
     try:
@@ -436,6 +448,34 @@ def time_pass(forward, pass_name, pairs, device, repeats, warmup):
     except ImportError:
         return median_time(fn, device, repeats, warmup)
     return do_bench(fn, warmup=25, rep=max(100, repeats), return_mode="median") / 1e3
+
+
+def time_pass_graph(forward, pass_name, pairs, repeats):
+    """Median seconds a call when one call per input pair is captured in a CUDA graph and the graph replayed, with
+    L2 flushed before every replay as do_bench does: the kernels' own time, with none of the host's. A backend
+    whose calls cannot be captured (the peer launches on the legacy default stream) raises here."""
+    fn = _pass_function(forward, pass_name, pairs)
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):  # warm-up away from the capturing stream, as torch.cuda.graph asks
+        for _ in range(len(pairs)):
+            fn()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        for _ in range(len(pairs)):
+            fn()
+    flush = torch.empty(256 * 2 ** 20, dtype=torch.int8, device="cuda")
+    events = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(repeats)]
+    graph.replay()
+    for start, end in events:
+        flush.zero_()
+        start.record()
+        graph.replay()
+        end.record()
+    torch.cuda.synchronize()
+    del graph
+    return statistics.median(start.elapsed_time(end) for start, end in events) / 1e3 / len(pairs)
 
 
 # ---- verification ---------------------------------------------------------------------------------------------
@@ -545,6 +585,23 @@ def print_table(rows):
         print("  ".join(str(r[h]).ljust(w) for h, w in zip(header, widths)))
 
 
+def measurement_row(common, backend, timed_pass, pass_name, shape, dtype, seconds, ceiling, torch_ms):
+    """The CSV row of one timing (timed_pass: pass_name, or pass_name@graph), remembering the baselines' times in
+    torch_ms so that later rows of the same timed pass, shape and dtype carry their speedups over them."""
+    flops, nbytes = work(shape, dtype, pass_name)
+    floor = arithmetic_seconds(backend, dtype, shape, pass_name, ceiling)
+    if "bandwidth" in ceiling:
+        floor = max(floor, nbytes / ceiling["bandwidth"])
+    key = (timed_pass, shape, dtype)
+    if backend in ("torch", PEER):
+        torch_ms[(backend,) + key] = seconds
+    return dict(common, backend=backend, **{"pass": timed_pass}, shape="x".join(map(str, shape)),
+                dtype=str(dtype).replace("torch.", ""), median_ms=f"{seconds * 1e3:.3f}",
+                gflops_achieved=f"{flops / seconds / 1e9:.1f}", floor_ms=f"{floor * 1e3:.3f}",
+                fraction_of_floor=f"{floor / seconds:.3f}", speedup_vs_torch=ratio(torch_ms, ("torch",) + key, seconds),
+                speedup_vs_peer=ratio(torch_ms, (PEER,) + key, seconds))
+
+
 def main(argv=None):
     args = parse_args(argv)
     device = args.device
@@ -578,22 +635,19 @@ def main(argv=None):
                     print(f"  MISMATCH: {mismatch}", flush=True)
                     continue
                 for pass_name in passes:
-                    seconds = time_pass(forward, pass_name, pairs, device, repeats, warmup)
-                    flops, nbytes = work(shape, dtype, pass_name)
-                    floor = arithmetic_seconds(backend, dtype, shape, pass_name, ceiling)
-                    if "bandwidth" in ceiling:
-                        floor = max(floor, nbytes / ceiling["bandwidth"])
-                    key = (pass_name, shape, dtype)
-                    if backend in ("torch", PEER):
-                        torch_ms[(backend,) + key] = seconds
-                    rows.append(dict(common, backend=backend, **{"pass": pass_name},
-                                     shape="x".join(map(str, shape)), dtype=str(dtype).replace("torch.", ""),
-                                     median_ms=f"{seconds * 1e3:.3f}", gflops_achieved=f"{flops / seconds / 1e9:.1f}",
-                                     floor_ms=f"{floor * 1e3:.3f}", fraction_of_floor=f"{floor / seconds:.3f}",
-                                     speedup_vs_torch=ratio(torch_ms, ("torch",) + key, seconds),
-                                     speedup_vs_peer=ratio(torch_ms, (PEER,) + key, seconds)))
-                    print(f"  {backend:>28} {pass_name:<17} {rows[-1]['shape']:<14} {rows[-1]['dtype']:<9}"
-                          f" {rows[-1]['median_ms']:>9} ms", flush=True)
+                    timings = [(pass_name, time_pass(forward, pass_name, pairs, device, repeats, warmup))]
+                    if args.graph:
+                        try:
+                            timings.append((f"{pass_name}@graph",
+                                            time_pass_graph(forward, pass_name, pairs, repeats)))
+                        except Exception as error:  # noqa: BLE001 (report it, keep the eager row)
+                            print(f"  {backend} {pass_name}: no CUDA graph ({type(error).__name__}: "
+                                  f"{str(error).splitlines()[0] if str(error) else ''})", flush=True)
+                    for timed_pass, seconds in timings:
+                        rows.append(measurement_row(common, backend, timed_pass, pass_name, shape, dtype, seconds,
+                                                    ceiling, torch_ms))
+                        print(f"  {backend:>28} {timed_pass:<23} {rows[-1]['shape']:<14} {rows[-1]['dtype']:<9}"
+                              f" {rows[-1]['median_ms']:>9} ms", flush=True)
                 if split_variant(backend)[0] == "triton":
                     report_autotune()
                 if args.csv and len(rows) > written:

@@ -149,6 +149,28 @@ def test_passes_refuse_what_cannot_be_timed(bad):
         bench_correlation.parse_args(["--device", "cpu", "--passes", bad])
 
 
+def test_graph_timing_needs_cuda():
+    with pytest.raises(SystemExit):
+        bench_correlation.parse_args(["--device", "cpu", "--graph"])
+
+
+@pytest.mark.skipif(not bench_correlation.torch.cuda.is_available(), reason="CUDA graphs need a GPU")
+def test_graph_rows_beside_the_eager_ones(tmp_path, capsys):
+    """--graph adds a PASS@graph row for every eager one, with the same work and its own baseline: the CUDA graph
+    of the torch backend gives the speedups of the others' graph rows."""
+    results = tmp_path / "correlation.csv"
+    bench_correlation.main(["--device", "cuda", "--batches", "2x16x8x12", "--dtypes", "float32", "--repeats", "5",
+                            "--backends", "torch,cuda", "--graph", "--csv", str(results)])
+    with results.open(newline="") as handle:
+        rows = {(row["backend"], row["pass"]): row for row in csv.DictReader(handle)}
+    for backend in ("torch", "cuda"):
+        for pass_name in bench_correlation.PASSES:
+            eager, graphed = rows[(backend, pass_name)], rows[(backend, f"{pass_name}@graph")]
+            assert float(graphed["median_ms"]) > 0 and graphed["floor_ms"] == eager["floor_ms"]
+            assert graphed["speedup_vs_torch"]
+    assert "no CUDA graph" not in capsys.readouterr().out
+
+
 def _row(**values):
     return {name: values.get(name, "") for name in bench_correlation.COLUMNS}
 

@@ -92,7 +92,7 @@ def parse_args(argv=None):
     parser.add_argument("--graph", action="store_true",
                         help="on cuda, also time each pass as a CUDA graph of one call per input pair, replayed "
                         "(rows with pass PASS@graph): the GPU's time for a call without the host's Python and "
-                        "launches, which the eager rows include wherever the host falls behind the GPU")
+                        "launches, which the eager rows include wherever the host falls behind the GPU; not for the peer)")
     parser.add_argument("--quick", action="store_true", help="the first shape only, few repetitions (a smoke test)")
     parser.add_argument("--csv", default=str(DEFAULT_CSV), help="CSV to append to ('' to write none)")
     args = parser.parse_args(argv)
@@ -636,7 +636,8 @@ def main(argv=None):
                     continue
                 for pass_name in passes:
                     timings = [(pass_name, time_pass(forward, pass_name, pairs, device, repeats, warmup))]
-                    if args.graph:
+                    # (not the peer: its kernels launch on the legacy default stream, which no capture records)
+                    if args.graph and backend != PEER:
                         try:
                             timings.append((f"{pass_name}@graph",
                                             time_pass_graph(forward, pass_name, pairs, repeats)))

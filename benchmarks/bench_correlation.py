@@ -453,18 +453,26 @@ def time_pass(forward, pass_name, pairs, device, repeats, warmup):
 def time_pass_graph(forward, pass_name, pairs, repeats):
     """Median seconds a call when one call per input pair is captured in a CUDA graph and the graph replayed, with
     L2 flushed before every replay as do_bench does: the kernels' own time, with none of the host's. A backend
-    whose calls cannot be captured (the peer launches on the legacy default stream) raises here."""
-    fn = _pass_function(forward, pass_name, pairs)
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):  # warm-up away from the capturing stream, as torch.cuda.graph asks
-        for _ in range(len(pairs)):
-            fn()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        for _ in range(len(pairs)):
-            fn()
+    whose calls cannot be captured raises here, and the caller's stream is current again whatever happens."""
+    caller = torch.cuda.current_stream()
+    capture = torch.cuda.Stream()
+    capture.wait_stream(caller)
+    try:
+        # Everything on the capture stream, the backward pass's forward outputs too: autograd runs a backward op on
+        # its forward op's stream, and a launch on any other stream during the capture invalidates it.
+        with torch.cuda.stream(capture):
+            fn = _pass_function(forward, pass_name, pairs)
+            for _ in range(len(pairs)):  # warm-up on a side stream, as torch.cuda.graph asks
+                fn()
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, stream=capture):
+            for _ in range(len(pairs)):
+                fn()
+    finally:
+        # torch.cuda.graph leaves its stream current where the capture fails; the peer, timed later, launches on
+        # the legacy default stream, which does not wait for a non-blocking one: it would read unfinished inputs
+        torch.cuda.set_stream(caller)
+        caller.wait_stream(capture)
     flush = torch.empty(256 * 2 ** 20, dtype=torch.int8, device="cuda")
     events = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(repeats)]
     graph.replay()

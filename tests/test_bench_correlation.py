@@ -171,6 +171,25 @@ def test_graph_rows_beside_the_eager_ones(tmp_path, capsys):
     assert "no CUDA graph" not in capsys.readouterr().out
 
 
+@pytest.mark.skipif(not bench_correlation.torch.cuda.is_available(), reason="CUDA graphs need a GPU")
+def test_a_failed_capture_leaves_the_callers_stream_current():
+    """A pass that cannot be captured raises, and the caller's stream is current again: torch.cuda.graph leaves its
+    own stream current when the capture fails, and the peer, timed next on the legacy default stream, would then
+    read inputs that stream never waited for."""
+    torch = bench_correlation.torch
+    pairs = [tuple(torch.randn(1, 2, 4, 4, device="cuda", requires_grad=True) for _ in range(2))]
+
+    def forward(a, b):
+        if torch.cuda.is_current_stream_capturing():
+            torch.cuda.synchronize()  # not allowed while capturing
+        return a * b
+
+    caller = torch.cuda.current_stream()
+    with pytest.raises(Exception):
+        bench_correlation.time_pass_graph(forward, "forward", pairs, repeats=2)
+    assert torch.cuda.current_stream() == caller
+
+
 def _row(**values):
     return {name: values.get(name, "") for name in bench_correlation.COLUMNS}
 

@@ -142,7 +142,9 @@ def _extension_modules():
     extra_compile_args = {"cxx": cxx_flags}
     if with_cuda:
         # No --use_fast_math: it flushes float32 subnormals to zero, and float32 in must give float32-accurate out.
-        extra_compile_args["nvcc"] = ["-O3", std, "-lineinfo", "--expt-relaxed-constexpr"]
+        # --threads 0: nvcc compiles the architectures of TORCH_CUDA_ARCH_LIST in parallel, one thread a CPU (the
+        # kernels are one .cu file, which ninja alone would compile one architecture after another)
+        extra_compile_args["nvcc"] = ["-O3", std, "-lineinfo", "--expt-relaxed-constexpr", "--threads", "0"]
     library_include_dirs = list(include_dirs)  # CUDAExtension appends torch's and the toolkit's to include_dirs
     ext = extension_class("distancenet_ops._C", sources, define_macros=define_macros, include_dirs=include_dirs,
                           extra_compile_args=extra_compile_args, extra_link_args=extra_link)

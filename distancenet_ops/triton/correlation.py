@@ -177,6 +177,12 @@ GPU_BACKWARD_CANDIDATES = [
     triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 2, "BLOCK_C": 256}, num_warps=8, num_stages=2),
     triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 1, "BLOCK_C": 128}, num_warps=4, num_stages=4),
     triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 2, "BLOCK_C": 64}, num_warps=4, num_stages=3),
+    # around the float32 pick of the first GPU run of these (8 x 32 x 1 x 128, four warps, four stages: 1.52 ms for
+    # grad1 at FlowNetC batch 36 on an H200, against 2.30 for the best wider tile on an H100 before): half and twice
+    # the channels, and eight warps on it (71 registers instead of 103)
+    triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 1, "BLOCK_C": 64}, num_warps=4, num_stages=4),
+    triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 1, "BLOCK_C": 256}, num_warps=8, num_stages=3),
+    triton.Config({"BLOCK_X": 8, "BLOCK_N": 32, "BLOCK_P": 1, "BLOCK_C": 128}, num_warps=8, num_stages=4),
 ]
 # (Tried and dropped, H200, 888c7d5: 64- and 32-column tiles, which split the other input's tile once for 64 or 32
 # columns of products in float32 instead of 16 and read 84 window columns for 64; none reached the three fastest of

@@ -172,7 +172,7 @@ def test_graph_rows_beside_the_eager_ones(tmp_path, capsys):
 
 
 @pytest.mark.skipif(not bench_correlation.torch.cuda.is_available(), reason="CUDA graphs need a GPU")
-def test_a_failed_capture_leaves_the_callers_stream_current():
+def test_a_failed_graph_capture_leaves_the_callers_stream_current():
     """A pass that cannot be captured raises, and the caller's stream is current again: torch.cuda.graph leaves its
     own stream current when the capture fails, and the peer, timed next on the legacy default stream, would then
     read inputs that stream never waited for."""

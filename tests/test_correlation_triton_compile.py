@@ -1,7 +1,8 @@
 """Every block shape the Triton autotuner may pick compiles for the GPUs it targets, without a GPU: each kernel of
 distancenet_ops/triton/correlation.py, each autotune candidate and each dot precision (float32 as tf32x3 and as
-presplit, bfloat16 native) is lowered to a cubin for sm_90 and sm_80 with the specialisation the JIT gives
-FlowNetC's channels-last tensors at batch 36, and its shared memory must fit the architecture's per-block limit.
+presplit, bfloat16 native) is lowered to a cubin for sm_90 (for sm_80: every candidate of the default kernels and
+modes, the first of the others) with the specialisation the JIT gives FlowNetC's channels-last tensors at batch 36,
+and its shared memory must fit the architecture's per-block limit.
 presplit's split kernel must compile to 16-byte loads and stores. FP fusion on or off (Triton 3.10 turns its default
 off) must give the same machine code.
 
@@ -106,15 +107,24 @@ def lower(source, arch, enable_fp_fusion=True, **options):
                           options=dict(options, enable_fp_fusion=enable_fp_fusion))
 
 
+# the kernels and float32 mode the op runs unless told otherwise (FORWARD_MODE "flat", F32_MODE "tf32x3")
+DEFAULT_KERNELS = ("flat", "grad1", "grad2")
+DEFAULT_MODES = ("float32-tf32x3", "bfloat16")
+
+
 def cases():
-    for name, candidates in CANDIDATES.items():
-        for index in range(len(candidates)):
-            for mode in MODES:
-                yield pytest.param(name, index, mode, id=f"{name}-{index}-{mode}")
+    """Every candidate of every kernel in every mode for sm_90; for sm_80, every candidate where the op runs by
+    default and the first (what DISTANCENET_OPS_TRITON_AUTOTUNE=0 runs) of the opt-in kernels and modes: an opt-in
+    lowering for sm_80 is then checked once, not once a block shape, which keeps CI's cold-cache compiles down."""
+    for arch in (90, 80):
+        for name, candidates in CANDIDATES.items():
+            for index in range(len(candidates)):
+                for mode in MODES:
+                    if arch == 90 or index == 0 or (name in DEFAULT_KERNELS and mode in DEFAULT_MODES):
+                        yield pytest.param(name, index, mode, arch, id=f"{name}-{index}-{mode}-{arch}")
 
 
-@pytest.mark.parametrize("arch", [90, 80])
-@pytest.mark.parametrize("name,index,mode", list(cases()))
+@pytest.mark.parametrize("name,index,mode,arch", list(cases()))
 def test_candidate_compiles_within_shared_memory(name, index, mode, arch):
     candidates = CANDIDATES[name]
     compiled = compile_kernel(name, candidates[index], mode, arch)

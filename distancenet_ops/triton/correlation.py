@@ -942,7 +942,7 @@ def dot_precision(dtype: torch.dtype) -> str:
         return "native"
     if torch.get_float32_matmul_precision() != "highest":
         return "tf32"
-    return "presplit" if F32_MODE == "presplit" else "tf32x3"
+    return F32_MODE  # (one of F32_MODES: "tf32x3" or "presplit")
 
 
 _SPLIT_BLOCK = 1024

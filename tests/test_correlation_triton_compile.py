@@ -178,11 +178,11 @@ def test_channels_last_copy_compiles_to_16_byte_accesses_through_shared_memory(a
     # the NCHW -> channels-last copy of FlowNetC's inputs (C = 256, 32 x 96 pixels) is bandwidth-bound: loads along
     # pixels and stores along channels 16 bytes at a time, the transpose between them in shared memory
     kernel = triton_correlation._correlation_channels_last_kernel
-    signature = {"x_ptr": f"*{element}", "y_ptr": f"*{element}", "C": "i32", "HW": "i32", "BLOCK_C": "constexpr",
-                 "BLOCK_P": "constexpr"}
-    attrs = {(index,): [["tt.divisibility", 16]] for index in range(4)}  # aligned pointers; 256 and 3072
+    signature = {"x_ptr": f"*{element}", "y_ptr": f"*{element}", "x2_ptr": f"*{element}", "y2_ptr": f"*{element}",
+                 "C": "i32", "HW": "i32", "BLOCK_C": "constexpr", "BLOCK_P": "constexpr"}
+    attrs = {(index,): [["tt.divisibility", 16]] for index in range(6)}  # aligned pointers; 256 and 3072
     block = triton_correlation._TRANSPOSE_BLOCK
-    compiled = lower(ASTSource(kernel, signature, {(4,): block, (5,): block}, attrs), arch, num_warps=4)
+    compiled = lower(ASTSource(kernel, signature, {(6,): block, (7,): block}, attrs), arch, num_warps=4)
     ptx = compiled.asm["ptx"]
     assert "ld.global.v4" in ptx and "st.global.v4" in ptx
     assert compiled.metadata.shared > 0

@@ -725,13 +725,18 @@ def _store_band(out_base, acc, p_idx, band, pixel, pixel_ok, scale, D: tl.conste
 
 
 @triton.jit
-def _correlation_channels_last_kernel(x_ptr, y_ptr, C, HW, BLOCK_C: tl.constexpr, BLOCK_P: tl.constexpr):
-    """y[b, p, c] = x[b, c, p] for an NCHW-contiguous x and its channels-last copy y (H and W flattened to p): a
-    BLOCK_C x BLOCK_P tile of one image per program, which Triton moves through shared memory so that the loads
-    run along p and the stores along c, both coalesced. Programs are (b, channel tile, pixel tile) flattened onto
-    axis 0, which has no 65535 limit. (The name carries "_correlation" so that device_run.sh's ncu filter sees
-    it.)"""
+def _correlation_channels_last_kernel(x_ptr, y_ptr, x2_ptr, y2_ptr, C, HW, BLOCK_C: tl.constexpr,
+                                      BLOCK_P: tl.constexpr):
+    """y[b, p, c] = x[b, c, p] for an NCHW-contiguous x and its channels-last copy y (H and W flattened to p), and
+    the same for x2 and y2 where the grid's axis 1 is 2: both inputs (or both gradients) of the op in one launch,
+    since at small shapes each launch's host time outweighs its GPU time. A BLOCK_C x BLOCK_P tile of one image
+    per program, which Triton moves through shared memory so that the loads run along p and the stores along c,
+    both coalesced. Programs are (b, channel tile, pixel tile) flattened onto axis 0, which has no 65535 limit.
+    (The name carries "_correlation" so that device_run.sh's ncu filter sees it.)"""
     pid = tl.program_id(0)
+    if tl.program_id(1) == 1:
+        x_ptr = x2_ptr
+        y_ptr = y2_ptr
     p_tiles = tl.cdiv(HW, BLOCK_P)
     c_tiles = tl.cdiv(C, BLOCK_C)
     p = (pid % p_tiles) * BLOCK_P + tl.arange(0, BLOCK_P)
@@ -950,7 +955,7 @@ _SPLIT_BLOCK = 1024
 
 def _split_tf32(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(TF32 high part, float32 rest) of a float32 tensor, both channels-last: the operands of "presplit"."""
-    tensor = _channels_last(tensor)
+    tensor, = _channels_last(tensor)
     high, low = torch.empty_like(tensor), torch.empty_like(tensor)
     if tensor.numel() and _launches(tensor):
         with _device_guard(tensor):
@@ -1040,37 +1045,69 @@ def _is_channels_last(tensor: torch.Tensor) -> bool:
 _TRANSPOSE_BLOCK = 64
 
 
-def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
-    """The tensor in channels-last layout: itself where it already is, _correlation_channels_last_kernel's copy
-    of an NCHW-contiguous one (TRANSPOSE "tiled"), torch's copy otherwise."""
-    if (TRANSPOSE == "aten" or tensor.is_contiguous(memory_format=torch.channels_last)
-            or not tensor.is_contiguous()):
-        return tensor.contiguous(memory_format=torch.channels_last)
-    _, channels, height, width = tensor.shape
-    return _transpose_images(tensor, torch.empty_like(tensor, memory_format=torch.channels_last), channels,
-                             height * width)
+def _channels_last(*tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The tensors in channels-last layout: each itself where it already is, torch's copy where it is neither
+    channels-last nor NCHW-contiguous, and _correlation_channels_last_kernel's copy of the NCHW-contiguous ones
+    (TRANSPOSE "tiled"): one launch for two of the same shape and dtype, such as the op's inputs."""
+    copies = list(tensors)
+    pending = []
+    for i, tensor in enumerate(tensors):
+        if (TRANSPOSE == "aten" or tensor.is_contiguous(memory_format=torch.channels_last)
+                or not tensor.is_contiguous()):
+            copies[i] = tensor.contiguous(memory_format=torch.channels_last)
+        else:
+            copies[i] = torch.empty_like(tensor, memory_format=torch.channels_last)
+            pending.append(i)
+    for group in _same_kind_pairs(tensors, pending):
+        _, channels, height, width = tensors[group[0]].shape
+        _transpose_images([tensors[i] for i in group], [copies[i] for i in group], channels, height * width)
+    return tuple(copies)
 
 
-def _channels_first(tensor: torch.Tensor) -> torch.Tensor:
-    """The NCHW-contiguous copy of a dense channels-last tensor (the outputs of layouts "nhwc-all" and "nhwc-out",
+def _channels_first(*tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """NCHW-contiguous copies of dense channels-last tensors (the outputs of layouts "nhwc-all" and "nhwc-out",
     the gradients of "nhwc-all"): the same transpose with the roles of channels and pixels swapped (channels-last
-    is an NCHW tensor of HW "channels" and C "pixels"), or torch's copy where TRANSPOSE is "aten"."""
-    if TRANSPOSE == "aten" or not tensor.is_contiguous(memory_format=torch.channels_last):
-        return tensor.contiguous()
-    _, channels, height, width = tensor.shape
-    return _transpose_images(tensor, torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device),
-                             height * width, channels)
+    is an NCHW tensor of HW "channels" and C "pixels"), two of a kind in one launch; torch's copy where TRANSPOSE
+    is "aten" or a tensor is not channels-last."""
+    copies = list(tensors)
+    pending = []
+    for i, tensor in enumerate(tensors):
+        if TRANSPOSE == "aten" or not tensor.is_contiguous(memory_format=torch.channels_last):
+            copies[i] = tensor.contiguous()
+        else:
+            copies[i] = torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device)
+            pending.append(i)
+    for group in _same_kind_pairs(tensors, pending):
+        _, channels, height, width = tensors[group[0]].shape
+        _transpose_images([tensors[i] for i in group], [copies[i] for i in group], height * width, channels)
+    return tuple(copies)
 
 
-def _transpose_images(source: torch.Tensor, out: torch.Tensor, rows: int, columns: int) -> torch.Tensor:
-    """out[b, j, i] = source[b, i, j] for each image's rows x columns matrix, by _correlation_channels_last_kernel
-    (its C and HW); returns out."""
-    if out.numel() and _launches(source):
+def _same_kind_pairs(tensors, indices):
+    """`indices` grouped into launches of _correlation_channels_last_kernel: pairs of tensors of one shape, dtype
+    and device (the kernel's sizes and pointer types are shared), singles otherwise."""
+    groups = []
+    for i in indices:
+        t = tensors[i]
+        partner = next((g for g in groups if len(g) == 1 and tensors[g[0]].shape == t.shape
+                        and tensors[g[0]].dtype == t.dtype and tensors[g[0]].device == t.device), None)
+        if partner is None:
+            groups.append([i])
+        else:
+            partner.append(i)
+    return groups
+
+
+def _transpose_images(sources, outs, rows: int, columns: int) -> None:
+    """outs[k][b, j, i] = sources[k][b, i, j] for each image's rows x columns matrix, for one or two same-shaped
+    sources in one launch of _correlation_channels_last_kernel (its C and HW)."""
+    source = sources[0]
+    if outs[0].numel() and _launches(source):
         tiles = source.shape[0] * _ceil_div(rows, _TRANSPOSE_BLOCK) * _ceil_div(columns, _TRANSPOSE_BLOCK)
         with _device_guard(source):
-            wrap_triton(_correlation_channels_last_kernel)[(tiles,)](
-                source, out, rows, columns, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
-    return out
+            wrap_triton(_correlation_channels_last_kernel)[(tiles, len(sources))](
+                source, outs[0], sources[-1], outs[-1], rows, columns, BLOCK_C=_TRANSPOSE_BLOCK,
+                BLOCK_P=_TRANSPOSE_BLOCK)
 
 
 def _geometry(params: CorrelationParams):
@@ -1146,7 +1183,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     geometry, step, h_step = _geometry(params)
     precision = dot_precision(input1.dtype)
     if LAYOUT != "given":
-        input1, input2 = _channels_last(input1), _channels_last(input2)
+        input1, input2 = _channels_last(input1, input2)
     low1, low2 = input1, input2  # read only by "presplit"
     if precision == "presplit":
         (input1, low1), (input2, low2) = _split_tf32(input1), _split_tf32(input2)
@@ -1183,7 +1220,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
             kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
                 FORWARD_MODE, _correlation_forward_flat_kernel)
             _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
-    return _channels_first(target) if target is not out else out
+    return _channels_first(target)[0] if target is not out else out
 
 
 @triton_op(_BACKWARD_OP, mutates_args=())
@@ -1206,7 +1243,7 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
         return grad1, grad2
     geometry, _, _ = _geometry(params)
     if LAYOUT != "given":
-        grad_output, input1, input2 = (_channels_last(t) for t in (grad_output, input1, input2))
+        grad_output, input1, input2 = _channels_last(grad_output, input1, input2)
     scale = 1.0 / (kernel_size ** 2 * channels)
     precision = dot_precision(input1.dtype)
     low1, low2 = input1, input2  # read only by "presplit"
@@ -1230,8 +1267,9 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
                 grad_output, input1, low1, grad2, scale, channels, height, width, out_h, out_w,
                 *grad_output.stride(), *input1.stride(), *grad2.stride(), PRECISION=precision, **geometry)
     if LAYOUT == "nhwc-all":
-        grad1, grad2 = (_channels_first(g) if f == torch.contiguous_format else g
-                        for g, f in zip((grad1, grad2), formats))
+        nchw = [f == torch.contiguous_format for f in formats]
+        copies = iter(_channels_first(*(g for g, first in zip((grad1, grad2), nchw) if first)))
+        grad1, grad2 = (next(copies) if first else g for g, first in zip((grad1, grad2), nchw))
     return grad1, grad2
 
 

@@ -8,7 +8,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 SOURCES := setup.py $(wildcard csrc/*.cpp csrc/cpu/*.cpp csrc/cuda/*.cu csrc/cuda/*.cuh)
 
-.PHONY: all env build test test-fast demo bench info clean cuda-check cuda-check-run device-prebuild peer-sdist
+.PHONY: all env build test demo bench info clean cuda-check cuda-check-run device-prebuild peer-sdist
 
 all: build
 
@@ -32,10 +32,15 @@ info: build
 
 # Most tests, and the Triton interpreter, run on one core: a pytest worker per core (-n auto) halves each suite on a
 # 2-core machine (the CPU suite: 7 min 2 s serial, 3 min 6 s with -n auto).
+# A worker per core leaves no core spare, and libgomp's threads spin for a while before they sleep at a barrier: a
+# test whose OpenMP threads wait for one descheduled by the other worker's threads then runs up to ~90x slower (a
+# 0.4 s test took 36 s, the CPU suite 4 min 34 s against 2 min 2 s with passive waits, on the 2-core AMD EPYC).
+TEST_ENV := OMP_WAIT_POLICY=PASSIVE
 test: build
 	$(BIN)/python -m distancenet_ops.info
-	$(BIN)/python -m pytest -q -n auto tests
-	TRITON_INTERPRET=1 $(BIN)/python -m pytest -q -n auto tests/test_correlation.py tests/test_correlation_triton.py -k triton
+	$(TEST_ENV) $(BIN)/python -m pytest -q -n auto tests
+	$(TEST_ENV) TRITON_INTERPRET=1 $(BIN)/python -m pytest -q -n auto tests/test_correlation.py \
+		tests/test_correlation_triton.py -k triton
 	$(MAKE) cuda-check
 
 # The CUDA build where no GPU runs it: a second environment with a CUDA build of torch (CUDA_TORCH_SPEC, its CUDA
@@ -72,7 +77,7 @@ cuda-check-run: $(CUDA_VENV)/.env-ready $(VENV)/.env-ready
 		$(CURDIR)/$(CUDA_VENV)/bin/python setup.py -q build_ext --inplace
 	cd $(CUDA_TREE) && EXPECT_CUDA_BUILD="$(CUDA_CHECK_ARCHS)" CXX17_TORCH_INCLUDE="$$($(CURDIR)/$(BIN)/python -c \
 		'import torch.utils.cpp_extension as c; print(c.include_paths()[0])')" \
-		$(CURDIR)/$(CUDA_VENV)/bin/python -m pytest -q -n auto \
+		$(TEST_ENV) $(CURDIR)/$(CUDA_VENV)/bin/python -m pytest -q -n auto \
 		tests/test_cuda_build.py tests/test_info.py tests/test_correlation_cpu.py tests/test_correlation.py
 
 # The extension and the peer built here for the device machine (its Python and torch, sm_90a) into .carry/prebuilt,

@@ -188,6 +188,33 @@ def test_channels_last_copy_compiles_to_16_byte_accesses_through_shared_memory(a
     assert compiled.metadata.shared > 0
 
 
+def test_torch_compile_sees_both_destinations_of_the_pair_copy_as_written(monkeypatch):
+    # The copy kernel picks its second source and destination by the grid's axis 1 (one launch for both inputs).
+    # Under torch.compile, Inductor finds the tensors a user kernel writes by walking its TTIR back from each store;
+    # had it missed y2 behind the branch, functionalization would treat the second copy's buffer as untouched.
+    import torch
+    from torch._higher_order_ops import triton_kernel_wrap
+    from triton.runtime.driver import driver
+
+    class Hopper:  # the target Inductor asks the active driver for; no GPU needed to make TTIR
+        def get_current_target(self):
+            return GPUTarget("cuda", 90, 32)
+
+        def get_current_device(self):
+            return 0
+
+    monkeypatch.setattr(driver, "_active", Hopper())  # (reset_active would look for a GPU driver)
+    tensors = {name: torch.empty(2, 16, 4, 4) for name in ("x_ptr", "y_ptr", "x2_ptr", "y2_ptr")}
+    arguments = dict(tensors, C=16, HW=16, BLOCK_C=64, BLOCK_P=64)
+    kernel = triton_correlation._correlation_channels_last_kernel
+    if hasattr(triton_kernel_wrap, "identify_accessed_tensors"):  # torch 2.13 and later
+        writes = {access.name for access in triton_kernel_wrap.identify_accessed_tensors(
+            kernel, arguments, {}).read_writes.writes}
+    else:
+        writes = set(triton_kernel_wrap.identify_mutated_tensors(kernel, arguments, {}))
+    assert writes == {"y_ptr", "y2_ptr"}
+
+
 def split_kernel_source():
     kernel = triton_correlation._split_kernel  # a plain JIT function (the correlation kernels are autotuned)
     signature = {"x_ptr": "*fp32", "high_ptr": "*fp32", "low_ptr": "*fp32", "n": "i32", "BLOCK": "constexpr"}

@@ -529,3 +529,37 @@ def test_autotune_key_and_specialisation_exclude_image_size(kernel):
     if not names:
         pytest.skip("this triton version does not expose do_not_specialize")
     assert {"H", "W", "Ho", "Wo"} <= names
+
+
+@needs_triton_here
+def test_nhwc_all_launches_three_kernels_forward_and_five_backward(monkeypatch):
+    """Layout nhwc-all on NCHW float32 inputs: the forward copies both inputs in one launch, runs its kernel and
+    copies the output back (3 launches); the backward copies grad_output, then both inputs in one launch, runs the
+    two gradient kernels and copies both gradients back in one (5). At small shapes each launch's host time is
+    more than its GPU time (notes v3.20), so a launch more is a regression."""
+    monkeypatch.setattr(triton_correlation, "LAYOUT", "nhwc-all")
+    monkeypatch.setattr(triton_correlation, "TRANSPOSE", "tiled")
+    monkeypatch.setattr(triton_correlation, "F32_MODE", "tf32x3")  # (presplit would add the split's launches)
+    launched = []
+    wrap = triton_correlation.wrap_triton
+
+    def counting(kernel):
+        function = kernel
+        while hasattr(function, "fn"):
+            function = function.fn
+        launched.append(getattr(function, "__name__", repr(function)))
+        return wrap(kernel)
+
+    monkeypatch.setattr(triton_correlation, "wrap_triton", counting)
+    input1, input2 = make_inputs((1, 8, 6, 7), torch.float32, DEVICE, requires_grad=True)
+    with torch.no_grad():
+        torch.ops.distancenet_ops.correlation_triton(input1, input2, 1, 2, 1, 1, 2)
+    assert launched == ["_correlation_channels_last_kernel", "_correlation_forward_flat",
+                        "_correlation_channels_last_kernel"]
+    grad_output = torch.ones(1, 25, 6, 7, device=DEVICE)
+    launched.clear()
+    torch.ops.distancenet_ops.correlation_triton_backward(grad_output, input1.detach(), input2.detach(),
+                                                          1, 2, 1, 1, 2)
+    assert launched == ["_correlation_channels_last_kernel", "_correlation_channels_last_kernel",
+                        "_correlation_grad1_kernel", "_correlation_grad2_kernel",
+                        "_correlation_channels_last_kernel"]

@@ -162,14 +162,14 @@ def test_channels_last_copy_is_torchs(monkeypatch, shape, dtype):
         pytest.skip("the copy kernel needs a GPU or TRITON_INTERPRET=1")
     monkeypatch.setattr(triton_correlation, "TRANSPOSE", "tiled")
     x = torch.randn(shape, device=DEVICE).to(dtype)
-    copy, = triton_correlation._channels_last(x)
+    copy = triton_correlation._channels_last(x)
     assert copy.is_contiguous(memory_format=torch.channels_last) and copy.shape == x.shape
     assert torch.equal(_bits(copy), _bits(x.contiguous(memory_format=torch.channels_last)))
     already = x.contiguous(memory_format=torch.channels_last)
-    assert triton_correlation._channels_last(already)[0] is already
+    assert triton_correlation._channels_last(already) is already
     sliced = x[:, :, :, 1:]
-    assert torch.equal(triton_correlation._channels_last(sliced)[0], sliced)
-    back, = triton_correlation._channels_first(copy)
+    assert torch.equal(triton_correlation._channels_last(sliced), sliced)
+    back = triton_correlation._channels_first(copy)
     assert back.is_contiguous() and torch.equal(_bits(back), _bits(x))
 
 
@@ -178,36 +178,32 @@ def _bits(tensor):
     return tensor.view(torch.int32 if tensor.dtype == torch.float32 else torch.int16)
 
 
-@pytest.mark.parametrize("partner", ["same_kind", "other_shape", "other_dtype", "already_channels_last"])
-def test_channels_last_of_several_tensors_copies_each(monkeypatch, partner):
-    """Two NCHW tensors of one shape and dtype share a launch of the copy kernel (its grid's axis 1); any other
-    mix is copied one by one (or left as it is), every copy still torch's bit for bit, in both directions."""
+@pytest.mark.parametrize("second_layout", ["nchw", "channels_last", "sliced"])
+def test_pair_copy_of_the_inputs_shares_a_launch(monkeypatch, second_layout):
+    """Two NCHW tensors of one shape and dtype (the op's inputs, or its gradients on the way back) share one launch
+    of the copy kernel (its grid's axis 1); where one of them needs no tiled copy, each is copied on its own (or
+    left as it is). Every copy is torch's bit for bit, in both directions."""
     if not RUNS_HERE:
         pytest.skip("the copy kernel needs a GPU or TRITON_INTERPRET=1")
     monkeypatch.setattr(triton_correlation, "TRANSPOSE", "tiled")
     launches = []
-    kernel = triton_correlation._transpose_images
+    transpose = triton_correlation._transpose_images
     monkeypatch.setattr(triton_correlation, "_transpose_images",
-                        lambda sources, *rest: launches.append(len(sources)) or kernel(sources, *rest))
+                        lambda sources, *rest: launches.append(len(sources)) or transpose(sources, *rest))
     first = torch.randn(2, 70, 5, 9, device=DEVICE)
-    second = {"same_kind": lambda: torch.randn(2, 70, 5, 9, device=DEVICE),
-              "other_shape": lambda: torch.randn(2, 9, 5, 9, device=DEVICE),
-              "other_dtype": lambda: torch.randn(2, 70, 5, 9, device=DEVICE).to(torch.bfloat16),
-              "already_channels_last": lambda: torch.randn(2, 70, 5, 9, device=DEVICE).contiguous(
-                  memory_format=torch.channels_last)}[partner]()
-    third = torch.randn(1, 3, 4, 4, device=DEVICE)
-    copies = triton_correlation._channels_last(first, second, third)
-    expected = {"same_kind": [2, 1], "other_shape": [1, 1, 1], "other_dtype": [1, 1, 1],
-                "already_channels_last": [1, 1]}[partner]
-    assert launches == expected
-    for source, copy in zip((first, second, third), copies):
+    second = {"nchw": lambda t: t,
+              "channels_last": lambda t: t.contiguous(memory_format=torch.channels_last),
+              "sliced": lambda t: torch.cat([t, t], 3)[..., ::2]}[second_layout](torch.randn(2, 70, 5, 9,
+                                                                                              device=DEVICE))
+    copies = triton_correlation._pair_copy(first, second, to_channels_last=True)
+    assert launches == ([2] if second_layout == "nchw" else [1])
+    for source, copy in zip((first, second), copies):
         assert copy.is_contiguous(memory_format=torch.channels_last)
         assert torch.equal(_bits(copy), _bits(source.contiguous(memory_format=torch.channels_last)))
     launches.clear()
-    backs = triton_correlation._channels_first(*copies)
-    # (back from channels-last, the already channels-last partner is one of a kind with the first)
-    assert launches == ([2, 1] if partner in ("same_kind", "already_channels_last") else [1, 1, 1])
-    for source, back in zip((first, second, third), backs):
+    backs = triton_correlation._pair_copy(*copies, to_channels_last=False)
+    assert launches == [2]  # both copies are dense channels-last now
+    for source, back in zip((first, second), backs):
         assert back.is_contiguous() and torch.equal(_bits(back), _bits(source.contiguous()))
 
 

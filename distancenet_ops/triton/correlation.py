@@ -955,7 +955,7 @@ _SPLIT_BLOCK = 1024
 
 def _split_tf32(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(TF32 high part, float32 rest) of a float32 tensor, both channels-last: the operands of "presplit"."""
-    tensor, = _channels_last(tensor)
+    tensor = _channels_last(tensor)
     high, low = torch.empty_like(tensor), torch.empty_like(tensor)
     if tensor.numel() and _launches(tensor):
         with _device_guard(tensor):
@@ -1045,57 +1045,56 @@ def _is_channels_last(tensor: torch.Tensor) -> bool:
 _TRANSPOSE_BLOCK = 64
 
 
-def _channels_last(*tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The tensors in channels-last layout: each itself where it already is, torch's copy where it is neither
-    channels-last nor NCHW-contiguous, and _correlation_channels_last_kernel's copy of the NCHW-contiguous ones
-    (TRANSPOSE "tiled"): one launch for two of the same shape and dtype, such as the op's inputs."""
-    copies = list(tensors)
-    pending = []
-    for i, tensor in enumerate(tensors):
-        if (TRANSPOSE == "aten" or tensor.is_contiguous(memory_format=torch.channels_last)
-                or not tensor.is_contiguous()):
-            copies[i] = tensor.contiguous(memory_format=torch.channels_last)
-        else:
-            copies[i] = torch.empty_like(tensor, memory_format=torch.channels_last)
-            pending.append(i)
-    for group in _same_kind_pairs(tensors, pending):
-        _, channels, height, width = tensors[group[0]].shape
-        _transpose_images([tensors[i] for i in group], [copies[i] for i in group], channels, height * width)
-    return tuple(copies)
+def _needs_tiled_copy(tensor: torch.Tensor, to_channels_last: bool) -> bool:
+    """Whether _correlation_channels_last_kernel makes the copy (TRANSPOSE "tiled"): from an NCHW-contiguous tensor
+    to channels-last, or from a dense channels-last one back; anything else is torch's to copy (or needs none)."""
+    if TRANSPOSE == "aten":
+        return False
+    if to_channels_last:
+        return tensor.is_contiguous() and not tensor.is_contiguous(memory_format=torch.channels_last)
+    return tensor.is_contiguous(memory_format=torch.channels_last) and not tensor.is_contiguous()
 
 
-def _channels_first(*tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """NCHW-contiguous copies of dense channels-last tensors (the outputs of layouts "nhwc-all" and "nhwc-out",
+def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
+    """The tensor in channels-last layout: itself where it already is, _correlation_channels_last_kernel's copy
+    of an NCHW-contiguous one (TRANSPOSE "tiled"), torch's copy otherwise."""
+    if not _needs_tiled_copy(tensor, True):
+        return tensor.contiguous(memory_format=torch.channels_last)
+    _, channels, height, width = tensor.shape
+    out = torch.empty_like(tensor, memory_format=torch.channels_last)
+    _transpose_images((tensor,), (out,), channels, height * width)
+    return out
+
+
+def _channels_first(tensor: torch.Tensor) -> torch.Tensor:
+    """The NCHW-contiguous copy of a dense channels-last tensor (the outputs of layouts "nhwc-all" and "nhwc-out",
     the gradients of "nhwc-all"): the same transpose with the roles of channels and pixels swapped (channels-last
-    is an NCHW tensor of HW "channels" and C "pixels"), two of a kind in one launch; torch's copy where TRANSPOSE
-    is "aten" or a tensor is not channels-last."""
-    copies = list(tensors)
-    pending = []
-    for i, tensor in enumerate(tensors):
-        if TRANSPOSE == "aten" or not tensor.is_contiguous(memory_format=torch.channels_last):
-            copies[i] = tensor.contiguous()
-        else:
-            copies[i] = torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device)
-            pending.append(i)
-    for group in _same_kind_pairs(tensors, pending):
-        _, channels, height, width = tensors[group[0]].shape
-        _transpose_images([tensors[i] for i in group], [copies[i] for i in group], height * width, channels)
-    return tuple(copies)
+    is an NCHW tensor of HW "channels" and C "pixels"), or torch's copy where TRANSPOSE is "aten"."""
+    if not _needs_tiled_copy(tensor, False):
+        return tensor.contiguous()
+    _, channels, height, width = tensor.shape
+    out = torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device)
+    _transpose_images((tensor,), (out,), height * width, channels)
+    return out
 
 
-def _same_kind_pairs(tensors, indices):
-    """`indices` grouped into launches of _correlation_channels_last_kernel: pairs of tensors of one shape, dtype
-    and device (the kernel's sizes and pointer types are shared), singles otherwise."""
-    groups = []
-    for i in indices:
-        t = tensors[i]
-        partner = next((g for g in groups if len(g) == 1 and tensors[g[0]].shape == t.shape
-                        and tensors[g[0]].dtype == t.dtype and tensors[g[0]].device == t.device), None)
-        if partner is None:
-            groups.append([i])
-        else:
-            partner.append(i)
-    return groups
+def _pair_copy(first: torch.Tensor, second: torch.Tensor, to_channels_last: bool):
+    """_channels_last (or _channels_first) of two tensors of one shape, dtype and device, such as the op's inputs
+    or its gradients: one launch for both where both need the tiled copy, since at small shapes each launch's host
+    time is more than its GPU time."""
+    one = _channels_last if to_channels_last else _channels_first
+    if not (_needs_tiled_copy(first, to_channels_last) and _needs_tiled_copy(second, to_channels_last)):
+        return one(first), one(second)
+    _, channels, height, width = first.shape
+    if to_channels_last:
+        outs = (torch.empty_like(first, memory_format=torch.channels_last),
+                torch.empty_like(second, memory_format=torch.channels_last))
+        _transpose_images((first, second), outs, channels, height * width)
+    else:
+        outs = (torch.empty(first.shape, dtype=first.dtype, device=first.device),
+                torch.empty(second.shape, dtype=second.dtype, device=second.device))
+        _transpose_images((first, second), outs, height * width, channels)
+    return outs
 
 
 def _transpose_images(sources, outs, rows: int, columns: int) -> None:
@@ -1183,7 +1182,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     geometry, step, h_step = _geometry(params)
     precision = dot_precision(input1.dtype)
     if LAYOUT != "given":
-        input1, input2 = _channels_last(input1, input2)
+        input1, input2 = _pair_copy(input1, input2, to_channels_last=True)
     low1, low2 = input1, input2  # read only by "presplit"
     if precision == "presplit":
         (input1, low1), (input2, low2) = _split_tf32(input1), _split_tf32(input2)
@@ -1220,7 +1219,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
             kernel = {"rows": _correlation_forward_rows_kernel, "tiles": _correlation_forward_kernel}.get(
                 FORWARD_MODE, _correlation_forward_flat_kernel)
             _launch(kernel, grid, *args, G=step, HSTEP=h_step, PRECISION=precision, **geometry)
-    return _channels_first(target)[0] if target is not out else out
+    return _channels_first(target) if target is not out else out
 
 
 @triton_op(_BACKWARD_OP, mutates_args=())
@@ -1243,7 +1242,8 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
         return grad1, grad2
     geometry, _, _ = _geometry(params)
     if LAYOUT != "given":
-        grad_output, input1, input2 = _channels_last(grad_output, input1, input2)
+        grad_output = _channels_last(grad_output)
+        input1, input2 = _pair_copy(input1, input2, to_channels_last=True)
     scale = 1.0 / (kernel_size ** 2 * channels)
     precision = dot_precision(input1.dtype)
     low1, low2 = input1, input2  # read only by "presplit"
@@ -1267,9 +1267,12 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
                 grad_output, input1, low1, grad2, scale, channels, height, width, out_h, out_w,
                 *grad_output.stride(), *input1.stride(), *grad2.stride(), PRECISION=precision, **geometry)
     if LAYOUT == "nhwc-all":
-        nchw = [f == torch.contiguous_format for f in formats]
-        copies = iter(_channels_first(*(g for g, first in zip((grad1, grad2), nchw) if first)))
-        grad1, grad2 = (next(copies) if first else g for g, first in zip((grad1, grad2), nchw))
+        # (a gradient whose input was channels-last stays so: _channels_first is only for the NCHW ones)
+        if formats[0] == formats[1] == torch.contiguous_format:
+            grad1, grad2 = _pair_copy(grad1, grad2, to_channels_last=False)
+        else:
+            grad1, grad2 = (_channels_first(g) if f == torch.contiguous_format else g
+                            for g, f in zip((grad1, grad2), formats))
     return grad1, grad2
 
 

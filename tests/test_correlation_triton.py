@@ -187,9 +187,9 @@ def test_pair_copy_of_the_inputs_shares_a_launch(monkeypatch, second_layout):
         pytest.skip("the copy kernel needs a GPU or TRITON_INTERPRET=1")
     monkeypatch.setattr(triton_correlation, "TRANSPOSE", "tiled")
     launches = []
-    transpose = triton_correlation._transpose_images
-    monkeypatch.setattr(triton_correlation, "_transpose_images",
-                        lambda sources, *rest: launches.append(len(sources)) or transpose(sources, *rest))
+    copy_kernel = triton_correlation._tiled_copy
+    monkeypatch.setattr(triton_correlation, "_tiled_copy",
+                        lambda sources, *rest: launches.append(len(sources)) or copy_kernel(sources, *rest))
     first = torch.randn(2, 70, 5, 9, device=DEVICE)
     second = {"nchw": lambda t: t,
               "channels_last": lambda t: t.contiguous(memory_format=torch.channels_last),

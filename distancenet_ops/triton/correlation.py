@@ -1060,53 +1060,47 @@ def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
     of an NCHW-contiguous one (TRANSPOSE "tiled"), torch's copy otherwise."""
     if not _needs_tiled_copy(tensor, True):
         return tensor.contiguous(memory_format=torch.channels_last)
-    _, channels, height, width = tensor.shape
-    out = torch.empty_like(tensor, memory_format=torch.channels_last)
-    _transpose_images((tensor,), (out,), channels, height * width)
-    return out
+    return _tiled_copy((tensor,), True)[0]
 
 
 def _channels_first(tensor: torch.Tensor) -> torch.Tensor:
     """The NCHW-contiguous copy of a dense channels-last tensor (the outputs of layouts "nhwc-all" and "nhwc-out",
-    the gradients of "nhwc-all"): the same transpose with the roles of channels and pixels swapped (channels-last
-    is an NCHW tensor of HW "channels" and C "pixels"), or torch's copy where TRANSPOSE is "aten"."""
+    the gradients of "nhwc-all"), or torch's copy where TRANSPOSE is "aten"."""
     if not _needs_tiled_copy(tensor, False):
         return tensor.contiguous()
-    _, channels, height, width = tensor.shape
-    out = torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device)
-    _transpose_images((tensor,), (out,), height * width, channels)
-    return out
+    return _tiled_copy((tensor,), False)[0]
 
 
 def _pair_copy(first: torch.Tensor, second: torch.Tensor, to_channels_last: bool):
     """_channels_last (or _channels_first) of two tensors of one shape, dtype and device, such as the op's inputs
     or its gradients: one launch for both where both need the tiled copy, since at small shapes each launch's host
     time is more than its GPU time."""
+    if _needs_tiled_copy(first, to_channels_last) and _needs_tiled_copy(second, to_channels_last):
+        return _tiled_copy((first, second), to_channels_last)
     one = _channels_last if to_channels_last else _channels_first
-    if not (_needs_tiled_copy(first, to_channels_last) and _needs_tiled_copy(second, to_channels_last)):
-        return one(first), one(second)
-    _, channels, height, width = first.shape
-    if to_channels_last:
-        outs = (torch.empty_like(first, memory_format=torch.channels_last),
-                torch.empty_like(second, memory_format=torch.channels_last))
-        _transpose_images((first, second), outs, channels, height * width)
-    else:
-        outs = (torch.empty(first.shape, dtype=first.dtype, device=first.device),
-                torch.empty(second.shape, dtype=second.dtype, device=second.device))
-        _transpose_images((first, second), outs, height * width, channels)
-    return outs
+    return one(first), one(second)
 
 
-def _transpose_images(sources, outs, rows: int, columns: int) -> None:
-    """outs[k][b, j, i] = sources[k][b, i, j] for each image's rows x columns matrix, for one or two same-shaped
-    sources in one launch of _correlation_channels_last_kernel (its C and HW)."""
+def _tiled_copy(sources, to_channels_last: bool) -> tuple:
+    """Copies of one or two same-shaped tensors that _needs_tiled_copy accepts, in one launch of
+    _correlation_channels_last_kernel: outs[k][b, j, i] = sources[k][b, i, j] for each image's rows x columns
+    matrix, rows x columns being C x HW to channels-last and HW x C back (channels-last is an NCHW tensor of HW
+    "channels" and C "pixels")."""
     source = sources[0]
+    _, channels, height, width = source.shape
+    if to_channels_last:
+        outs = tuple(torch.empty_like(t, memory_format=torch.channels_last) for t in sources)
+        rows, columns = channels, height * width
+    else:
+        outs = tuple(torch.empty(t.shape, dtype=t.dtype, device=t.device) for t in sources)
+        rows, columns = height * width, channels
     if outs[0].numel() and _launches(source):
         tiles = source.shape[0] * _ceil_div(rows, _TRANSPOSE_BLOCK) * _ceil_div(columns, _TRANSPOSE_BLOCK)
         with _device_guard(source):
             wrap_triton(_correlation_channels_last_kernel)[(tiles, len(sources))](
                 source, outs[0], sources[-1], outs[-1], rows, columns, BLOCK_C=_TRANSPOSE_BLOCK,
                 BLOCK_P=_TRANSPOSE_BLOCK)
+    return outs
 
 
 def _geometry(params: CorrelationParams):

@@ -11,8 +11,8 @@
 # benchmarks/bench_ddp.py on 1, 2, 4 GPUs as present; ncu profiles each GPU kernel once with Nsight Compute,
 # NCU_ARGS passing options to profile_correlation.py and NCU_TUNED=1 profiling the Triton shapes the tuner keeps)
 # Each stage has a timeout (TEST_TIMEOUT, BENCH_TIMEOUT, TRAIN_TIMEOUT seconds) so a call ends inside its limit;
-# TEST_ARGS / BENCH_ARGS / TRAIN_ARGS pass options through (TEST_ARGS=-v names each result as it comes, so
-# a run cut short by its limit still says which tests failed). Logs and CSV rows go under $OUT (benchmarks/results/ without it).
+# TEST_ARGS / BENCH_ARGS / TRAIN_ARGS pass options through (TEST_ARGS=-vv names each result as it comes:
+# the stage's own -q takes one -v back). Logs and CSV rows go under $OUT (benchmarks/results/ without it).
 # DISTANCENET_GIT_SHA=<commit> names the commit in the CSV rows: the device machine's copy of the tree keeps an
 # older .git, so git describe there names the wrong one.
 set -uo pipefail
@@ -109,8 +109,10 @@ fi
 if has tests; then
   log "tests (GPU cases; CI runs the CPU ones)"
   # one Triton block shape per configuration keeps the compile time of the many test configurations short
-  DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${TEST_TIMEOUT:-900}" python3 -m pytest -q -p no:cacheprovider \
-    -n "${TEST_WORKERS:-4}" ${TEST_ARGS:-} -k "${TEST_K:-cuda or gpu or triton}" ${TEST_FILES:-tests/test_correlation*.py tests/test_dataset.py} 2>&1 | tee "$OUT/tests.log" | tail -30
+  # failures print their tracebacks as they happen and a test stuck for TEST_HANG_S dumps its stack, so a stage
+  # cut off by its timeout still says what failed and what hung
+  DISTANCENET_TESTS_EARLY_FAILURES=1 DISTANCENET_OPS_TRITON_AUTOTUNE=0 timeout "${TEST_TIMEOUT:-900}" python3 -m pytest -q -p no:cacheprovider \
+    -o faulthandler_timeout="${TEST_HANG_S:-150}" -n "${TEST_WORKERS:-4}" ${TEST_ARGS:-} -k "${TEST_K:-cuda or gpu or triton}" ${TEST_FILES:-tests/test_correlation*.py tests/test_dataset.py} 2>&1 | tee "$OUT/tests.log" | tail -30
 fi
 if has bench; then
   log "bench correlation"

@@ -550,12 +550,12 @@ def test_nhwc_all_launches_three_kernels_forward_and_five_backward(monkeypatch):
     input1, input2 = make_inputs((1, 8, 6, 7), torch.float32, DEVICE, requires_grad=True)
     with torch.no_grad():
         torch.ops.distancenet_ops.correlation_triton(input1, input2, 1, 2, 1, 1, 2)
-    assert launched == ["_correlation_channels_last_kernel", "_correlation_forward_flat",
+    assert launched == ["_correlation_channels_last_pair_kernel", "_correlation_forward_flat",
                         "_correlation_channels_last_kernel"]
     grad_output = torch.ones(1, 25, 6, 7, device=DEVICE)
     launched.clear()
     torch.ops.distancenet_ops.correlation_triton_backward(grad_output, input1.detach(), input2.detach(),
                                                           1, 2, 1, 1, 2)
-    assert launched == ["_correlation_channels_last_kernel", "_correlation_channels_last_kernel",
+    assert launched == ["_correlation_channels_last_kernel", "_correlation_channels_last_pair_kernel",
                         "_correlation_grad1_kernel", "_correlation_grad2_kernel",
-                        "_correlation_channels_last_kernel"]
+                        "_correlation_channels_last_pair_kernel"]

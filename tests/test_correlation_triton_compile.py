@@ -172,47 +172,116 @@ def test_presplit_split_kernel_compiles_to_16_byte_accesses(arch):
     assert "ld.global.b32 " not in ptx and "st.global.b32 " not in ptx
 
 
+@pytest.mark.parametrize("pair", [False, True], ids=["single", "pair"])
 @pytest.mark.parametrize("element", ["fp32", "bf16"])
 @pytest.mark.parametrize("arch", [90, 80])
-def test_channels_last_copy_compiles_to_16_byte_accesses_through_shared_memory(arch, element):
+def test_channels_last_copy_compiles_to_16_byte_accesses_through_shared_memory(arch, element, pair):
     # the NCHW -> channels-last copy of FlowNetC's inputs (C = 256, 32 x 96 pixels) is bandwidth-bound: loads along
     # pixels and stores along channels 16 bytes at a time, the transpose between them in shared memory
-    kernel = triton_correlation._correlation_channels_last_kernel
-    signature = {"x_ptr": f"*{element}", "y_ptr": f"*{element}", "x2_ptr": f"*{element}", "y2_ptr": f"*{element}",
-                 "C": "i32", "HW": "i32", "BLOCK_C": "constexpr", "BLOCK_P": "constexpr"}
-    attrs = {(index,): [["tt.divisibility", 16]] for index in range(6)}  # aligned pointers; 256 and 3072
+    pointers = ["x_ptr", "y_ptr", "x2_ptr", "y2_ptr"] if pair else ["x_ptr", "y_ptr"]
+    kernel = (triton_correlation._correlation_channels_last_pair_kernel if pair
+              else triton_correlation._correlation_channels_last_kernel)
+    signature = dict({name: f"*{element}" for name in pointers}, C="i32", HW="i32", BLOCK_C="constexpr",
+                     BLOCK_P="constexpr")
+    n = len(pointers)
+    attrs = {(index,): [["tt.divisibility", 16]] for index in range(n + 2)}  # aligned pointers; 256 and 3072
     block = triton_correlation._TRANSPOSE_BLOCK
-    compiled = lower(ASTSource(kernel, signature, {(6,): block, (7,): block}, attrs), arch, num_warps=4)
+    compiled = lower(ASTSource(kernel, signature, {(n + 2,): block, (n + 3,): block}, attrs), arch, num_warps=4)
     ptx = compiled.asm["ptx"]
     assert "ld.global.v4" in ptx and "st.global.v4" in ptx
     assert compiled.metadata.shared > 0
 
 
-def test_torch_compile_sees_both_destinations_of_the_pair_copy_as_written(monkeypatch):
-    # The copy kernel picks its second source and destination by the grid's axis 1 (one launch for both inputs).
-    # Under torch.compile, Inductor finds the tensors a user kernel writes by walking its TTIR back from each store;
-    # had it missed y2 behind the branch, functionalization would treat the second copy's buffer as untouched.
+class StandInHopper:
+    """The active driver Inductor asks for a target when it turns a user kernel into TTIR; no GPU needed."""
+
+    def get_current_target(self):
+        return GPUTarget("cuda", 90, 32)
+
+    def get_current_device(self):
+        return 0
+
+
+def written_parameters(kernel, arguments):
+    """The parameters of `kernel` that torch.compile takes the launch to write: Inductor's own analysis, which
+    walks the kernel's TTIR back from each store (an autotuned kernel with its first candidate's block shape)."""
     import torch
     from torch._higher_order_ops import triton_kernel_wrap
-    from triton.runtime.driver import driver
-
-    class Hopper:  # the target Inductor asks the active driver for; no GPU needed to make TTIR
-        def get_current_target(self):
-            return GPUTarget("cuda", 90, 32)
-
-        def get_current_device(self):
-            return 0
-
-    monkeypatch.setattr(driver, "_active", Hopper())  # (reset_active would look for a GPU driver)
-    tensors = {name: torch.empty(2, 16, 4, 4) for name in ("x_ptr", "y_ptr", "x2_ptr", "y2_ptr")}
-    arguments = dict(tensors, C=16, HW=16, BLOCK_C=64, BLOCK_P=64)
-    kernel = triton_correlation._correlation_channels_last_kernel
     if hasattr(triton_kernel_wrap, "identify_accessed_tensors"):  # torch 2.13 and later
-        writes = {access.name for access in triton_kernel_wrap.identify_accessed_tensors(
+        return {access.name for access in triton_kernel_wrap.identify_accessed_tensors(
             kernel, arguments, {}).read_writes.writes}
-    else:
-        writes = set(triton_kernel_wrap.identify_mutated_tensors(kernel, arguments, {}))
-    assert writes == {"y_ptr", "y2_ptr"}
+    return set(triton_kernel_wrap.identify_mutated_tensors(kernel, arguments, {}))
+
+
+def test_torch_compile_sees_both_destinations_of_the_pair_copy_as_written(monkeypatch):
+    # The pair copy kernel picks its second source and destination by the grid's axis 1 (one launch for both
+    # inputs). Under torch.compile, Inductor finds the tensors a user kernel writes by walking its TTIR back from
+    # each store; had it missed y2 behind the branch, functionalization would treat the second copy's buffer as
+    # untouched.
+    import torch
+    from triton.runtime.driver import driver
+    monkeypatch.setattr(driver, "_active", StandInHopper())  # (reset_active would look for a GPU driver)
+    tensors = {name: torch.empty(2, 16, 4, 4) for name in ("x_ptr", "y_ptr", "x2_ptr", "y2_ptr")}
+    sizes = dict(C=16, HW=16, BLOCK_C=64, BLOCK_P=64)
+    assert written_parameters(triton_correlation._correlation_channels_last_pair_kernel,
+                              dict(tensors, **sizes)) == {"y_ptr", "y2_ptr"}
+    single = {name: tensors[name] for name in ("x_ptr", "y_ptr")}
+    assert written_parameters(triton_correlation._correlation_channels_last_kernel,
+                              dict(single, **sizes)) == {"y_ptr"}
+
+
+@pytest.mark.parametrize("layout", triton_correlation.LAYOUTS)
+@pytest.mark.parametrize("f32_mode", triton_correlation.F32_MODES)
+@pytest.mark.parametrize("same_input", [False, True], ids=["two-inputs", "one-input-twice"])
+def test_no_launch_passes_a_buffer_it_writes_to_another_parameter(monkeypatch, layout, f32_mode, same_input):
+    # Under torch.compile, functionalization gives each argument a kernel writes a buffer of its own and copies them
+    # back one after another: a buffer passed to a second parameter comes back with that parameter's copy, which
+    # the kernel may never have written. fc17c84 passed the single copy's destination twice to the pair copy kernel
+    # and was wrong under torch.compile and opcheck on the H200 (v65) while every eager test passed. Every launch
+    # of the op's forward and backward goes through the recorder below instead of the GPU; the op's Python runs on
+    # CPU tensors, whose storages tell which arguments share memory.
+    import torch
+    from triton.runtime.driver import driver
+    monkeypatch.setattr(driver, "_active", StandInHopper())  # (reset_active would look for a GPU driver)
+    monkeypatch.setattr(triton_correlation, "LAYOUT", layout)
+    monkeypatch.setattr(triton_correlation, "TRANSPOSE", "tiled")
+    monkeypatch.setattr(triton_correlation, "F32_MODE", f32_mode)
+    monkeypatch.setattr(triton_correlation, "COMPILE_THREADS", 1)  # no candidate compiles ahead
+    monkeypatch.setattr(triton_correlation, "_check_supported", lambda *inputs: None)  # CPU tensors, no interpreter
+    monkeypatch.setattr(triton_correlation, "_launches", lambda tensor: True)
+    launches, aliased = [], []
+
+    def recording(kernel):
+        function = kernel
+        while hasattr(function, "fn"):
+            function = function.fn
+        parameters = function.__code__.co_varnames[:function.__code__.co_argcount]
+
+        def launcher(grid):
+            def launch(*args, **kwargs):
+                arguments = dict(zip(parameters, args), **kwargs)
+                launches.append(function.__name__)
+                written = written_parameters(kernel, arguments)
+                assert written, f"{function.__name__}: the analysis found no store (it should find the output)"
+                tensors = {name: value for name, value in arguments.items() if isinstance(value, torch.Tensor)}
+                for name in written:
+                    storage = tensors[name].untyped_storage().data_ptr()
+                    shared = [other for other, value in tensors.items()
+                              if other != name and value.untyped_storage().data_ptr() == storage]
+                    if shared:
+                        aliased.append(f"{function.__name__}: {name} written, the same buffer as {shared}")
+            return launch
+        return type("Launcher", (), {"__getitem__": lambda self, grid: launcher(grid)})()
+
+    monkeypatch.setattr(triton_correlation, "wrap_triton", recording)
+    input1, input2 = (torch.randn(1, 8, 6, 7) for _ in range(2))
+    if same_input:
+        input2 = input1
+    grad_output = torch.randn(1, 25, 6, 7)
+    triton_correlation.correlation_triton(input1, input2, 1, 2, 1, 1, 2)
+    triton_correlation.correlation_triton_backward(grad_output, input1, input2, 1, 2, 1, 1, 2)
+    assert len(launches) >= 3  # at least the forward kernel and the two gradient kernels
+    assert not aliased, aliased
 
 
 def split_kernel_source():
@@ -401,6 +470,7 @@ def test_no_kernel_parameter_has_a_default():
     # path on the H100 (notes v3.16) while every eager test passed
     import inspect
     kernels = dict(KERNELS, channels_last=triton_correlation._correlation_channels_last_kernel,
+                   channels_last_pair=triton_correlation._correlation_channels_last_pair_kernel,
                    split=triton_correlation._split_kernel)
     for name, kernel in kernels.items():
         function = kernel

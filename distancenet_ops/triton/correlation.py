@@ -725,18 +725,11 @@ def _store_band(out_base, acc, p_idx, band, pixel, pixel_ok, scale, D: tl.conste
 
 
 @triton.jit
-def _correlation_channels_last_kernel(x_ptr, y_ptr, x2_ptr, y2_ptr, C, HW, BLOCK_C: tl.constexpr,
-                                      BLOCK_P: tl.constexpr):
-    """y[b, p, c] = x[b, c, p] for an NCHW-contiguous x and its channels-last copy y (H and W flattened to p), and
-    the same for x2 and y2 where the grid's axis 1 is 2: both inputs (or both gradients) of the op in one launch,
-    since at small shapes each launch's host time outweighs its GPU time. A BLOCK_C x BLOCK_P tile of one image
-    per program, which Triton moves through shared memory so that the loads run along p and the stores along c,
-    both coalesced. Programs are (b, channel tile, pixel tile) flattened onto axis 0, which has no 65535 limit.
-    (The name carries "_correlation" so that device_run.sh's ncu filter sees it.)"""
-    pid = tl.program_id(0)
-    if tl.program_id(1) == 1:
-        x_ptr = x2_ptr
-        y_ptr = y2_ptr
+def _channels_last_tile(x_ptr, y_ptr, pid, C, HW, BLOCK_C: tl.constexpr, BLOCK_P: tl.constexpr):
+    """Program pid's tile of y[b, p, c] = x[b, c, p], for an NCHW-contiguous x and its channels-last copy y (H and
+    W flattened to p): a BLOCK_C x BLOCK_P tile of one image, which Triton moves through shared memory so that the
+    loads run along p and the stores along c, both coalesced. Programs are (b, channel tile, pixel tile) flattened
+    onto axis 0, which has no 65535 limit."""
     p_tiles = tl.cdiv(HW, BLOCK_P)
     c_tiles = tl.cdiv(C, BLOCK_C)
     p = (pid % p_tiles) * BLOCK_P + tl.arange(0, BLOCK_P)
@@ -745,6 +738,29 @@ def _correlation_channels_last_kernel(x_ptr, y_ptr, x2_ptr, y2_ptr, C, HW, BLOCK
     ok = (c < C)[:, None] & (p < HW)[None, :]
     tile = tl.load(x_ptr + image + c[:, None].to(tl.int64) * HW + p[None, :], mask=ok)
     tl.store(y_ptr + image + p[None, :].to(tl.int64) * C + c[:, None], tile, mask=ok)
+
+
+@triton.jit
+def _correlation_channels_last_kernel(x_ptr, y_ptr, C, HW, BLOCK_C: tl.constexpr, BLOCK_P: tl.constexpr):
+    """y = x in channels-last layout (_channels_last_tile). (The name carries "_correlation" so that
+    device_run.sh's ncu filter sees it.)"""
+    _channels_last_tile(x_ptr, y_ptr, tl.program_id(0), C, HW, BLOCK_C, BLOCK_P)
+
+
+@triton.jit
+def _correlation_channels_last_pair_kernel(x_ptr, y_ptr, x2_ptr, y2_ptr, C, HW, BLOCK_C: tl.constexpr,
+                                           BLOCK_P: tl.constexpr):
+    """The same copy of two tensors in one launch, x to y and x2 to y2, the grid's axis 1 choosing the pair: both
+    inputs (or both gradients) of the op, since at small shapes each launch's host time outweighs its GPU time.
+    A kernel of its own rather than the single copy with y passed twice: under torch.compile, functionalization
+    gives each written argument its own buffer and copies both back, so the copy written by axis 0 would be
+    overwritten by the untouched buffer of the alias (the H200 run v65: opcheck and torch.compile both wrong)."""
+    x_ptr_of_pair = x_ptr
+    y_ptr_of_pair = y_ptr
+    if tl.program_id(1) == 1:
+        x_ptr_of_pair = x2_ptr
+        y_ptr_of_pair = y2_ptr
+    _channels_last_tile(x_ptr_of_pair, y_ptr_of_pair, tl.program_id(0), C, HW, BLOCK_C, BLOCK_P)
 
 
 @triton.jit
@@ -1083,7 +1099,7 @@ def _pair_copy(first: torch.Tensor, second: torch.Tensor, to_channels_last: bool
 
 def _tiled_copy(sources, to_channels_last: bool) -> tuple:
     """Copies of one or two same-shaped tensors that _needs_tiled_copy accepts, in one launch of
-    _correlation_channels_last_kernel: outs[k][b, j, i] = sources[k][b, i, j] for each image's rows x columns
+    _correlation_channels_last_kernel (or its pair kernel): outs[k][b, j, i] = sources[k][b, i, j] for each image's rows x columns
     matrix, rows x columns being C x HW to channels-last and HW x C back (channels-last is an NCHW tensor of HW
     "channels" and C "pixels")."""
     source = sources[0]
@@ -1097,9 +1113,13 @@ def _tiled_copy(sources, to_channels_last: bool) -> tuple:
     if outs[0].numel() and _launches(source):
         tiles = source.shape[0] * _ceil_div(rows, _TRANSPOSE_BLOCK) * _ceil_div(columns, _TRANSPOSE_BLOCK)
         with _device_guard(source):
-            wrap_triton(_correlation_channels_last_kernel)[(tiles, len(sources))](
-                source, outs[0], sources[-1], outs[-1], rows, columns, BLOCK_C=_TRANSPOSE_BLOCK,
-                BLOCK_P=_TRANSPOSE_BLOCK)
+            if len(sources) == 1:
+                wrap_triton(_correlation_channels_last_kernel)[(tiles,)](
+                    source, outs[0], rows, columns, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
+            else:
+                wrap_triton(_correlation_channels_last_pair_kernel)[(tiles, 2)](
+                    sources[0], outs[0], sources[1], outs[1], rows, columns, BLOCK_C=_TRANSPOSE_BLOCK,
+                    BLOCK_P=_TRANSPOSE_BLOCK)
     return outs
 
 

@@ -1,4 +1,4 @@
-"""The correlation op: public function and module, the compiled op's autograd and fake kernels, and the
+"""The correlation op: public function and module, the compiled op's fake kernels, and the
 registration of the `torch`, `cpu` and `cuda` backends.
 
 Mapping from spatial-correlation-sampler's `SpatialCorrelationSampler(kernel_size=1, patch_size=P,
@@ -67,7 +67,10 @@ if _C is not None:
         return torch.empty_like(input1, memory_format=torch.contiguous_format), \
             torch.empty_like(input2, memory_format=torch.contiguous_format)
 
-    register_correlation_autograd(_OP_NAME, torch.ops.distancenet_ops.correlation_backward)
+    # The extension registers the op's autograd in C++ (csrc/correlation.cpp); one built before it did gets the
+    # same formula from Python.
+    if not torch._C._dispatch_has_kernel_for_dispatch_key(_OP_NAME, "Autograd"):
+        register_correlation_autograd(_OP_NAME, torch.ops.distancenet_ops.correlation_backward)
 
 
 def _register_backends():

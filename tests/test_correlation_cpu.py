@@ -108,3 +108,25 @@ def test_compiled_op_checks_parameters(args, message):
     a = torch.randn(1, 3, 8, 8)
     with pytest.raises(RuntimeError, match=message):
         torch.ops.distancenet_ops.correlation(a, a, *args)
+
+
+def test_autograd_runs_in_the_extension_without_python():
+    """The compiled op's backward node is csrc/correlation.cpp's C++ Function, not torch.library's Python autograd
+    layer (which costs more host time than a small call's kernels, notes v3.21); its gradients are the backward
+    op's, and only inputs that require a gradient get one."""
+    op = torch.ops.distancenet_ops.correlation
+    input1 = torch.randn(2, 5, 6, 7, dtype=torch.float64, requires_grad=True)
+    input2 = torch.randn(2, 5, 6, 7, dtype=torch.float64)
+    out = op(input1, input2, 1, 2, 1, 1, 2)
+    assert "CorrelationFunction" in out.grad_fn.name()
+    grad_output = torch.randn_like(out)
+    (grad1,) = torch.autograd.grad(out, (input1,), grad_output)
+    want1, _ = torch.ops.distancenet_ops.correlation_backward(grad_output, input1.detach(), input2, 1, 2, 1, 1, 2)
+    assert torch.equal(grad1, want1)
+    with torch.no_grad():
+        assert not op(input1, input2, 1, 2, 1, 1, 2).requires_grad
+    # a pass whose output is used only in part still gives both gradients (zeros where unused)
+    input2.requires_grad_(True)
+    grads = torch.autograd.grad(op(input1, input2, 1, 2, 1, 1, 2)[:, :1].sum(), (input1, input2))
+    assert all(g.shape == t.shape for g, t in zip(grads, (input1, input2)))
+    assert torch.autograd.gradcheck(lambda a, b: op(a, b, 1, 2, 1, 1, 2), (input1, input2))

@@ -1099,9 +1099,9 @@ def _pair_copy(first: torch.Tensor, second: torch.Tensor, to_channels_last: bool
 
 def _tiled_copy(sources, to_channels_last: bool) -> tuple:
     """Copies of one or two same-shaped tensors that _needs_tiled_copy accepts, in one launch of
-    _correlation_channels_last_kernel (or its pair kernel): outs[k][b, j, i] = sources[k][b, i, j] for each image's rows x columns
-    matrix, rows x columns being C x HW to channels-last and HW x C back (channels-last is an NCHW tensor of HW
-    "channels" and C "pixels")."""
+    _correlation_channels_last_kernel (or of its pair kernel): outs[k][b, j, i] = sources[k][b, i, j] for each
+    image's rows x columns matrix, rows x columns being C x HW to channels-last and HW x C back (channels-last is
+    an NCHW tensor of HW "channels" and C "pixels")."""
     source = sources[0]
     _, channels, height, width = source.shape
     if to_channels_last:

@@ -202,10 +202,17 @@ class StandInHopper:
         return 0
 
 
+def python_function(kernel):
+    """The Python function under a kernel: autotuner -> JIT function -> the function itself."""
+    function = kernel
+    while hasattr(function, "fn"):
+        function = function.fn
+    return function
+
+
 def written_parameters(kernel, arguments):
     """The parameters of `kernel` that torch.compile takes the launch to write: Inductor's own analysis, which
     walks the kernel's TTIR back from each store (an autotuned kernel with its first candidate's block shape)."""
-    import torch
     from torch._higher_order_ops import triton_kernel_wrap
     if hasattr(triton_kernel_wrap, "identify_accessed_tensors"):  # torch 2.13 and later
         return {access.name for access in triton_kernel_wrap.identify_accessed_tensors(
@@ -251,29 +258,30 @@ def test_no_launch_passes_a_buffer_it_writes_to_another_parameter(monkeypatch, l
     monkeypatch.setattr(triton_correlation, "_launches", lambda tensor: True)
     launches, aliased = [], []
 
-    def recording(kernel):
-        function = kernel
-        while hasattr(function, "fn"):
-            function = function.fn
-        parameters = function.__code__.co_varnames[:function.__code__.co_argcount]
+    class Recording:  # stands in for wrap_triton(kernel): kernel[grid](*args) checks the launch, runs nothing
+        def __init__(self, kernel):
+            self.kernel = kernel
+            self.function = python_function(kernel)
 
-        def launcher(grid):
-            def launch(*args, **kwargs):
-                arguments = dict(zip(parameters, args), **kwargs)
-                launches.append(function.__name__)
-                written = written_parameters(kernel, arguments)
-                assert written, f"{function.__name__}: the analysis found no store (it should find the output)"
-                tensors = {name: value for name, value in arguments.items() if isinstance(value, torch.Tensor)}
-                for name in written:
-                    storage = tensors[name].untyped_storage().data_ptr()
-                    shared = [other for other, value in tensors.items()
-                              if other != name and value.untyped_storage().data_ptr() == storage]
-                    if shared:
-                        aliased.append(f"{function.__name__}: {name} written, the same buffer as {shared}")
-            return launch
-        return type("Launcher", (), {"__getitem__": lambda self, grid: launcher(grid)})()
+        def __getitem__(self, grid):
+            return self.launch
 
-    monkeypatch.setattr(triton_correlation, "wrap_triton", recording)
+        def launch(self, *args, **kwargs):
+            code = self.function.__code__
+            arguments = dict(zip(code.co_varnames[:code.co_argcount], args), **kwargs)
+            name = self.function.__name__
+            launches.append(name)
+            written = written_parameters(self.kernel, arguments)
+            assert written, f"{name}: the analysis found no store (it should find the output)"
+            tensors = {key: value for key, value in arguments.items() if isinstance(value, torch.Tensor)}
+            for key in written:
+                storage = tensors[key].untyped_storage().data_ptr()
+                shared = [other for other, value in tensors.items()
+                          if other != key and value.untyped_storage().data_ptr() == storage]
+                if shared:
+                    aliased.append(f"{name}: {key} written, the same buffer as {shared}")
+
+    monkeypatch.setattr(triton_correlation, "wrap_triton", Recording)
     input1, input2 = (torch.randn(1, 8, 6, 7) for _ in range(2))
     if same_input:
         input2 = input1
@@ -473,9 +481,6 @@ def test_no_kernel_parameter_has_a_default():
                    channels_last_pair=triton_correlation._correlation_channels_last_pair_kernel,
                    split=triton_correlation._split_kernel)
     for name, kernel in kernels.items():
-        function = kernel
-        while hasattr(function, "fn"):  # autotuner -> JIT function -> the Python function
-            function = function.fn
-        defaulted = [parameter.name for parameter in inspect.signature(function).parameters.values()
+        defaulted = [parameter.name for parameter in inspect.signature(python_function(kernel)).parameters.values()
                      if parameter.default is not inspect.Parameter.empty]
         assert not defaulted, f"{name}: parameters with defaults {defaulted}"

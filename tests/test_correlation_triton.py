@@ -27,6 +27,14 @@ KERNELS = [triton_correlation._correlation_forward_kernel, triton_correlation._c
            triton_correlation._correlation_grad2_kernel]
 
 
+def python_function(kernel):
+    """The Python function under a kernel: autotuner -> JIT function -> the function itself."""
+    function = kernel
+    while hasattr(function, "fn"):
+        function = function.fn
+    return function
+
+
 @pytest.fixture
 def matmul_precision():
     previous = torch.get_float32_matmul_precision()
@@ -540,10 +548,7 @@ def test_nhwc_all_launches_three_kernels_forward_and_five_backward(monkeypatch):
     wrap = triton_correlation.wrap_triton
 
     def counting(kernel):
-        function = kernel
-        while hasattr(function, "fn"):
-            function = function.fn
-        launched.append(getattr(function, "__name__", repr(function)))
+        launched.append(python_function(kernel).__name__)
         return wrap(kernel)
 
     monkeypatch.setattr(triton_correlation, "wrap_triton", counting)

@@ -23,6 +23,8 @@ import triton.language as tl  # noqa: E402
 from triton.backends.compiler import GPUTarget  # noqa: E402
 from triton.compiler import ASTSource  # noqa: E402
 
+from test_correlation_triton import python_function  # noqa: E402
+
 # dynamic shared memory a block may opt into (cudaDevAttrMaxSharedMemoryPerBlockOptin)
 SHARED_LIMIT = {90: 227 * 1024, 80: 163 * 1024}
 GEOMETRY = dict(KSIZE=1, DISP=20, S1=1, S2=2, PAD=20, R=10, D=21)  # FlowNetC
@@ -200,14 +202,6 @@ class StandInHopper:
 
     def get_current_device(self):
         return 0
-
-
-def python_function(kernel):
-    """The Python function under a kernel: autotuner -> JIT function -> the function itself."""
-    function = kernel
-    while hasattr(function, "fn"):
-        function = function.fn
-    return function
 
 
 def written_parameters(kernel, arguments):

@@ -7,15 +7,13 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_KITTI = ROOT.parent / "shared" / "kitti"
+_config = None  # the session's pytest config, for the report hook below (pytest hands that hook no config)
 
 
 def pytest_configure(config):
     torch.manual_seed(0)
     global _config
     _config = config
-
-
-_config = None
 
 
 def pytest_runtest_logreport(report):

@@ -6,11 +6,10 @@ GPU shows as GPU time; this measures the host side alone, at a shape too small f
     python benchmarks/bench_overhead.py --device cuda                  # cuda, triton, torch
     python benchmarks/bench_overhead.py --device cuda --profile triton # and where the triton call spends it
 
-Reports, per backend and pass (forward, forward+backward through autograd, and the backward op called directly, on
-this thread and on another),
-the median host time per call over rounds of --calls calls enqueued without a
-synchronisation (what a training loop feels while the GPU keeps up), and the median latency of one call followed by
-a synchronisation.
+Reports, per backend and pass (forward; forward recording the autograd graph; autograd's backward over a retained
+graph; forward+backward through autograd; and the backward op called directly, on this thread and on another), the
+median host time per call over rounds of --calls calls enqueued without a synchronisation (what a training loop
+feels while the GPU keeps up), and the median latency of one call followed by a synchronisation.
 """
 
 import argparse
@@ -58,7 +57,10 @@ BACKWARD_OPS = {"cpu": "correlation_backward", "cuda": "correlation_backward",
 # Autograd runs a CUDA graph's backward on a thread of its own; "backward op, worker thread" runs the op on a
 # persistent worker thread (a queue hands each call over and back) to tell what that thread costs from what the
 # autograd engine itself adds.
-PASSES = ("forward", "forward+backward", "backward op", "backward op, worker thread")
+# "forward, graph recorded" and "backward by autograd" split forward+backward: the first builds (and frees) the
+# autograd graph, the second runs the engine over one retained graph.
+PASSES = ("forward", "forward, graph recorded", "backward by autograd", "forward+backward", "backward op",
+          "backward op, worker thread")
 
 
 class Worker:
@@ -78,8 +80,11 @@ class Worker:
         self.done.get()
 
 
+GRAPH_PASSES = ("forward, graph recorded", "backward by autograd", "forward+backward")
+
+
 def make_call(backend, pass_name, shape, dtype, device):
-    input1, input2 = (torch.randn(shape, device=device, dtype=dtype, requires_grad=pass_name == "forward+backward")
+    input1, input2 = (torch.randn(shape, device=device, dtype=dtype, requires_grad=pass_name in GRAPH_PASSES)
                       for _ in range(2))
 
     def forward():
@@ -101,6 +106,14 @@ def make_call(backend, pass_name, shape, dtype, device):
         def call():
             with torch.no_grad():
                 forward()
+    elif pass_name == "forward, graph recorded":
+        call = forward
+    elif pass_name == "backward by autograd":
+        output = forward()
+        grad = torch.ones_like(output)
+
+        def call():
+            torch.autograd.grad(output, (input1, input2), grad, retain_graph=True)
     else:
         grad = torch.ones_like(forward())
 

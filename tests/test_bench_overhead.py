@@ -14,10 +14,11 @@ def test_bench_overhead_reports_each_pass_and_profiles_where_asked(capsys):
                          "--trace", "cpu"])
     out = capsys.readouterr().out
     rows = [line.rsplit(None, 2) for line in out.splitlines() if line.startswith("cpu ")]
-    assert [row[0].split(None, 1)[1].strip() for row in rows] == ["forward", "forward+backward", "backward op",
-                                                                   "backward op, worker thread"]
+    assert [row[0].split(None, 1)[1].strip() for row in rows] == list(bench_overhead.PASSES)
+    assert bench_overhead.PASSES == ("forward", "forward, graph recorded", "backward by autograd", "forward+backward",
+                                     "backward op", "backward op, worker thread")
     assert all(float(row[1]) > 0 and float(row[2]) > 0 for row in rows)
-    assert out.count("Ordered by: internal time") == 4 and "correlation" in out
+    assert out.count("Ordered by: internal time") == 6 and "correlation" in out
     assert "distancenet_ops::correlation_backward" in out and "Self CPU" in out  # the torch.profiler table
 
 

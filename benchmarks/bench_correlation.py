@@ -450,10 +450,18 @@ def time_pass(forward, pass_name, pairs, device, repeats, warmup):
     return do_bench(fn, warmup=25, rep=max(100, repeats), return_mode="median") / 1e3
 
 
+GRAPH_CALLS = 64  # the most calls (one per input pair) one CUDA graph holds
+
+
 def time_pass_graph(forward, pass_name, pairs, repeats):
     """Median seconds a call when one call per input pair is captured in a CUDA graph and the graph replayed, with
     L2 flushed before every replay as do_bench does: the kernels' own time, with none of the host's. A backend
     whose calls cannot be captured raises here, and the caller's stream is current again whatever happens."""
+    # The flush before each replay leaves every pair's first read cold, so the graph needs no more pairs than it
+    # needs calls for a stable replay time. A tiny shape has thousands of pairs (enough for eager calls to miss
+    # L2), and a graph of them all, each a torch-backend forward+backward of many launches, took minutes to capture
+    # and replay: tests/test_bench_correlation.py's graph test at 2x16x8x12 ran past 150 s on an H200.
+    pairs = pairs[:GRAPH_CALLS]
     caller = torch.cuda.current_stream()
     capture = torch.cuda.Stream()
     capture.wait_stream(caller)

@@ -127,7 +127,7 @@ if has overhead; then
   log "host time a call (bench_overhead.py)"
   for dtype in float32 bfloat16; do
     timeout "${OVERHEAD_TIMEOUT:-120}" python3 benchmarks/bench_overhead.py --device cuda --dtype "$dtype" \
-      ${OVERHEAD_ARGS:-} 2>&1 | tee -a "$OUT/overhead.log" | head -60
+      ${OVERHEAD_ARGS:-} 2>&1 | tee -a "$OUT/overhead.log" | sed -n 1,60p  # (head would end the run by SIGPIPE)
   done
 fi
 if has train; then

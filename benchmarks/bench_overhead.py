@@ -61,6 +61,7 @@ BACKWARD_OPS = {"cpu": "correlation_backward", "cuda": "correlation_backward",
 # autograd graph, the second runs the engine over one retained graph.
 PASSES = ("forward", "forward, graph recorded", "backward by autograd", "forward+backward", "backward op",
           "backward op, worker thread")
+GRAPH_PASSES = ("forward, graph recorded", "backward by autograd", "forward+backward")  # inputs that need grad
 
 
 class Worker:
@@ -78,9 +79,6 @@ class Worker:
     def run(self, fn):
         self.tasks.put(fn)
         self.done.get()
-
-
-GRAPH_PASSES = ("forward, graph recorded", "backward by autograd", "forward+backward")
 
 
 def make_call(backend, pass_name, shape, dtype, device):

@@ -57,8 +57,10 @@ try:
     from distancenet_ops.triton.correlation import FORWARD_MODE as DEFAULT_TRITON_FORWARD
     from distancenet_ops.triton.correlation import LAYOUT as DEFAULT_TRITON_LAYOUT
     from distancenet_ops.triton.correlation import TRANSPOSE as DEFAULT_TRITON_TRANSPOSE
+    from distancenet_ops.triton.correlation import EAGER as DEFAULT_TRITON_EAGER
 except ImportError:  # no triton installed
     DEFAULT_TRITON_LAYOUT = DEFAULT_TRITON_F32 = DEFAULT_TRITON_FORWARD = DEFAULT_TRITON_TRANSPOSE = None
+    DEFAULT_TRITON_EAGER = None
 
 
 def parse_args(argv=None):
@@ -76,7 +78,7 @@ def parse_args(argv=None):
     parser.add_argument("--variants", default="",
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT+F32] (see "
                         "distancenet_ops.triton.correlation.LAYOUTS and F32_MODES, e.g. triton[given], "
-                        "triton[presplit]), cuda[nchw] (the NCHW FFMA kernels), cuda[fwd2x3+bwd64] (the two-row "
+                        "triton[presplit], triton[op] for EAGER), cuda[nchw] (the NCHW FFMA kernels), cuda[fwd2x3+bwd64] (the two-row "
                         "forward tile and the 64-channel two-row backward tile: the earlier defaults), cuda[fwd2x2] "
                         "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers), "
                         "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), "
@@ -192,6 +194,8 @@ def forget_tunings(module):
     for value in vars(module).values():
         if isinstance(value, triton.runtime.Autotuner):
             value.cache.clear()
+    if hasattr(module, "LAUNCHES"):  # (its hits check the tuners' picks anyway; this frees what they hold)
+        module.LAUNCHES.clear()
 
 
 def use_variant(backend):
@@ -201,6 +205,7 @@ def use_variant(backend):
         from distancenet_ops.triton import correlation as triton_correlation
         triton_correlation.LAYOUT, triton_correlation.F32_MODE = DEFAULT_TRITON_LAYOUT, DEFAULT_TRITON_F32
         triton_correlation.FORWARD_MODE, triton_correlation.TRANSPOSE = DEFAULT_TRITON_FORWARD, DEFAULT_TRITON_TRANSPOSE
+        triton_correlation.EAGER = DEFAULT_TRITON_EAGER
         for part in filter(None, (variant or "").split("+")):
             if part in triton_correlation.LAYOUTS:
                 triton_correlation.LAYOUT = part
@@ -210,11 +215,13 @@ def use_variant(backend):
                 triton_correlation.FORWARD_MODE = part
             elif part in triton_correlation.TRANSPOSES:
                 triton_correlation.TRANSPOSE = part
+            elif part in triton_correlation.EAGER_MODES:  # (how eager calls launch: no tuning to forget)
+                triton_correlation.EAGER = part
             else:
                 sys.exit(f"--variants: unknown triton variant {part!r} (a layout of {triton_correlation.LAYOUTS}, "
                          f"a float32 mode of {triton_correlation.F32_MODES}, a forward of "
-                         f"{triton_correlation.FORWARD_MODES} or a transpose of {triton_correlation.TRANSPOSES}, "
-                         f"joined by +)")
+                         f"{triton_correlation.FORWARD_MODES}, a transpose of {triton_correlation.TRANSPOSES} "
+                         f"or an eager mode of {triton_correlation.EAGER_MODES}, joined by +)")
         settings = (triton_correlation.LAYOUT, triton_correlation.F32_MODE, triton_correlation.FORWARD_MODE,
                     triton_correlation.TRANSPOSE)
         global _triton_settings

@@ -5,6 +5,8 @@ GPU shows as GPU time; this measures the host side alone, at a shape too small f
 
     python benchmarks/bench_overhead.py --device cuda                  # cuda, triton, torch
     python benchmarks/bench_overhead.py --device cuda --profile triton # and where the triton call spends it
+    python benchmarks/bench_overhead.py --device cuda --backends triton[op],triton[cached],triton
+                                                    # the triton backend's eager modes (EAGER) side by side
 
 Reports, per backend and pass (forward; forward recording the autograd graph; autograd's backward over a retained
 graph; forward+backward through autograd; and the backward op called directly, on this thread and on another), the
@@ -26,11 +28,18 @@ import torch
 import distancenet_ops
 from bench_correlation import FLOWNETC
 
+try:
+    from distancenet_ops.triton import correlation as _triton_correlation
+    DEFAULT_TRITON_EAGER = _triton_correlation.EAGER
+except ImportError:  # (no triton: no triton variants either)
+    DEFAULT_TRITON_EAGER = None
+
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
-    parser.add_argument("--backends", default=None, help="comma-separated (default: every available one)")
+    parser.add_argument("--backends", default=None, help="comma-separated (default: every available one); "
+                        "triton[MODE] runs the triton backend in eager mode MODE (direct, cached, op)")
     parser.add_argument("--shape", default="1x16x8x12", help="BxCxHxW of the inputs, small on purpose")
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     parser.add_argument("--calls", type=int, default=50, help="calls a round (keep the GPU's launch queue unfilled)")
@@ -81,7 +90,27 @@ class Worker:
         self.done.get()
 
 
-def make_call(backend, pass_name, shape, dtype, device):
+def split_variant(name):
+    """("triton", "op") for "triton[op]", (name, None) for a plain name."""
+    backend, _, variant = name.partition("[")
+    return backend, variant.rstrip("]") or None
+
+
+def use_variant(name):
+    """Put the triton backend in the eager mode the name asks for (its default otherwise)."""
+    backend, variant = split_variant(name)
+    if backend != "triton":
+        return
+    from distancenet_ops.triton import correlation as triton_correlation
+    if variant is not None and variant not in triton_correlation.EAGER_MODES:
+        raise SystemExit(f"--backends: {name}: the triton eager mode must be one of "
+                         f"{triton_correlation.EAGER_MODES}")
+    triton_correlation.EAGER = variant or DEFAULT_TRITON_EAGER
+
+
+def make_call(name, pass_name, shape, dtype, device):
+    backend = split_variant(name)[0]
+    use_variant(name)
     input1, input2 = (torch.randn(shape, device=device, dtype=dtype, requires_grad=pass_name in GRAPH_PASSES)
                       for _ in range(2))
 
@@ -176,17 +205,17 @@ def main(argv=None):
     available = [name for name, info in distancenet_ops.available_backends().items()
                  if info["available"] and (args.device in info["devices"] or "any" in info["devices"])]
     backends = args.backends.split(",") if args.backends else available
-    missing = [name for name in backends if name not in available]
+    missing = [name for name in backends if split_variant(name)[0] not in available]
     if missing:
         raise SystemExit(f"--backends: not available on {args.device}: {', '.join(missing)} "
                          f"(available: {', '.join(available)})")
     device_name = torch.cuda.get_device_name() if args.device == "cuda" else "cpu"
     print(f"device: {device_name}; torch {torch.__version__}; shape {'x'.join(map(str, args.shape))} {args.dtype}; "
           f"{args.calls} calls a round, {args.rounds} rounds")
-    print(f"{'backend':10} {'pass':27} {'host us/call':>13} {'latency us':>11}")
+    print(f"{'backend':15} {'pass':27} {'host us/call':>13} {'latency us':>11}")
     for backend in backends:
         for pass_name in PASSES:
-            if pass_name.startswith("backward op") and backend not in BACKWARD_OPS:
+            if pass_name.startswith("backward op") and split_variant(backend)[0] not in BACKWARD_OPS:
                 continue
             call = make_call(backend, pass_name, args.shape, dtype, args.device)
             for _ in range(5):  # compiles, tunes, caches
@@ -194,11 +223,12 @@ def main(argv=None):
             synchronize(args.device)
             host = host_time(call, args.device, args.calls, args.rounds)
             wait = latency(call, args.device, args.rounds)
-            print(f"{backend:10} {pass_name:27} {host * 1e6:13.1f} {wait * 1e6:11.1f}", flush=True)
+            print(f"{backend:15} {pass_name:27} {host * 1e6:13.1f} {wait * 1e6:11.1f}", flush=True)
             if backend in args.profile.split(","):
                 print(profile(call, args.calls), flush=True)
             if backend in args.trace.split(",") and pass_name == "forward+backward":
                 print(trace(call, args.calls, args.device), flush=True)
+    use_variant("triton")  # (back to the default mode)
 
 
 if __name__ == "__main__":

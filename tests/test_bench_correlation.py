@@ -80,6 +80,11 @@ def test_triton_variants_set_layout_and_float32_mode(monkeypatch):
     assert triton_correlation.TRANSPOSE == "aten"
     bench_correlation.use_variant("triton")
     assert triton_correlation.TRANSPOSE == "tiled"
+    monkeypatch.setattr(triton_correlation, "EAGER", triton_correlation.EAGER)
+    bench_correlation.use_variant("triton[op]")
+    assert triton_correlation.EAGER == "op"
+    bench_correlation.use_variant("triton")
+    assert triton_correlation.EAGER == "direct"
     with pytest.raises(SystemExit, match="unknown triton variant 'nchw'"):
         bench_correlation.use_variant("triton[nchw]")
 

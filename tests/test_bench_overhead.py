@@ -35,3 +35,16 @@ def test_bench_overhead_refuses_bad_arguments(argv, message, capsys):
 def test_bench_overhead_names_an_unavailable_backend():
     with pytest.raises(SystemExit, match="--backends: not available on cpu: cuda"):
         bench_overhead.main(["--device", "cpu", "--backends", "cuda"])
+
+
+def test_triton_variants_pick_the_eager_mode(monkeypatch):
+    triton_correlation = pytest.importorskip("distancenet_ops.triton.correlation")
+    monkeypatch.setattr(triton_correlation, "EAGER", triton_correlation.EAGER)
+    assert bench_overhead.split_variant("triton[cached]") == ("triton", "cached")
+    assert bench_overhead.split_variant("cuda") == ("cuda", None)
+    bench_overhead.use_variant("triton[op]")
+    assert triton_correlation.EAGER == "op"
+    bench_overhead.use_variant("triton")
+    assert triton_correlation.EAGER == bench_overhead.DEFAULT_TRITON_EAGER == "direct"
+    with pytest.raises(SystemExit, match=r"triton\[fast\]: the triton eager mode must be one of"):
+        bench_overhead.use_variant("triton[fast]")

@@ -372,7 +372,11 @@ def assert_tma_forward_gives_the_formula(monkeypatch, config, config_name, dtype
                                                   real_launch(kernel, *a, **kw)))
     out = distancenet_ops.correlation(input1, input2, kernel_size=k, max_displacement=d, stride1=s1, stride2=s2,
                                       padding=pad, backend="triton")
-    assert launched == [(triton_correlation._correlation_forward_tma_kernel, 1)]
+    # (the layouts' copies and presplit's split launch through _launch too)
+    helpers = (triton_correlation._correlation_channels_last_kernel,
+               triton_correlation._correlation_channels_last_pair_kernel, triton_correlation._split_kernel)
+    assert [entry for entry in launched if entry[0] not in helpers] == [
+        (triton_correlation._correlation_forward_tma_kernel, 1)]
     assert_every_output_is_the_formulas(out, input1, input2, geometry, dtype)
 
 
@@ -564,3 +568,59 @@ def test_nhwc_all_launches_three_kernels_forward_and_five_backward(monkeypatch):
     assert launched == ["_correlation_channels_last_kernel", "_correlation_channels_last_pair_kernel",
                         "_correlation_grad1_kernel", "_correlation_grad2_kernel",
                         "_correlation_channels_last_pair_kernel"]
+
+
+@needs_triton_here
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_each_eager_mode_gives_the_same_values_and_gradients(monkeypatch, dtype):
+    """EAGER "direct" (CorrelationTritonFunction over the ops' bodies), "cached" and "op" (the registered ops and
+    torch.library's autograd) run the same kernels: the same output and gradients, bit for bit; "direct" records
+    its own autograd node."""
+    input1, input2 = make_inputs((2, 8, 6, 9), dtype, DEVICE, requires_grad=True)
+    grad = torch.randn(2, 25, 6, 9, dtype=dtype, device=DEVICE)
+    results = {}
+    for mode in triton_correlation.EAGER_MODES:
+        monkeypatch.setattr(triton_correlation, "EAGER", mode)
+        out = distancenet_ops.correlation(input1, input2, max_displacement=2, stride2=1, backend="triton")
+        assert ("CorrelationTritonFunction" in out.grad_fn.name()) == (mode == "direct")
+        results[mode] = (out, *torch.autograd.grad(out, (input1, input2), grad))
+        with torch.no_grad():
+            assert torch.equal(distancenet_ops.correlation(input1, input2, max_displacement=2, stride2=1,
+                                                           backend="triton"), out)
+    for mode in ("cached", "op"):
+        for ours, theirs in zip(results["direct"], results[mode]):
+            assert torch.equal(ours, theirs)
+    for mode, message in (("direct", "no second derivative"), ("op", "no autograd formula")):
+        monkeypatch.setattr(triton_correlation, "EAGER", mode)  # a second derivative refused, in either mode
+        out = distancenet_ops.correlation(input1, input2, max_displacement=2, stride2=1, backend="triton")
+        with pytest.raises(RuntimeError, match=message):
+            grad1, _ = torch.autograd.grad(out, (input1, input2), grad, create_graph=True)
+            grad1.sum().backward()
+
+
+@needs_triton_here
+def test_a_dispatch_mode_or_a_tensor_subclass_sees_the_registered_op():
+    """EAGER "direct" skips the registered ops only where nothing but eager autograd watches: a TorchDispatchMode
+    (here one that records what it sees) and fake tensors get the op itself."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Recording(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.seen.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    assert triton_correlation.EAGER == "direct"
+    input1, input2 = make_inputs((1, 4, 5, 6), torch.float32, DEVICE)
+    with Recording() as mode:
+        distancenet_ops.correlation(input1, input2, max_displacement=1, stride2=1, backend="triton")
+    assert "distancenet_ops.correlation_triton.default" in mode.seen
+    assert triton_correlation._runs_eagerly(input1, input2)
+    with torch._subclasses.fake_tensor.FakeTensorMode() as fake_mode:
+        fake1, fake2 = fake_mode.from_tensor(input1), fake_mode.from_tensor(input2)
+        assert not triton_correlation._runs_eagerly(fake1, fake2)
+        out = distancenet_ops.correlation(fake1, fake2, max_displacement=1, stride2=1, backend="triton")
+        assert out.shape == (1, 9, 5, 6)

@@ -61,11 +61,13 @@ import warnings
 import torch
 import triton
 import triton.language as tl
+from torch._library.triton import is_wrap_triton_enabled, set_wrap_triton_enabled
 from torch.library import triton_op, wrap_triton
 
 from .. import _backends
 from .._autograd import register_correlation_autograd
 from .._params import CorrelationParams, check_params
+from .launcher import LaunchCache
 
 INTERPRETED = os.environ.get("TRITON_INTERPRET") == "1"
 _SUPPORTED_DTYPES = (torch.float16, torch.bfloat16, torch.float32)
@@ -333,6 +335,18 @@ TRANSPOSES = ("tiled", "aten")
 TRANSPOSE = os.environ.get("DISTANCENET_OPS_TRITON_TRANSPOSE", "tiled")
 if TRANSPOSE not in TRANSPOSES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_TRANSPOSE must be one of {TRANSPOSES}, got {TRANSPOSE!r}")
+# How an eager call reaches the kernels (torch.compile and every other tracer always take the registered ops):
+#   "direct" (default): correlation() runs the ops' Python bodies through CorrelationTritonFunction, a plain
+#       autograd.Function, where nothing but eager autograd can see the call (_runs_eagerly), and every launch
+#       after a signature's first goes through LAUNCHES (launcher.py). On a 2-core CPU with the launches stubbed
+#       out, a forward+backward at 1x16x8x12 cost the host 279 us this way against 433 us through the registered
+#       ops (torch.library's autograd, dispatcher and wrappers);
+#   "cached": the registered ops, with the cached launches;
+#   "op": the registered ops, each launch through Triton's own launch path.
+EAGER_MODES = ("direct", "cached", "op")
+EAGER = os.environ.get("DISTANCENET_OPS_TRITON_EAGER", "direct")
+if EAGER not in EAGER_MODES:
+    raise ValueError(f"DISTANCENET_OPS_TRITON_EAGER must be one of {EAGER_MODES}, got {EAGER!r}")
 # What the tuned block shape depends on; image sizes and batch are deliberately absent (see the module docstring).
 _TUNE_KEY = ["C", "D", "KSIZE", "S1", "S2", "PRECISION"]
 _SIZE_ARGS = ["H", "W", "Ho", "Wo"]
@@ -975,8 +989,8 @@ def _split_tf32(tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     high, low = torch.empty_like(tensor), torch.empty_like(tensor)
     if tensor.numel() and _launches(tensor):
         with _device_guard(tensor):
-            wrap_triton(_split_kernel)[(_ceil_div(tensor.numel(), _SPLIT_BLOCK),)](
-                tensor, high, low, tensor.numel(), BLOCK=_SPLIT_BLOCK)
+            _launch(_split_kernel, (_ceil_div(tensor.numel(), _SPLIT_BLOCK),), tensor, high, low, tensor.numel(),
+                    BLOCK=_SPLIT_BLOCK)
     return high, low
 
 
@@ -1019,12 +1033,17 @@ def _ceil_div(a, b):
 
 
 _compiled_keys = set()
+LAUNCHES = LaunchCache()  # the eager launches (EAGER "direct" and "cached")
 
 
 def _launch(kernel, grid, *args, **meta):
     """kernel[grid](*args, **meta) through wrap_triton, the candidates of an autotuned kernel compiled first on
     COMPILE_THREADS threads where this is a tuning key it has not seen (where the eager op launches it: under
-    tracing wrap_triton only records the launch)."""
+    tracing wrap_triton only records the launch). An eager launch goes through LAUNCHES where EAGER allows: the
+    compiled kernel Triton ran for the first call of a signature, launched directly for the later ones."""
+    cached = EAGER != "op" and not INTERPRETED and not is_wrap_triton_enabled()
+    if cached and LAUNCHES.launch(kernel, grid, args, meta):
+        return
     if (COMPILE_THREADS > 1 and not INTERPRETED and isinstance(kernel, triton.runtime.Autotuner)
             and len(kernel.configs) > 1 and not torch.compiler.is_compiling()):
         named = dict(zip(kernel.arg_names, args), **meta)
@@ -1035,7 +1054,9 @@ def _launch(kernel, grid, *args, **meta):
                 isinstance(a, torch.Tensor) and torch._subclasses.fake_tensor.is_fake(a) for a in args):
             _compiled_keys.add(key)
             compile_candidates(kernel, grid, args, meta)
-    wrap_triton(kernel)[grid](*args, **meta)
+    compiled = wrap_triton(kernel)[grid](*args, **meta)
+    if cached:
+        LAUNCHES.remember(kernel, args, meta, compiled)
 
 
 def compile_candidates(kernel, grid, args, meta, threads=None):
@@ -1114,12 +1135,11 @@ def _tiled_copy(sources, to_channels_last: bool) -> tuple:
         tiles = source.shape[0] * _ceil_div(rows, _TRANSPOSE_BLOCK) * _ceil_div(columns, _TRANSPOSE_BLOCK)
         with _device_guard(source):
             if len(sources) == 1:
-                wrap_triton(_correlation_channels_last_kernel)[(tiles,)](
-                    source, outs[0], rows, columns, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
+                _launch(_correlation_channels_last_kernel, (tiles,), source, outs[0], rows, columns,
+                        BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
             else:
-                wrap_triton(_correlation_channels_last_pair_kernel)[(tiles, 2)](
-                    sources[0], outs[0], sources[1], outs[1], rows, columns, BLOCK_C=_TRANSPOSE_BLOCK,
-                    BLOCK_P=_TRANSPOSE_BLOCK)
+                _launch(_correlation_channels_last_pair_kernel, (tiles, 2), sources[0], outs[0], sources[1],
+                        outs[1], rows, columns, BLOCK_C=_TRANSPOSE_BLOCK, BLOCK_P=_TRANSPOSE_BLOCK)
     return outs
 
 
@@ -1180,8 +1200,7 @@ def tile_grid(batch: int, out_h: int, out_w: int, step: int, block_y: int, block
     return (batch * step * row_tiles, step * _ceil_div(_ceil_div(out_w, step), block_x))
 
 
-@triton_op(_FORWARD_OP, mutates_args=())
-def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: int, max_displacement: int,
+def _correlation_triton_forward(input1: torch.Tensor, input2: torch.Tensor, kernel_size: int, max_displacement: int,
                        stride1: int, stride2: int, padding: int) -> torch.Tensor:
     params = check_params(kernel_size, max_displacement, stride1, stride2, padding)
     _check_supported(input1, input2)
@@ -1236,8 +1255,7 @@ def correlation_triton(input1: torch.Tensor, input2: torch.Tensor, kernel_size: 
     return _channels_first(target) if target is not out else out
 
 
-@triton_op(_BACKWARD_OP, mutates_args=())
-def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor, input2: torch.Tensor,
+def _correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor, input2: torch.Tensor,
                                 kernel_size: int, max_displacement: int, stride1: int, stride2: int,
                                 padding: int) -> tuple[torch.Tensor, torch.Tensor]:
     params = check_params(kernel_size, max_displacement, stride1, stride2, padding)
@@ -1290,7 +1308,45 @@ def correlation_triton_backward(grad_output: torch.Tensor, input1: torch.Tensor,
     return grad1, grad2
 
 
+correlation_triton = triton_op(_FORWARD_OP, mutates_args=())(_correlation_triton_forward)
+correlation_triton_backward = triton_op(_BACKWARD_OP, mutates_args=())(_correlation_triton_backward)
 register_correlation_autograd(correlation_triton, correlation_triton_backward)
+
+
+class CorrelationTritonFunction(torch.autograd.Function):
+    """The ops' autograd for eager calls (EAGER "direct"): their bodies called as plain functions, which spares
+    each call torch.library's autograd node, the dispatcher's round trips and the custom-op wrappers."""
+
+    @staticmethod
+    def forward(ctx, input1, input2, params):
+        ctx.save_for_backward(input1, input2)
+        ctx.params = params
+        with set_wrap_triton_enabled(False):  # (the kernels launch now; no tracer records them)
+            return _correlation_triton_forward(input1, input2, *params)
+
+    @staticmethod
+    def backward(ctx, grad_output):
+        input1, input2 = ctx.saved_tensors
+        if torch.is_grad_enabled() and any(t.requires_grad for t in (grad_output, input1, input2)):
+            # (as the registered ops refuse it: a backward with create_graph=True would need the backward's own)
+            raise RuntimeError("correlation: the triton backend has no second derivative (its backward is not "
+                               "differentiable); use backend='torch' for higher-order gradients")
+        with set_wrap_triton_enabled(False):  # (autograd's device thread: the flag is per thread)
+            grad1, grad2 = _correlation_triton_backward(grad_output, input1, input2, *ctx.params)
+        return grad1, grad2, None
+
+
+_PLAIN_TENSORS = (torch.Tensor, torch.nn.Parameter)
+
+
+def _runs_eagerly(*tensors: torch.Tensor) -> bool:
+    """Whether nothing but eager autograd sees this call, so that the ops' bodies may run without the ops: not
+    compiling, plain tensors (no FakeTensor, FunctionalTensor or other subclass), no dispatch mode (FakeTensorMode,
+    opcheck's, FlopCounterMode) and no functorch transform (vmap, grad), all of which need the registered ops."""
+    return (not torch.compiler.is_compiling()
+            and all(type(t) in _PLAIN_TENSORS for t in tensors)
+            and torch._C._len_torch_dispatch_stack() == 0
+            and torch._C._functorch.peek_interpreter_stack() is None)
 
 
 def _keep_opaque(mode, op, types, args, kwargs):
@@ -1307,7 +1363,13 @@ if INTERPRETED:
 
 def _forward(input1: torch.Tensor, input2: torch.Tensor, params: CorrelationParams) -> torch.Tensor:
     _check_supported(input1, input2)  # before dispatch, so float64 gets the TypeError naming the other backends
-    return torch.ops.distancenet_ops.correlation_triton(input1, input2, *params.as_args())
+    args = params.as_args()
+    if EAGER == "direct" and _runs_eagerly(input1, input2):
+        if torch.is_grad_enabled() and (input1.requires_grad or input2.requires_grad):
+            return CorrelationTritonFunction.apply(input1, input2, args)
+        with set_wrap_triton_enabled(False):
+            return _correlation_triton_forward(input1, input2, *args)
+    return torch.ops.distancenet_ops.correlation_triton(input1, input2, *args)
 
 
 def _version_tuple(version: str) -> tuple:

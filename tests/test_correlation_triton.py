@@ -549,13 +549,13 @@ def test_nhwc_all_launches_three_kernels_forward_and_five_backward(monkeypatch):
     monkeypatch.setattr(triton_correlation, "TRANSPOSE", "tiled")
     monkeypatch.setattr(triton_correlation, "F32_MODE", "tf32x3")  # (presplit would add the split's launches)
     launched = []
-    wrap = triton_correlation.wrap_triton
+    launch = triton_correlation._launch  # (every launch passes here, a cached one too: LAUNCHES skips wrap_triton)
 
-    def counting(kernel):
+    def counting(kernel, *args, **meta):
         launched.append(python_function(kernel).__name__)
-        return wrap(kernel)
+        return launch(kernel, *args, **meta)
 
-    monkeypatch.setattr(triton_correlation, "wrap_triton", counting)
+    monkeypatch.setattr(triton_correlation, "_launch", counting)
     input1, input2 = make_inputs((1, 8, 6, 7), torch.float32, DEVICE, requires_grad=True)
     with torch.no_grad():
         torch.ops.distancenet_ops.correlation_triton(input1, input2, 1, 2, 1, 1, 2)

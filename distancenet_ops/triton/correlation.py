@@ -1362,13 +1362,13 @@ if INTERPRETED:
 
 
 def _forward(input1: torch.Tensor, input2: torch.Tensor, params: CorrelationParams) -> torch.Tensor:
-    _check_supported(input1, input2)  # before dispatch, so float64 gets the TypeError naming the other backends
     args = params.as_args()
-    if EAGER == "direct" and _runs_eagerly(input1, input2):
+    if EAGER == "direct" and _runs_eagerly(input1, input2):  # (the op's body checks the inputs)
         if torch.is_grad_enabled() and (input1.requires_grad or input2.requires_grad):
             return CorrelationTritonFunction.apply(input1, input2, args)
         with set_wrap_triton_enabled(False):
             return _correlation_triton_forward(input1, input2, *args)
+    _check_supported(input1, input2)  # before dispatch, so float64 gets the TypeError naming the other backends
     return torch.ops.distancenet_ops.correlation_triton(input1, input2, *args)
 
 

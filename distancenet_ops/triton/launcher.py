@@ -20,17 +20,33 @@ import threading
 import torch
 import triton
 
-_INT32 = (-2 ** 31, 2 ** 31)
+def _tensor_signature(arg):
+    return arg.dtype, arg.data_ptr() % 16 == 0
+
+
+def _int_signature(arg):
+    if -0x80000000 <= arg < 0x80000000:  # i32: 1 (a constant), a multiple of 16, or any other
+        return 1 if arg == 1 else 16 if arg % 16 == 0 else 0
+    return "i64" if arg < 2 ** 63 else "u64", arg % 16 == 0
+
+
+# by exact type, the common case (a launch's ~20 strides and sizes): 4 us a FlowNetC launch's 23 arguments on the
+# 2-core CPU against 9 us through isinstance() for each
+_SIGNATURES = {torch.Tensor: _tensor_signature, int: _int_signature, float: lambda arg: "fp32",
+               bool: lambda arg: ("i1", arg)}
 
 
 def argument_signature(arg):
     """What Triton's JIT specialises `arg` on, or a finer key; None for an argument this cache does not handle."""
-    if isinstance(arg, torch.Tensor):
-        return arg.dtype, arg.data_ptr() % 16 == 0
+    exact = _SIGNATURES.get(type(arg))
+    if exact is not None:
+        return exact(arg)
+    if isinstance(arg, torch.Tensor):  # (a subclass: nn.Parameter)
+        return _tensor_signature(arg)
     if isinstance(arg, bool):  # (before int: bool is an int)
         return "i1", arg
     if isinstance(arg, int):
-        return arg == 1, arg % 16 == 0, _INT32[0] <= arg < _INT32[1], arg >= 2 ** 63
+        return _int_signature(arg)
     if isinstance(arg, float):
         return "fp32"
     return None
@@ -101,7 +117,7 @@ class LaunchCache:
                 names = kernel.arg_names[:len(args)]
                 positions = tuple(names.index(name) for name in kernel.keys if name in names)
             self._tune_positions[id(kernel)] = positions
-        signature = tuple(argument_signature(arg) for arg in args)
+        signature = tuple(map(argument_signature, args))
         if None in signature:
             return None
         if self._driver is None:

@@ -167,8 +167,9 @@ def test_it_keeps_what_the_jit_returns(sm90_jit, cache):
 
 
 def test_the_ops_launch_uses_the_cache_only_where_the_launch_runs_now(monkeypatch):
-    """_launch: an eager launch (wrap_triton disabled, as inside the op or CorrelationTritonFunction) goes through
-    LAUNCHES after its first; a traced one (wrap_triton enabled) and EAGER "op" never do."""
+    """_launch: an eager launch of an autotuned kernel (wrap_triton disabled, as inside the op or
+    CorrelationTritonFunction) goes through LAUNCHES after its first; a traced one (wrap_triton enabled), a plain
+    JIT kernel's and EAGER "op"'s never do."""
     cache = launcher.LaunchCache()
     cache._driver = FakeDriver()
     monkeypatch.setattr(triton_correlation, "LAUNCHES", cache)
@@ -177,17 +178,23 @@ def test_the_ops_launch_uses_the_cache_only_where_the_launch_runs_now(monkeypatc
     through_triton, compiled = [], FakeCompiled()
     monkeypatch.setattr(triton_correlation, "wrap_triton",
                         lambda kernel: {(1,): lambda *args, **meta: through_triton.append(args) or compiled})
-    args, meta = scale_args(), {"BLOCK": 64, "MODE": "a"}
-    triton_correlation._launch(_scale, (1,), *args, **meta)  # wrap_triton enabled: a tracer's launch
+    monkeypatch.setattr(triton_correlation, "COMPILE_THREADS", 1)
+    _scale_tuned.configs = _scale_tuned.configs[:1]  # (one candidate: the autotuner's pick needs no tuning here)
+    _scale_tuned.best_config = _scale_tuned.configs[0]
+    args, meta = scale_args(), {"MODE": "a"}
+    triton_correlation._launch(_scale_tuned, (1,), *args, **meta)  # wrap_triton enabled: a tracer's launch
     assert len(through_triton) == 1 and len(cache) == 0
     with set_wrap_triton_enabled(False):
-        triton_correlation._launch(_scale, (1,), *args, **meta)
-        triton_correlation._launch(_scale, (1,), *args, **meta)
-    assert len(through_triton) == 2 and len(compiled.launches) == 1
+        triton_correlation._launch(_scale_tuned, (1,), *args, **meta)
+        triton_correlation._launch(_scale_tuned, (1,), *args, **meta)
+        assert len(through_triton) == 2 and len(compiled.launches) == 1
+        triton_correlation._launch(_scale, (1,), *args, BLOCK=64, **meta)  # a plain JIT kernel: Triton's launch
+        triton_correlation._launch(_scale, (1,), *args, BLOCK=64, **meta)
+    assert len(through_triton) == 4 and len(cache) == 1
     monkeypatch.setattr(triton_correlation, "EAGER", "op")
     with set_wrap_triton_enabled(False):
-        triton_correlation._launch(_scale, (1,), *args, **meta)
-    assert len(through_triton) == 3 and len(compiled.launches) == 1
+        triton_correlation._launch(_scale_tuned, (1,), *args, **meta)
+    assert len(through_triton) == 5 and len(compiled.launches) == 1
 
 
 @pytest.mark.parametrize("change", ["candidates replaced", "picks forgotten", "another pick"])

@@ -337,12 +337,13 @@ if TRANSPOSE not in TRANSPOSES:
     raise ValueError(f"DISTANCENET_OPS_TRITON_TRANSPOSE must be one of {TRANSPOSES}, got {TRANSPOSE!r}")
 # How an eager call reaches the kernels (torch.compile and every other tracer always take the registered ops):
 #   "direct" (default): correlation() runs the ops' Python bodies through CorrelationTritonFunction, a plain
-#       autograd.Function, where nothing but eager autograd can see the call (_runs_eagerly), and every launch
-#       after a signature's first goes through LAUNCHES (launcher.py). On a 2-core CPU with the launches stubbed
-#       out, a forward+backward at 1x16x8x12 cost the host 279 us this way against 433 us through the registered
-#       ops (torch.library's autograd, dispatcher and wrappers);
-#   "cached": the registered ops, with the cached launches;
+#       autograd.Function, where nothing but eager autograd can see the call (_runs_eagerly), and every launch of
+#       an autotuned kernel after a signature's first goes through LAUNCHES (launcher.py);
+#   "cached": the registered ops (torch.library's autograd, dispatcher and wrappers), with the cached launches;
 #   "op": the registered ops, each launch through Triton's own launch path.
+# Host time of a float32 call at 1x16x8x12 on an H200's host (bench_overhead.py, v69), op / cached / direct:
+# forward 591 / 396 / 338 us, forward+backward 2527 / 1998 / 1621 us; at FlowNetC's batch 9 the eager bfloat16
+# forward+backward took 2.640 / - / 1.788 ms (0.408 ms as a replayed CUDA graph: still host-bound).
 EAGER_MODES = ("direct", "cached", "op")
 EAGER = os.environ.get("DISTANCENET_OPS_TRITON_EAGER", "direct")
 if EAGER not in EAGER_MODES:
@@ -1039,9 +1040,13 @@ LAUNCHES = LaunchCache()  # the eager launches (EAGER "direct" and "cached")
 def _launch(kernel, grid, *args, **meta):
     """kernel[grid](*args, **meta) through wrap_triton, the candidates of an autotuned kernel compiled first on
     COMPILE_THREADS threads where this is a tuning key it has not seen (where the eager op launches it: under
-    tracing wrap_triton only records the launch). An eager launch goes through LAUNCHES where EAGER allows: the
-    compiled kernel Triton ran for the first call of a signature, launched directly for the later ones."""
-    cached = EAGER != "op" and not INTERPRETED and not is_wrap_triton_enabled()
+    tracing wrap_triton only records the launch). An eager launch of an autotuned kernel goes through LAUNCHES
+    where EAGER allows: the compiled kernel Triton ran for the first call of a signature, launched directly for the
+    later ones, past the autotuner's and the JIT's per-call work."""
+    # (autotuned kernels only: for a plain JIT kernel of a few arguments Triton's own launch costs the same,
+    # 27.8 us against the cache's 27.2 for the pair copy on an H200's host, bench_triton_launch.py in v70)
+    cached = (EAGER != "op" and not INTERPRETED and isinstance(kernel, triton.runtime.Autotuner)
+              and not is_wrap_triton_enabled())
     if cached and LAUNCHES.launch(kernel, grid, args, meta):
         return
     if (COMPILE_THREADS > 1 and not INTERPRETED and isinstance(kernel, triton.runtime.Autotuner)

@@ -26,7 +26,7 @@ import time
 import torch
 
 import distancenet_ops
-from bench_correlation import FLOWNETC
+from bench_correlation import FLOWNETC, split_variant
 
 try:
     from distancenet_ops.triton import correlation as _triton_correlation
@@ -88,12 +88,6 @@ class Worker:
     def run(self, fn):
         self.tasks.put(fn)
         self.done.get()
-
-
-def split_variant(name):
-    """("triton", "op") for "triton[op]", (name, None) for a plain name."""
-    backend, _, variant = name.partition("[")
-    return backend, variant.rstrip("]") or None
 
 
 def use_variant(name):

@@ -95,7 +95,7 @@ class LaunchCache:
     """Launches of one or more Triton kernels, cached per call signature (see the module docstring).
 
     launch() returns True when it launched from the cache; False means the caller launches through Triton and
-    hands the result to remember(), with the key launch() returned in `pending` (per thread)."""
+    hands the result to remember(), which files it under the key launch() computed (kept per thread)."""
 
     def __init__(self):
         self._entries = {}

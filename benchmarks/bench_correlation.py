@@ -78,9 +78,10 @@ def parse_args(argv=None):
     parser.add_argument("--variants", default="",
                         help="comma-separated kernel variants to time beside the defaults: triton[LAYOUT+F32] (see "
                         "distancenet_ops.triton.correlation.LAYOUTS and F32_MODES, e.g. triton[given], "
-                        "triton[presplit], triton[op] for EAGER), cuda[nchw] (the NCHW FFMA kernels), cuda[fwd2x3+bwd64] (the two-row "
-                        "forward tile and the 64-channel two-row backward tile: the earlier defaults), cuda[fwd2x2] "
-                        "(two rows, two displacements), cuda[fwd1x3r168] (the default tile with 168 registers), "
+                        "triton[presplit], triton[op] for EAGER), cuda[nchw] (the NCHW FFMA kernels), "
+                        "cuda[fwd2x3+bwd64] (the two-row forward tile and the 64-channel two-row backward tile: "
+                        "the earlier defaults), cuda[fwd2x2] (two rows, two displacements), cuda[fwd1x3r168] "
+                        "(the default tile with 168 registers), "
                         "cuda[f32cvt] (float32 split into TF32 parts by cvt.rna instead of the default masks), "
                         "cuda[f32mask] (the default split, named), cuda[cpasync] (the forward's stages copied by "
                         "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named), "

@@ -26,13 +26,7 @@ import time
 import torch
 
 import distancenet_ops
-from bench_correlation import FLOWNETC, split_variant
-
-try:
-    from distancenet_ops.triton import correlation as _triton_correlation
-    DEFAULT_TRITON_EAGER = _triton_correlation.EAGER
-except ImportError:  # (no triton: no triton variants either)
-    DEFAULT_TRITON_EAGER = None
+from bench_correlation import DEFAULT_TRITON_EAGER, FLOWNETC, split_variant
 
 
 def parse_args(argv=None):

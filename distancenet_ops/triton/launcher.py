@@ -20,6 +20,7 @@ import threading
 import torch
 import triton
 
+
 def _tensor_signature(arg):
     return arg.dtype, arg.data_ptr() % 16 == 0
 

@@ -948,9 +948,7 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
 
     // A thread copies the same 16-byte part of every kParts-th window pixel: blockDim.x is a multiple of kParts
     // (plan_backward_mma_nhwc checks it), so the part, its channel and its place in a staged row are the thread's
-    // own, and a chunk costs a table lookup, an address and the copy. The part's terms are derived again at each
-    // issue (a few integer instructions a row) rather than held: kept live through the mma loop, they cost the
-    // 256-channel tile spills at its 168-register cap.
+    // own, and a chunk costs a table lookup, an address and the copy.
     constexpr int kParts = CB / EPC;  // 16-byte chunks per staged pixel
     auto issue = [&](int m, int buffer) {
       const int part = threadIdx.x % kParts, w_step = blockDim.x / kParts;
@@ -988,9 +986,9 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
       // Loads are batched kBandBatch pixels per warp (all issued before the first store), so that many are in
       // flight: a load-store loop would wait out one L2 round trip per element.
       // Everything that depends on the pixel alone (its grad_out address, whether it exists, its band row) is one
-      // value for the whole warp, to which the lanes add their displacement's fixed offset: a few instructions an
-      // element, where deriving each element's slot from its own (class, unit, o) spent most of the bfloat16
-      // backward's instructions on index arithmetic (notes v3.25).
+      // value for the whole warp, to which the lanes add their displacement's fixed offset, instead of each
+      // element's slot from its own (class, unit, o). It saves less than estimated (ncu, notes v3.25: 1-7 % of
+      // the instructions), but float32's backward runs 6 % faster.
       // With the band rows of (j, class) in unit order, element (us, oi) lands in row u and column kk:
       //   grad1: u = us, kk = u % 16 + oi;   grad2: u = us - 2R + oi, kk = us - 16 * (u / 16)
       // (the m-tile of a grad2 element is that of its row u, and its column counts from the m-tile's first unit).
@@ -1020,18 +1018,21 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
                 const int64_t xg = x_first + int64_t(s2) * us;
                 const bool pixel_ok = row_ok && xg >= 0 && xg < g.Wo;
                 const scalar_t* src = grad_row + (pixel_ok ? xg * DD : 0);
-                int slot;
-                bool ok;
                 if constexpr (kGrad2) {
+                  // The early exit and the guarded load keep each load in a block of its own: as one straight
+                  // block (like grad1's), ptxas interleaved grad2's loads with the stores below, one L2 round trip
+                  // an element (notes v3.25: 768 -> 941 us in bfloat16 on the H100).
                   const int u = us - 2 * g.R + oi;
-                  ok = lane_ok && us < n_us && unsigned(u) < unsigned(a_rows);
-                  slot = u * t.pitch_a + (us - (u & ~15)) * es;
+                  slots[k] = -1;
+                  vals[k] = scalar_t(0.f);
+                  if (!lane_ok || us >= n_us || unsigned(u) >= unsigned(a_rows)) continue;
+                  if (pixel_ok) vals[k] = src[oi];
+                  slots[k] = u * t.pitch_a + (us - (u & ~15)) * es;
                 } else {
-                  ok = lane_ok && us < n_us;
-                  slot = us * t.pitch_a + ((us & 15) + oi) * es;
+                  const bool ok = lane_ok && us < n_us;
+                  slots[k] = ok ? us * t.pitch_a + ((us & 15) + oi) * es : -1;
+                  vals[k] = (ok && pixel_ok) ? src[oi] : scalar_t(0.f);
                 }
-                slots[k] = ok ? slot : -1;
-                vals[k] = (ok && pixel_ok) ? src[oi] : scalar_t(0.f);
               }
 #pragma unroll
               for (int k = 0; k < kBandBatch; ++k)

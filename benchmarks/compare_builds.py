@@ -12,11 +12,11 @@ contiguous (the NCHW-to-channels-last copy in front of them) in float32, bfloat1
 import argparse
 import os
 import sys
-import tempfile
 
 import torch
 
 import distancenet_ops
+from distancenet.train import save_atomically
 
 # (B, C, H, W), (kernel_size, max_displacement, stride1, stride2, padding)
 CASES = {
@@ -48,18 +48,6 @@ def results(backend, device, cases):
                 grad1, grad2 = torch.autograd.grad(out, inputs, grad)
                 found[f"{case}/{dtype_name}/{layout}"] = tuple(t.detach().cpu() for t in (out, grad1, grad2))
     return found
-
-
-def save_atomically(obj, path):
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".partial")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def main(argv=None):

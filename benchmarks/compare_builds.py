@@ -31,7 +31,8 @@ LAYOUTS = ("channels_last", "contiguous")
 
 
 def results(backend, device, cases):
-    """{case/dtype/layout: (out, grad1, grad2)} on the CPU, from a generator seeded once per case."""
+    """{case/dtype/layout: (out, grad1, grad2)} on the CPU. The generator is seeded afresh for every dtype and
+    layout, so each of them correlates the same values (rounded to its dtype)."""
     found = {}
     for case in cases:
         shape, (k, d, s1, s2, pad) = CASES[case]

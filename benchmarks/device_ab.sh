@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# An A/B of two builds of the extension on one warm GPU machine: the tree's (built or copied in by device_run.sh,
+# which runs first) against an older one carried as .carry/baseline (a distancenet_ops package with its .so and a
+# COMMIT file naming its commit). The builds take turns (old, new, old, new, ...) so a drift of the clocks shows
+# as a difference between the two runs of one build, not as a difference between builds.
+# Usage (repo root, on the device, after device_run.sh): bash benchmarks/device_ab.sh [compare] [bench] [ncu]
+# AB_ROUNDS (2) sets the number of bench turns per build; AB_BENCH_ARGS replaces the bench's options;
+# AB_NCU_KERNEL (a regex, correlation_backward_mma) names the kernels ncu counts.
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-benchmarks/results}
+stages=${*:-compare bench ncu}
+has() { [[ " $stages " == *" $1 "* ]]; }
+log() { echo "== $(date +%H:%M:%S) $*"; }
+old=$PWD/.carry/baseline
+[ -f "$old/COMMIT" ] || { echo "no baseline build at $old (see this script's header)"; exit 1; }
+old_commit=$(cat "$old/COMMIT")
+new=$PWD
+# PYTHONPATH picks the build: the package directory that comes first is the one imported
+with() { local build=$1; shift; PYTHONPATH=$build:$PWD/models:$PWD/.carry/prebuilt/peer "$@"; }
+
+if has compare; then
+  log "compare_builds: $old_commit saved, the tree's build compared bit for bit"
+  with "$old" timeout 90 python3 benchmarks/compare_builds.py --save "$OUT/ab_old.pt" \
+    && with "$new" timeout 90 python3 benchmarks/compare_builds.py --against "$OUT/ab_old.pt"
+  echo "compare_builds rc $?"
+  rm -f "$OUT/ab_old.pt"
+fi
+if has bench; then
+  bench_args=${AB_BENCH_ARGS:---batches 36,9 --dtypes float32,bfloat16 --repeats 10 --backends cuda --graph}
+  for round in $(seq "${AB_ROUNDS:-2}"); do
+    for build in old new; do
+      dir=$([ "$build" = old ] && echo "$old" || echo "$new")
+      log "bench, $build build ($([ "$build" = old ] && echo "$old_commit" || echo tree)), round $round"
+      with "$dir" timeout 90 python3 benchmarks/bench_correlation.py --device cuda $bench_args \
+        --csv "$OUT/ab_${build}_$round.csv" 2>&1 | tail -40
+    done
+  done
+fi
+if has ncu; then
+  stalls=""
+  for reason in long_scoreboard barrier short_scoreboard mio_throttle lg_throttle wait math_pipe_throttle; do
+    stalls="$stalls,smsp__average_warps_issue_stalled_${reason}_per_issue_active.ratio"
+  done
+  metrics="gpu__time_duration.sum,smsp__inst_executed.sum,launch__registers_per_thread"
+  metrics="$metrics,smsp__issue_active.avg.pct_of_peak_sustained_active$stalls"
+  for build in old new; do
+    dir=$([ "$build" = old ] && echo "$old" || echo "$new")
+    log "ncu, $build build"
+    with "$dir" timeout 120 ncu --clock-control none --kernel-name regex:"${AB_NCU_KERNEL:-correlation_backward_mma}" \
+      --launch-count 4 --metrics "$metrics" python3 benchmarks/profile_correlation.py 2>&1 \
+      | grep -vE "^==PROF==|^\s*$"
+  done
+fi
+log "ab done"

@@ -18,13 +18,15 @@ import torch
 import distancenet_ops
 from distancenet.train import save_atomically
 
-# (B, C, H, W), (kernel_size, max_displacement, stride1, stride2, padding)
+# The geometries the channels-last CUDA kernels are tested on (tests/test_correlation_cuda.py takes them from
+# here, adding one the tiling planner must refuse): (B, C, H, W), (kernel_size, max_displacement, stride1, stride2,
+# padding)
 CASES = {
-    "flownetc": ((2, 256, 32, 96), (1, 20, 1, 2, 20)),
-    "xtiles_ctail": ((2, 40, 9, 150), (1, 4, 1, 2, 4)),
+    "flownetc": ((2, 256, 32, 96), (1, 20, 1, 2, 20)),  # 5 n-tiles, 8 stages of channels
+    "xtiles_ctail": ((2, 40, 9, 150), (1, 4, 1, 2, 4)),  # 3 n-tiles, two x-tiles, a partial last stage
     "s2_1": ((1, 24, 11, 61), (1, 4, 1, 1, 4)),
     "s2_3": ((1, 16, 13, 50), (1, 6, 1, 3, 2)),
-    "pad_gt_d": ((1, 8, 7, 20), (1, 2, 1, 1, 5)),
+    "pad_gt_d": ((1, 8, 7, 20), (1, 2, 1, 1, 5)),  # zero rows and columns staged by zero-filling copies
 }
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 LAYOUTS = ("channels_last", "contiguous")

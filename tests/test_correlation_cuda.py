@@ -6,6 +6,8 @@ skipped without a GPU.
 """
 
 import math
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -15,6 +17,9 @@ from distancenet_ops import _backends
 
 import test_correlation
 from test_correlation import CONFIGS, NONFINITE_BITS, loop_reference, make_inputs, tolerance_bound
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import compare_builds  # noqa: E402  (the channels-last geometries live with the build comparison)
 
 pytestmark = [
     pytest.mark.gpu,
@@ -103,11 +108,7 @@ def test_float32_is_tf32_only_on_opt_in(monkeypatch, precision, layout):
 
 
 NHWC_CASES = {
-    "flownetc": ((2, 256, 32, 96), FLOWNETC),        # 5 n-tiles, 8 stages of channels
-    "xtiles_ctail": ((2, 40, 9, 150), (1, 4, 1, 2, 4)),  # 3 n-tiles, two x-tiles, a partial last stage
-    "s2_1": ((1, 24, 11, 61), (1, 4, 1, 1, 4)),
-    "s2_3": ((1, 16, 13, 50), (1, 6, 1, 3, 2)),
-    "pad_gt_d": ((1, 8, 7, 20), (1, 2, 1, 1, 5)),    # zero rows and columns staged by zero-filling copies
+    **compare_builds.CASES,
     # s2 = 8, R = 5: the forward's two stages need 240 KB of shared memory (2 x 8 classes x (2 x 16 + 4 x 40)
     # pixels x 80 B), beyond any GPU's per-block opt-in (227 KB on sm_90): the planner must refuse the tiling
     # (cudaFuncSetAttribute would fail) and the NCHW kernels take the call

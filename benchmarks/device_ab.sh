@@ -5,10 +5,12 @@
 # as a difference between the two runs of one build, not as a difference between builds.
 # Usage (repo root, on the device, after device_run.sh): bash benchmarks/device_ab.sh [compare] [bench] [ncu]
 # AB_ROUNDS (2) sets the number of bench turns per build; AB_BENCH_ARGS replaces the bench's options;
-# AB_NCU_KERNEL (a regex, correlation_backward_mma) names the kernels ncu counts.
+# AB_NCU_KERNEL (a regex, correlation_backward_mma) names the kernels ncu counts; AB_COMPARE_ARGS (--backend cuda
+# --device cuda) what compare_builds runs.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-benchmarks/results}
+mkdir -p "$OUT"
 stages=${*:-compare bench ncu}
 has() { [[ " $stages " == *" $1 "* ]]; }
 log() { echo "== $(date +%H:%M:%S) $*"; }
@@ -21,8 +23,9 @@ with() { local build=$1; shift; PYTHONPATH=$build:$PWD/models:$PWD/.carry/prebui
 
 if has compare; then
   log "compare_builds: $old_commit saved, the tree's build compared bit for bit"
-  with "$old" timeout 90 python3 benchmarks/compare_builds.py --save "$OUT/ab_old.pt" \
-    && with "$new" timeout 90 python3 benchmarks/compare_builds.py --against "$OUT/ab_old.pt"
+  compare_args=${AB_COMPARE_ARGS:---backend cuda --device cuda}
+  with "$old" timeout 90 python3 benchmarks/compare_builds.py $compare_args --save "$OUT/ab_old.pt" \
+    && with "$new" timeout 90 python3 benchmarks/compare_builds.py $compare_args --against "$OUT/ab_old.pt"
   echo "compare_builds rc $?"
   rm -f "$OUT/ab_old.pt"
 fi

@@ -16,13 +16,13 @@ has() { [[ " $stages " == *" $1 "* ]]; }
 log() { echo "== $(date +%H:%M:%S) $*"; }
 old=$PWD/.carry/baseline
 [ -f "$old/COMMIT" ] || { echo "no baseline build at $old (see this script's header)"; exit 1; }
-old_commit=$(cat "$old/COMMIT")
 new=$PWD
+declare -A build_dir=([old]=$old [new]=$new) build_name=([old]=$(cat "$old/COMMIT") [new]=tree)
 # PYTHONPATH picks the build: the package directory that comes first is the one imported
 with() { local build=$1; shift; PYTHONPATH=$build:$PWD/models:$PWD/.carry/prebuilt/peer "$@"; }
 
 if has compare; then
-  log "compare_builds: $old_commit saved, the tree's build compared bit for bit"
+  log "compare_builds: ${build_name[old]} saved, the tree's build compared bit for bit"
   compare_args=${AB_COMPARE_ARGS:---backend cuda --device cuda}
   with "$old" timeout 90 python3 benchmarks/compare_builds.py $compare_args --save "$OUT/ab_old.pt" \
     && with "$new" timeout 90 python3 benchmarks/compare_builds.py $compare_args --against "$OUT/ab_old.pt"
@@ -33,9 +33,8 @@ if has bench; then
   bench_args=${AB_BENCH_ARGS:---batches 36,9 --dtypes float32,bfloat16 --repeats 10 --backends cuda --graph}
   for round in $(seq "${AB_ROUNDS:-2}"); do
     for build in old new; do
-      dir=$([ "$build" = old ] && echo "$old" || echo "$new")
-      log "bench, $build build ($([ "$build" = old ] && echo "$old_commit" || echo tree)), round $round"
-      with "$dir" timeout 90 python3 benchmarks/bench_correlation.py --device cuda $bench_args \
+      log "bench, $build build (${build_name[$build]}), round $round"
+      with "${build_dir[$build]}" timeout 90 python3 benchmarks/bench_correlation.py --device cuda $bench_args \
         --csv "$OUT/ab_${build}_$round.csv" 2>&1 | tail -40
     done
   done
@@ -48,9 +47,8 @@ if has ncu; then
   metrics="gpu__time_duration.sum,smsp__inst_executed.sum,launch__registers_per_thread"
   metrics="$metrics,smsp__issue_active.avg.pct_of_peak_sustained_active$stalls"
   for build in old new; do
-    dir=$([ "$build" = old ] && echo "$old" || echo "$new")
-    log "ncu, $build build"
-    with "$dir" timeout 120 ncu --clock-control none --kernel-name regex:"${AB_NCU_KERNEL:-correlation_backward_mma}" \
+    log "ncu, $build build (${build_name[$build]})"
+    with "${build_dir[$build]}" timeout 120 ncu --clock-control none --kernel-name regex:"${AB_NCU_KERNEL:-correlation_backward_mma}" \
       --launch-count 4 --metrics "$metrics" python3 benchmarks/profile_correlation.py 2>&1 \
       | grep -vE "^==PROF==|^\s*$"
   done

@@ -108,24 +108,6 @@ __device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4],
 #endif
 }
 
-// D += A * B, A 16x8 row-major (2 regs: a0, a1 of the 16x16 fragment), B 8x8 col-major (1 reg), D 16x8 fp32.
-template <typename scalar_t>
-__device__ __forceinline__ void mma_1688(float (&d)[4], uint32_t a0, uint32_t a1, uint32_t b0) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  if constexpr (std::is_same_v<scalar_t, at::BFloat16>) {
-    asm volatile("mma.sync.aligned.m16n8k8.row.col.f32.bf16.bf16.f32 {%0, %1, %2, %3}, {%4, %5}, {%6}, "
-                 "{%0, %1, %2, %3};\n"
-                 : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
-                 : "r"(a0), "r"(a1), "r"(b0));
-  } else {
-    asm volatile("mma.sync.aligned.m16n8k8.row.col.f32.f16.f16.f32 {%0, %1, %2, %3}, {%4, %5}, {%6}, "
-                 "{%0, %1, %2, %3};\n"
-                 : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
-                 : "r"(a0), "r"(a1), "r"(b0));
-  }
-#endif
-}
-
 // n-tiles a 16-unit m-tile's band needs, rounded up to an instantiated count; 0 when the band is too wide.
 int mma_forward_nt(const Geometry& g) {
   const int need = int(ceil_div(16 + 2 * int64_t(g.R), 8));
@@ -1069,10 +1051,6 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
           // float32: the band of 16 + 2R units needs t.k8 k-steps of 8 (5 of KS = 3's 6 at R = 10); A is zero
           // beyond them
           if (kFloat && 2 * ks + sub >= t.k8) continue;
-          // 16-bit: where the band ends in the first half of the last k16-step (t.k8 odd: 36 units at R = 10, of
-          // KS = 3's 48), that step is one m16n8k8 mma a tile: the zero half of A is not multiplied (a sixth of
-          // the band's products at FlowNetC)
-          const bool half_step = !kFloat && ks == KS - 1 && t.k8 < 2 * KS;
           const int kbyte = (kFloat ? 32 * (2 * ks + sub) : 32 * ks);  // 32 bytes per mma k-step
           typename Mma::A a[NY];
 #pragma unroll
@@ -1097,22 +1075,6 @@ correlation_backward_mma_nhwc(const scalar_t* __restrict__ grad, const scalar_t*
                                               size_t(8 * (n_first + n + b_ntile)) * sizeof(scalar_t));
             }
             const typename Mma::B b_n = Mma::template split<2>(bq), b_n1 = Mma::template split<2>(bq + 2);
-            if constexpr (!kFloat) {
-              if (ks == KS - 1) {
-                // k 0-7 of the last step (A registers 0-1: rows 0-7 and 8-15 of k 0-7; B register 0), then k 8-15
-                // only where the band reaches them
-#pragma unroll
-                for (int j = 0; j < NY; ++j) {
-                  mma_1688<scalar_t>(acc[j][n], a[j].hi[0], a[j].hi[1], b_n.hi[0]);
-                  mma_1688<scalar_t>(acc[j][n + 1], a[j].hi[0], a[j].hi[1], b_n1.hi[0]);
-                  if (!half_step) {
-                    mma_1688<scalar_t>(acc[j][n], a[j].hi[2], a[j].hi[3], b_n.hi[1]);
-                    mma_1688<scalar_t>(acc[j][n + 1], a[j].hi[2], a[j].hi[3], b_n1.hi[1]);
-                  }
-                }
-                continue;
-              }
-            }
 #pragma unroll
             for (int j = 0; j < NY; ++j) {
               Mma::mma(acc[j][n], a[j], b_n);

@@ -55,7 +55,8 @@ DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch
 def gpu_unit(backend, dtype, pass_name):
     backend, variant = split_variant(backend)
     if backend == "cuda":
-        return "ffma" if "nchw" in (variant or "").split("+") else "tensor"
+        # the NCHW band kernels and the generic ones (cuda[direct], at k > 1 or stride1 > 1) run on FFMA
+        return "ffma" if {"nchw", "direct"} & set((variant or "").split("+")) else "tensor"
     return {"triton": "tensor", "torch": "cublas"}.get(backend, "ffma")
 
 
@@ -94,7 +95,8 @@ def parse_args(argv=None):
                         "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named), "
                         "cuda[bwdg1] / cuda[bwdg2] (the backward with one or two channel groups of warps), "
                         "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a backward block; the default: "
-                        "256 where C > 128 and its stages fit)")
+                        "256 where C > 128 and its stages fit), cuda[direct] / cuda[pool] (at kernel_size > 1 or "
+                        "stride1 > 1: the generic kernels, or the default k = 1 band kernels plus an average pool)")
     parser.add_argument("--passes", default=None,
                         help="comma-separated, of " + ", ".join(PASSES) + " (default: all three on cuda; forward "
                         "and forward+backward on cpu, where backward alone is not timed). A forward-only run "
@@ -305,10 +307,12 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_TRANSPOSE"] = part
             elif part in ("tma", "cpasync"):  # the forward's stage copies (tma: the default on sm_90)
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_COPY"] = "cp.async" if part == "cpasync" else part
+            elif part in ("pool", "direct"):  # k > 1 or stride1 > 1: pooled band kernels (the default) or generic
+                os.environ["DISTANCENET_OPS_CUDA_PATCH"] = part
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
                          f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, bwd128, bwd256, bwdg1, "
-                         f"bwdg2, f32mask, f32cvt, tiled, aten, tma, cpasync, joined by +)")
+                         f"bwdg2, f32mask, f32cvt, tiled, aten, tma, cpasync, pool, direct, joined by +)")
 
 
 def report_autotune():

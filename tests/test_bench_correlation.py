@@ -28,6 +28,8 @@ CUDA_KNOBS = bench_correlation.CUDA_KNOBS
     ("cuda[f32cvt]", {"DISTANCENET_OPS_CUDA_F32_SPLIT": "cvt"}),
     ("cuda[aten]", {"DISTANCENET_OPS_CUDA_TRANSPOSE": "aten"}),
     ("cuda[tiled]", {"DISTANCENET_OPS_CUDA_TRANSPOSE": "tiled"}),
+    ("cuda[direct]", {"DISTANCENET_OPS_CUDA_PATCH": "direct"}),
+    ("cuda[pool+nchw]", {"DISTANCENET_OPS_CUDA_PATCH": "pool", "DISTANCENET_OPS_CUDA_LAYOUT": "nchw"}),
     ("cuda[f32mask+fwd1x3r168]", {"DISTANCENET_OPS_CUDA_F32_SPLIT": "mask",
                                   "DISTANCENET_OPS_CUDA_FORWARD_TILE": "1x3r168"}),
 ])
@@ -47,6 +49,8 @@ def test_floor_unit_follows_the_variant():
     import torch
     assert bench_correlation.gpu_unit("cuda", torch.float32, "forward") == "tensor"
     assert bench_correlation.gpu_unit("cuda[nchw+bwd64]", torch.float32, "forward") == "ffma"
+    assert bench_correlation.gpu_unit("cuda[direct]", torch.float32, "forward") == "ffma"
+    assert bench_correlation.gpu_unit("cuda[pool]", torch.float32, "forward") == "tensor"
 
 
 def test_cpu_run_writes_rows_with_speedups(tmp_path, capsys):

@@ -572,8 +572,11 @@ def test_backward_bitwise_deterministic_at_feature_size(dtype):
         assert torch.equal(a, b)
 
 
-def test_generic_path_k3_s2_matches_loop():
-    """k > 1 and stride1 > 1 take the generic kernels, in every dtype."""
+@pytest.mark.parametrize("patch", ["pool", "direct"])
+def test_k3_s2_matches_loop(monkeypatch, patch):
+    """k > 1 and stride1 > 1 by the default pooled path and by the generic kernels (DISTANCENET_OPS_CUDA_PATCH=direct;
+    float64 takes them either way) against the loop of the op's formula."""
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_PATCH", patch)
     config = (3, 4, 2, 2, 4)
     for dtype in (torch.float32, torch.float64):
         input1, input2 = make_inputs((2, 5, 13, 17), dtype, "cuda")
@@ -581,22 +584,100 @@ def test_generic_path_k3_s2_matches_loop():
         assert max_error(corr(input1, input2, config), ref) <= 2e-6 * ref.abs().max().item()
 
 
-def test_backward_graph_capture():
+# (shape, config) with k > 1 or stride1 > 1. The default runs them as the k = 1, s1 = 1 correlation of the whole
+# window, by the band kernels, then a k x k, stride-s1 average pool.
+POOLED_CASES = {
+    "flownetc_k3": ((2, 32, 20, 36), (3, 20, 1, 2, 21)),  # FlowNetC with a 3 x 3 patch
+    "k3_s1_2": ((2, 32, 15, 22), (3, 4, 2, 1, 4)),
+    "k1_s1_3_s2_3": ((2, 32, 17, 23), (1, 6, 3, 3, 2)),  # a plain subsample of the full-resolution products
+    "k5_pad0": ((1, 24, 19, 21), (5, 3, 1, 1, 0)),  # pool windows that overlap by four
+    "odd_channels": ((2, 5, 13, 17), (3, 4, 2, 2, 4)),  # C = 5: the FFMA band kernels take the k = 1 part
+}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
+@pytest.mark.parametrize("case", list(POOLED_CASES))
+def test_pooled_patch_matches_float64_and_the_generic_kernels(monkeypatch, dtype, case):
+    """Output and both gradients of the pooled path (the default for k > 1 or stride1 > 1) and of the generic
+    kernels (DISTANCENET_OPS_CUDA_PATCH=direct) against float64, which the generic kernels compute, on sliced
+    inputs: float32 within float32's bound, 16-bit within its rounding bound (each pixel's sum rounded once)."""
+    shape, config = POOLED_CASES[case]
+    input1, input2 = make_inputs(shape, dtype, "cuda", "sliced")
+    ref = corr(input1.double(), input2.double(), config)
+    grad = torch.randn(ref.shape, device="cuda").to(dtype)
+    refs = grads(input1.double(), input2.double(), config, grad.double())
+    results = {}
+    for patch in ("pool", "direct"):
+        monkeypatch.setenv("DISTANCENET_OPS_CUDA_PATCH", patch)
+        results[patch] = (corr(input1, input2, config), *grads(input1, input2, config, grad))
+    for patch, (out, *got) in results.items():
+        assert out.dtype == dtype and out.is_contiguous() and out.shape == ref.shape, patch
+        assert max_error(out, ref) <= dtype_bound(ref, dtype), patch
+        for g, r in zip(got, refs):
+            assert g.dtype == dtype and g.is_contiguous() and torch.isfinite(g).all(), patch
+            assert max_error(g, r) <= dtype_bound(r, dtype), patch
+
+
+@pytest.mark.parametrize("patch", ["pool", "direct"])
+def test_patch_knob_picks_the_kernels(monkeypatch, patch):
+    """The pooled path launches band kernels and no generic one; DISTANCENET_OPS_CUDA_PATCH=direct the generic
+    ones, forward and backward."""
+    shape, config = POOLED_CASES["flownetc_k3"]
+    input1, input2 = make_inputs(shape, torch.float32, "cuda")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_PATCH", patch)
+    grad = torch.randn_like(corr(input1, input2, config))
+    names = profiled_kernel_names(lambda: grads(input1, input2, config, grad))  # one forward, one backward
+    generic = [name for name in names if "_generic" in name]
+    band = [name for name in names if "correlation_" in name and "generic" not in name and "copy" not in name]
+    if patch == "pool":
+        assert band and not generic, names
+    else:
+        assert len(generic) == 3 and not band, names  # the forward, grad1 and grad2
+
+
+def test_patch_knob_rejects_other_values(monkeypatch):
+    shape, config = POOLED_CASES["k3_s1_2"]
+    input1, input2 = make_inputs(shape, torch.float32, "cuda")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_PATCH", "fast")
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_PATCH must be pool or direct, got 'fast'"):
+        corr(input1, input2, config)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
+def test_pooled_backward_is_deterministic(dtype):
+    """The pooled backward under torch.use_deterministic_algorithms(True): no error (ATen's average-pool backward
+    is a gather), and the same bits twice."""
+    shape, config = POOLED_CASES["flownetc_k3"]
+    input1, input2 = make_inputs(shape, dtype, "cuda")
+    grad = torch.randn_like(corr(input1, input2, config))
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        first = grads(input1, input2, config, grad)
+        second = grads(input1, input2, config, grad)
+    finally:
+        torch.use_deterministic_algorithms(previous)
+    for a, b in zip(first, second):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("config", [FLOWNETC, POOLED_CASES["flownetc_k3"][1]], ids=["flownetc", "k3_pooled"])
+def test_backward_graph_capture(config):
     input1, input2 = make_inputs((2, 16, 16, 24), torch.float32, "cuda")
-    grad = torch.randn(2, 441, 16, 24, device="cuda")
+    grad = torch.randn_like(corr(input1, input2, config))
     op = torch.ops.distancenet_ops.correlation_backward
     stream = torch.cuda.Stream()
     stream.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(stream):
-        op(grad, input1, input2, *FLOWNETC)
+        op(grad, input1, input2, *config)
     torch.cuda.current_stream().wait_stream(stream)
     graph = torch.cuda.CUDAGraph()
     with torch.cuda.graph(graph):
-        captured = op(grad, input1, input2, *FLOWNETC)
+        captured = op(grad, input1, input2, *config)
     grad.copy_(torch.randn_like(grad))
     graph.replay()
     torch.cuda.synchronize()
-    for got, want in zip(captured, op(grad, input1, input2, *FLOWNETC)):
+    for got, want in zip(captured, op(grad, input1, input2, *config)):
         assert torch.equal(got, want)
 
 

@@ -11,7 +11,11 @@
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
-//  * everything else (any odd k, any s1, float64): simple gather kernels, one thread per output element.
+//  * k > 1 or s1 > 1 in float16 / bfloat16 / float32: the k = 1, s1 = 1 correlation of the whole window by the
+//    kernels above (float32 for 16-bit inputs), then a k x k, stride-s1 average pool (patch_by_pool);
+//    DISTANCENET_OPS_CUDA_PATCH=direct keeps them on the generic kernels.
+//  * everything else (float64, or DISTANCENET_OPS_CUDA_PATCH=direct): simple gather kernels, one thread per
+//    output element.
 // Every gradient element is summed by exactly one thread in a fixed order (gather, no atomics), so the backward
 // is deterministic. All global offsets are int64; blocks walk a grid-stride loop, so no grid-dimension limit.
 //
@@ -35,6 +39,7 @@
 #include <cstring>
 #include <optional>
 #include <tuple>
+#include <utility>
 #include <type_traits>
 
 namespace distancenet_ops {
@@ -770,6 +775,53 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   return true;
 }
 
+// DISTANCENET_OPS_CUDA_PATCH: how a call with k > 1 or s1 > 1 runs. "pool" (the default): as the k = 1, s1 = 1
+// correlation over the window the patches cover, taken by whichever kernel above takes that, then a k x k,
+// stride-s1 average pool. The op's patch sum is exactly that pool of per-pixel products, so every geometry runs on
+// the band kernels instead of the generic ones, at the price of the full-resolution products (s1^2 per output
+// pixel). "direct": the generic gather kernels. float64 always takes them: no k = 1 band kernel takes float64.
+bool patch_by_pool(const at::Tensor& input1, const Geometry& g) {
+  if ((g.k == 1 && g.s1 == 1) || input1.scalar_type() == at::kDouble) return false;
+  return !knob_selects("DISTANCENET_OPS_CUDA_PATCH", "pool", "direct");
+}
+
+// The pooled path's operands: float32 for 16-bit inputs, so that each pixel's sum is rounded only once, after the
+// pool has averaged it, as the generic kernels round. Products of 16-bit values are exact in float32 and in TF32.
+at::Tensor pool_operand(const at::Tensor& x) { return x.element_size() == 2 ? x.to(at::kFloat) : x; }
+
+// Height and width of the k = 1, s1 = 1 correlation whose pool gives g's output.
+std::pair<int64_t, int64_t> full_resolution_size(const Geometry& g) {
+  return {g.H + 2 * int64_t(g.P) - 2 * int64_t(g.d), g.W + 2 * int64_t(g.P) - 2 * int64_t(g.d)};
+}
+
+at::Tensor correlation_cuda(const at::Tensor& input1, const at::Tensor& input2, int64_t kernel_size,
+                            int64_t max_displacement, int64_t stride1, int64_t stride2, int64_t padding);
+std::tuple<at::Tensor, at::Tensor> correlation_backward_cuda(const at::Tensor& grad_output, const at::Tensor& input1,
+                                                             const at::Tensor& input2, int64_t kernel_size,
+                                                             int64_t max_displacement, int64_t stride1,
+                                                             int64_t stride2, int64_t padding);
+
+at::Tensor correlation_by_pool(const at::Tensor& input1, const at::Tensor& input2, const Geometry& g) {
+  const at::Tensor full = correlation_cuda(pool_operand(input1), pool_operand(input2), 1, g.d, 1, g.s2, g.P);
+  const at::Tensor out = at::avg_pool2d(full, {g.k, g.k}, {g.s1, g.s1});
+  TORCH_INTERNAL_ASSERT(out.size(2) == g.Ho && out.size(3) == g.Wo, "correlation: the pooled output is ",
+                        out.sizes(), ", expected ", g.Ho, "x", g.Wo);
+  return out.to(input1.scalar_type()).contiguous();
+}
+
+std::tuple<at::Tensor, at::Tensor> correlation_backward_by_pool(const at::Tensor& grad_output,
+                                                                const at::Tensor& input1, const at::Tensor& input2,
+                                                                const Geometry& g) {
+  const at::Tensor a = pool_operand(input1), b = pool_operand(input2);
+  const auto [full_h, full_w] = full_resolution_size(g);
+  // avg_pool2d_backward reads only the sizes of the pool's input; an allocation, never written or read
+  const at::Tensor full_shaped = at::empty({g.B, int64_t(g.D) * g.D, full_h, full_w}, a.options());
+  const at::Tensor grad_full = at::avg_pool2d_backward(grad_output.to(at::kFloat), full_shaped, {g.k, g.k},
+                                                       {g.s1, g.s1}, {0, 0}, false, true, std::nullopt);
+  auto [grad1, grad2] = correlation_backward_cuda(grad_full, a, b, 1, g.d, 1, g.s2, g.P);
+  return {grad1.to(input1.scalar_type()), grad2.to(input1.scalar_type())};
+}
+
 constexpr int kGenericThreads = 256;
 
 int64_t generic_blocks(int64_t n) { return std::min<int64_t>(ceil_div(n, kGenericThreads), int64_t(1) << 20); }
@@ -780,6 +832,7 @@ at::Tensor correlation_cuda(const at::Tensor& input1, const at::Tensor& input2, 
   const c10::cuda::CUDAGuard guard(input1.device());
   auto out = at::empty({g.B, int64_t(g.D) * g.D, g.Ho, g.Wo}, input1.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
+  if (patch_by_pool(input1, g)) return correlation_by_pool(input1, input2, g);
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   if (forward_nhwc(input1, input2, out, g, stream)) return out;
   // The other kernels read NCHW; channels_last or sliced inputs get one contiguous copy (a no-op when already so).
@@ -826,6 +879,7 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cuda(const at::Tensor& g
   auto grad1 = at::empty(input1.sizes(), opts);
   auto grad2 = at::empty(input2.sizes(), opts);
   if (grad1.numel() == 0) return {grad1, grad2};
+  if (patch_by_pool(input1, g)) return correlation_backward_by_pool(grad_output, input1, input2, g);
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   if (backward_nhwc(grad_output, input1, input2, grad1, grad2, g, stream)) return {grad1, grad2};
   const auto grad = grad_output.contiguous();

@@ -96,7 +96,9 @@ def parse_args(argv=None):
                         "cuda[bwdg1] / cuda[bwdg2] (the backward with one or two channel groups of warps), "
                         "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a backward block; the default: "
                         "256 where C > 128 and its stages fit), cuda[direct] / cuda[pool] (at kernel_size > 1 or "
-                        "stride1 > 1: the generic kernels, or the default k = 1 band kernels plus an average pool)")
+                        "stride1 > 1: the generic kernels, or the k = 1 band kernels plus an average pool, in both "
+                        "passes; the default pools the backward always and the forward where stride1 <= "
+                        "3 kernel_size)")
     parser.add_argument("--passes", default=None,
                         help="comma-separated, of " + ", ".join(PASSES) + " (default: all three on cuda; forward "
                         "and forward+backward on cpu, where backward alone is not timed). A forward-only run "
@@ -307,7 +309,7 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_TRANSPOSE"] = part
             elif part in ("tma", "cpasync"):  # the forward's stage copies (tma: the default on sm_90)
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_COPY"] = "cp.async" if part == "cpasync" else part
-            elif part in ("pool", "direct"):  # k > 1 or stride1 > 1: pooled band kernels (the default) or generic
+            elif part in ("pool", "direct"):  # k > 1 or stride1 > 1: pooled band kernels or the generic ones
                 os.environ["DISTANCENET_OPS_CUDA_PATCH"] = part
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "

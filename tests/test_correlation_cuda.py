@@ -618,28 +618,50 @@ def test_pooled_patch_matches_float64_and_the_generic_kernels(monkeypatch, dtype
             assert max_error(g, r) <= dtype_bound(r, dtype), patch
 
 
-@pytest.mark.parametrize("patch", ["pool", "direct"])
-def test_patch_knob_picks_the_kernels(monkeypatch, patch):
-    """The pooled path launches band kernels and no generic one; DISTANCENET_OPS_CUDA_PATCH=direct the generic
-    ones, forward and backward."""
-    shape, config = POOLED_CASES["flownetc_k3"]
+def patch_kernels(config, shape=(1, 32, 20, 36)):
+    """The band kernels and the generic kernels one forward and one backward launch, each as a list of names."""
     input1, input2 = make_inputs(shape, torch.float32, "cuda")
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_PATCH", patch)
     grad = torch.randn_like(corr(input1, input2, config))
-    names = profiled_kernel_names(lambda: grads(input1, input2, config, grad))  # one forward, one backward
-    generic = [name for name in names if "_generic" in name]
-    band = [name for name in names if "correlation_" in name and "generic" not in name and "copy" not in name]
-    if patch == "pool":
-        assert band and not generic, names
+    forward = profiled_kernel_names(lambda: corr(input1, input2, config))
+    backward = profiled_kernel_names(lambda: torch.ops.distancenet_ops.correlation_backward(grad, input1, input2,
+                                                                                           *config))
+    def split(names):
+        generic = [name for name in names if "_generic" in name]
+        band = [name for name in names if "correlation_" in name and "_generic" not in name and "copy" not in name]
+        return band, generic
+    return split(forward), split(backward)
+
+
+@pytest.mark.parametrize("patch", ["auto", "pool", "direct"])
+def test_patch_knob_picks_the_kernels(monkeypatch, patch):
+    """At k = 3, s1 = 1 the default (auto) and pool launch band kernels and no generic one, forward and backward;
+    DISTANCENET_OPS_CUDA_PATCH=direct the generic ones (one forward, grad1 and grad2)."""
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_PATCH", patch)
+    (forward_band, forward_generic), (backward_band, backward_generic) = patch_kernels(POOLED_CASES["flownetc_k3"][1])
+    if patch == "direct":
+        assert len(forward_generic) == 1 and not forward_band, forward_generic + forward_band
+        assert len(backward_generic) == 2 and not backward_band, backward_generic + backward_band
     else:
-        assert len(generic) == 3 and not band, names  # the forward, grad1 and grad2
+        assert forward_band and not forward_generic, forward_generic + forward_band
+        assert backward_band and not backward_generic, backward_generic + backward_band
+
+
+def test_default_patch_rule_keeps_wide_strides_forward_on_the_generic_kernel(monkeypatch):
+    """Unset, the forward pools only where s1 <= 3k (at k = 1, s1 = 4 the generic forward was faster on the H100,
+    v78); the backward pools at every s1."""
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_PATCH", raising=False)
+    (forward_band, forward_generic), (backward_band, backward_generic) = patch_kernels((1, 4, 4, 1, 4))
+    assert len(forward_generic) == 1 and not forward_band, forward_generic + forward_band
+    assert backward_band and not backward_generic, backward_generic + backward_band
+    (forward_band, forward_generic), _ = patch_kernels((1, 4, 3, 1, 4))
+    assert forward_band and not forward_generic, forward_generic + forward_band
 
 
 def test_patch_knob_rejects_other_values(monkeypatch):
     shape, config = POOLED_CASES["k3_s1_2"]
     input1, input2 = make_inputs(shape, torch.float32, "cuda")
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_PATCH", "fast")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_PATCH must be pool or direct, got 'fast'"):
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_PATCH must be auto, pool or direct, got 'fast'"):
         corr(input1, input2, config)
 
 

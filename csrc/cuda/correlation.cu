@@ -11,11 +11,10 @@
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
-//  * k > 1 or s1 > 1 in float16 / bfloat16 / float32: the k = 1, s1 = 1 correlation of the whole window by the
-//    kernels above (float32 for 16-bit inputs), then a k x k, stride-s1 average pool (patch_by_pool);
-//    DISTANCENET_OPS_CUDA_PATCH=direct keeps them on the generic kernels.
-//  * everything else (float64, or DISTANCENET_OPS_CUDA_PATCH=direct): simple gather kernels, one thread per
-//    output element.
+//  * k > 1 or s1 > 1 in float16 / bfloat16 / float32, the backward always and the forward where s1 <= 3k: the
+//    k = 1, s1 = 1 correlation of the whole window by the kernels above (float32 for 16-bit inputs), then a
+//    k x k, stride-s1 average pool (patch_by_pool; DISTANCENET_OPS_CUDA_PATCH forces either way).
+//  * everything else (float64, the forward at s1 > 3k): simple gather kernels, one thread per output element.
 // Every gradient element is summed by exactly one thread in a fixed order (gather, no atomics), so the backward
 // is deterministic. All global offsets are int64; blocks walk a grid-stride loop, so no grid-dimension limit.
 //
@@ -775,14 +774,24 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   return true;
 }
 
-// DISTANCENET_OPS_CUDA_PATCH: how a call with k > 1 or s1 > 1 runs. "pool" (the default): as the k = 1, s1 = 1
-// correlation over the window the patches cover, taken by whichever kernel above takes that, then a k x k,
-// stride-s1 average pool. The op's patch sum is exactly that pool of per-pixel products, so every geometry runs on
-// the band kernels instead of the generic ones, at the price of the full-resolution products (s1^2 per output
-// pixel). "direct": the generic gather kernels. float64 always takes them: no k = 1 band kernel takes float64.
-bool patch_by_pool(const at::Tensor& input1, const Geometry& g) {
+// DISTANCENET_OPS_CUDA_PATCH: how a call with k > 1 or s1 > 1 runs. Pooled: as the k = 1, s1 = 1 correlation over
+// the window the patches cover, taken by whichever kernel above takes that, then a k x k, stride-s1 average pool.
+// The op's patch sum is exactly that pool of per-pixel products, so the band kernels take every geometry, at the
+// price of the full-resolution products (s1^2 a output pixel, against the generic kernels' k^2). Direct: the
+// generic gather kernels. Unset (or auto): the backward pooled always (its generic kernel loops over all D^2 k^2
+// terms of every input element), the forward pooled where s1 <= 3k. The H100 at batch 9, C = 256, 32 x 96, float32
+// (v78): k = 3, s1 = 1 pooled forward 0.635 against 17.0 ms direct, backward 1.31 against 172 ms; k = 1, s1 = 2
+// forward 0.313 against 0.783 ms; at 8 x 128 x 64 x 96, d = 4, s2 = 1: k = 1, s1 = 4 forward 0.110 against 0.078 ms
+// (direct faster), backward 0.466 against 4.59 ms. pool / direct force one for both passes. float64 always runs
+// direct: no k = 1 band kernel takes float64.
+bool patch_by_pool(const at::Tensor& input1, const Geometry& g, bool forward) {
   if ((g.k == 1 && g.s1 == 1) || input1.scalar_type() == at::kDouble) return false;
-  return !knob_selects("DISTANCENET_OPS_CUDA_PATCH", "pool", "direct");
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_PATCH");
+  if (value == nullptr || std::strcmp(value, "auto") == 0) return !forward || g.s1 <= 3 * g.k;
+  if (std::strcmp(value, "pool") == 0) return true;
+  TORCH_CHECK(std::strcmp(value, "direct") == 0, "DISTANCENET_OPS_CUDA_PATCH must be auto, pool or direct, got '",
+              value, "'");
+  return false;
 }
 
 // The pooled path's operands: float32 for 16-bit inputs, so that each pixel's sum is rounded only once, after the
@@ -832,7 +841,7 @@ at::Tensor correlation_cuda(const at::Tensor& input1, const at::Tensor& input2, 
   const c10::cuda::CUDAGuard guard(input1.device());
   auto out = at::empty({g.B, int64_t(g.D) * g.D, g.Ho, g.Wo}, input1.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
-  if (patch_by_pool(input1, g)) return correlation_by_pool(input1, input2, g);
+  if (patch_by_pool(input1, g, true)) return correlation_by_pool(input1, input2, g);
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   if (forward_nhwc(input1, input2, out, g, stream)) return out;
   // The other kernels read NCHW; channels_last or sliced inputs get one contiguous copy (a no-op when already so).
@@ -879,7 +888,7 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cuda(const at::Tensor& g
   auto grad1 = at::empty(input1.sizes(), opts);
   auto grad2 = at::empty(input2.sizes(), opts);
   if (grad1.numel() == 0) return {grad1, grad2};
-  if (patch_by_pool(input1, g)) return correlation_backward_by_pool(grad_output, input1, input2, g);
+  if (patch_by_pool(input1, g, false)) return correlation_backward_by_pool(grad_output, input1, input2, g);
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   if (backward_nhwc(grad_output, input1, input2, grad1, grad2, g, stream)) return {grad1, grad2};
   const auto grad = grad_output.contiguous();

@@ -98,7 +98,7 @@ def parse_args(argv=None):
                         "256 where C > 128 and its stages fit), cuda[direct] / cuda[pool] (at kernel_size > 1 or "
                         "stride1 > 1: the generic kernels, or the k = 1 band kernels plus an average pool, in both "
                         "passes; the default pools the backward always and the forward where stride1 <= "
-                        "3 kernel_size)")
+                        "2 kernel_size)")
     parser.add_argument("--passes", default=None,
                         help="comma-separated, of " + ", ".join(PASSES) + " (default: all three on cuda; forward "
                         "and forward+backward on cpu, where backward alone is not timed). A forward-only run "

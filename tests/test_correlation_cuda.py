@@ -647,13 +647,15 @@ def test_patch_knob_picks_the_kernels(monkeypatch, patch):
 
 
 def test_default_patch_rule_keeps_wide_strides_forward_on_the_generic_kernel(monkeypatch):
-    """Unset, the forward pools only where s1 <= 3k (at k = 1, s1 = 4 the generic forward was faster on the H100,
-    v78); the backward pools at every s1."""
+    """Unset, the forward pools only where s1 <= 2k (at k = 1, s1 = 3 the generic forward was faster in bfloat16 on
+    the H100, v79); the backward pools at every s1."""
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_PATCH", raising=False)
-    (forward_band, forward_generic), (backward_band, backward_generic) = patch_kernels((1, 4, 4, 1, 4))
+    (forward_band, forward_generic), (backward_band, backward_generic) = patch_kernels((1, 4, 3, 1, 4))
     assert len(forward_generic) == 1 and not forward_band, forward_generic + forward_band
     assert backward_band and not backward_generic, backward_generic + backward_band
-    (forward_band, forward_generic), _ = patch_kernels((1, 4, 3, 1, 4))
+    (forward_band, forward_generic), _ = patch_kernels((1, 4, 2, 1, 4))
+    assert forward_band and not forward_generic, forward_generic + forward_band
+    (forward_band, forward_generic), _ = patch_kernels((3, 4, 6, 1, 4))
     assert forward_band and not forward_generic, forward_generic + forward_band
 
 

@@ -11,10 +11,10 @@
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
-//  * k > 1 or s1 > 1 in float16 / bfloat16 / float32, the backward always and the forward where s1 <= 3k: the
+//  * k > 1 or s1 > 1 in float16 / bfloat16 / float32, the backward always and the forward where s1 <= 2k: the
 //    k = 1, s1 = 1 correlation of the whole window by the kernels above (float32 for 16-bit inputs), then a
 //    k x k, stride-s1 average pool (patch_by_pool; DISTANCENET_OPS_CUDA_PATCH forces either way).
-//  * everything else (float64, the forward at s1 > 3k): simple gather kernels, one thread per output element.
+//  * everything else (float64, the forward at s1 > 2k): simple gather kernels, one thread per output element.
 // Every gradient element is summed by exactly one thread in a fixed order (gather, no atomics), so the backward
 // is deterministic. All global offsets are int64; blocks walk a grid-stride loop, so no grid-dimension limit.
 //
@@ -779,15 +779,16 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
 // The op's patch sum is exactly that pool of per-pixel products, so the band kernels take every geometry, at the
 // price of the full-resolution products (s1^2 a output pixel, against the generic kernels' k^2). Direct: the
 // generic gather kernels. Unset (or auto): the backward pooled always (its generic kernel loops over all D^2 k^2
-// terms of every input element), the forward pooled where s1 <= 3k. The H100 at batch 9, C = 256, 32 x 96, float32
+// terms of every input element), the forward pooled where s1 <= 2k. The H100 at batch 9, C = 256, 32 x 96, float32
 // (v78): k = 3, s1 = 1 pooled forward 0.635 against 17.0 ms direct, backward 1.31 against 172 ms; k = 1, s1 = 2
-// forward 0.313 against 0.783 ms; at 8 x 128 x 64 x 96, d = 4, s2 = 1: k = 1, s1 = 4 forward 0.110 against 0.078 ms
-// (direct faster), backward 0.466 against 4.59 ms. pool / direct force one for both passes. float64 always runs
-// direct: no k = 1 band kernel takes float64.
+// forward 0.313 against 0.783 ms. At 8 x 128 x 64 x 96, d = 4, s2 = 1 (v79): k = 1, s1 = 3 forward float32 0.114
+// against 0.119 ms but bfloat16 0.158 against 0.105 (the pooled path runs 16-bit inputs in float32); k = 1, s1 = 4
+// forward float32 0.111 against 0.078 ms, backward 0.501 against 4.55 ms. pool / direct force one for both passes.
+// float64 always runs direct: no k = 1 band kernel takes float64.
 bool patch_by_pool(const at::Tensor& input1, const Geometry& g, bool forward) {
   if ((g.k == 1 && g.s1 == 1) || input1.scalar_type() == at::kDouble) return false;
   const char* value = std::getenv("DISTANCENET_OPS_CUDA_PATCH");
-  if (value == nullptr || std::strcmp(value, "auto") == 0) return !forward || g.s1 <= 3 * g.k;
+  if (value == nullptr || std::strcmp(value, "auto") == 0) return !forward || g.s1 <= 2 * g.k;
   if (std::strcmp(value, "pool") == 0) return true;
   TORCH_CHECK(std::strcmp(value, "direct") == 0, "DISTANCENET_OPS_CUDA_PATCH must be auto, pool or direct, got '",
               value, "'");

@@ -6,6 +6,7 @@ skipped without a GPU.
 """
 
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -113,6 +114,12 @@ NHWC_CASES = {
     # pixels x 80 B), beyond any GPU's per-block opt-in (227 KB on sm_90): the planner must refuse the tiling
     # (cudaFuncSetAttribute would fail) and the NCHW kernels take the call
     "s2_8_beyond_smem": ((1, 16, 12, 90), (1, 40, 1, 8, 40)),
+    # R 13-20: the forward's band needs seven n-tiles (NT = 7, the 1x3r168 tile only), the backward three k-steps
+    # up to R = 16 and the FFMA kernels beyond
+    "r14_nt7": ((1, 32, 10, 80), (1, 28, 1, 2, 28)),
+    "r20_nt7": ((1, 16, 9, 60), (1, 20, 1, 1, 20)),
+    # R = 21: past every tensor-core band, the FFMA kernels forward and backward
+    "r21_ffma": ((1, 16, 8, 50), (1, 21, 1, 1, 21)),
 }
 
 
@@ -201,6 +208,28 @@ def test_default_forward_tile_is_the_two_row_swapped_tile_where_two_blocks_fit(m
         assert "2, 3, 168, 2, 64, true, true>" in names[0], names[0]
     else:
         assert "1, 3, 0, 2, 80, false, false>" in names[0], names[0]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
+@pytest.mark.parametrize("case", ["r14_nt7", "r20_nt7"])
+def test_wide_bands_take_the_seven_tile_forward(monkeypatch, dtype, case):
+    """R 13-20 (NT = 7): the forward runs the one-row tile with room for 168 registers, whatever tile the knob asks
+    for (the other tiles are not instantiated for NT = 7, and their plans refuse it); R = 21 runs no tensor-core
+    forward."""
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
+    shape, config = NHWC_CASES[case]
+    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
+    if torch.cuda.get_device_properties(input1.device).major < 8:
+        pytest.skip("the tensor-core kernels need sm_80+")
+    names = [name for name in forward_kernel_names(input1, input2, config) if "correlation_forward_mma_nhwc" in name]
+    assert len(names) == 1 and re.search(r"mma_nhwc<[^,]+, 7,", names[0]), names
+    assert "1, 3, 168, 2, 80, false, false>" in names[0], names[0]
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "2x3r168w")  # not instantiated for NT = 7
+    assert not any("mma_nhwc" in name for name in forward_kernel_names(input1, input2, config))
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE")
+    shape, config = NHWC_CASES["r21_ffma"]
+    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
+    assert not any("mma_nhwc" in name for name in forward_kernel_names(input1, input2, config))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])

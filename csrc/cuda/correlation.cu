@@ -1,13 +1,14 @@
 // CUDA kernels of distancenet_ops::correlation and ::correlation_backward (schema in csrc/correlation.cpp).
 //
 // Paths, chosen on the host:
-//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 12
-//    (backward R <= 16), C a multiple of 16 bytes, the tiling within the block's shared memory: tensor-core band
-//    GEMMs on channels-last tensors (one transposing copy for NCHW ones: correlation_layout.cuh's tiled one, or
-//    ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the forward's by the tensor copy engine
-//    on sm_90 unless DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async), mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for
-//    float32 (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in correlation_mma.cuh
-//    (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the tiling.
+//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 20
+//    (R 13-20 in the 1x3r168 forward tile only; backward R <= 16), C a multiple of 16 bytes, the tiling within the
+//    block's shared memory: tensor-core band GEMMs on channels-last tensors (one transposing copy for NCHW ones:
+//    correlation_layout.cuh's tiled one, or ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging
+//    (the forward's by the tensor copy engine on sm_90 unless DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async),
+//    mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the
+//    caller allowed TF32 matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc,
+//    correlation_backward_mma_nhwc), whose comments state the tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
@@ -606,9 +607,11 @@ bool two_blocks_per_sm(const at::Tensor& t, const NhwcForwardTiling& tiling) {
 
 // The default forward tiling: 2x3r168w where two of its blocks fit one SM (sm_90: 2 x 101 KB at FlowNetC; on the
 // H200 at FlowNetC, batch 36, float32 1.62 vs 1.78 ms and bfloat16 0.853 vs 0.907 ms for 1x3, notes v3.7), else
-// 1x3 (sm_80's 164 KB a SM and sm_86/89's 99 KB a block hold one block of 2x3r168w at most).
+// 1x3 (sm_80's 164 KB a SM and sm_86/89's 99 KB a block hold one block of 2x3r168w at most). R 13-20 (NT = 7):
+// 1x3r168, the one tiling instantiated there.
 bool default_forward_tiling(const Geometry& g, int NT, const at::Tensor& input1, bool tma, NhwcForwardTiling& t) {
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
+  if (NT == 7) return plan_forward_mma_nhwc(g, NT, kForwardTileRoomy, element_size, smem_limit, tma, t);
   if (plan_forward_mma_nhwc(g, NT, kForwardTileWideSwapped, element_size, smem_limit, tma, t) &&
       two_blocks_per_sm(input1, t)) {
     return true;
@@ -747,7 +750,8 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (NT == 3) launch_forward_mma_nhwc_planned<3, scalar_t>(f1, f2, out, g, t, stream);
-      else launch_forward_mma_nhwc_planned<5, scalar_t>(f1, f2, out, g, t, stream);
+      else if (NT == 5) launch_forward_mma_nhwc_planned<5, scalar_t>(f1, f2, out, g, t, stream);
+      else launch_forward_mma_nhwc_planned<7, scalar_t>(f1, f2, out, g, t, stream);
     }
   });
   return true;

@@ -113,6 +113,10 @@ int mma_forward_nt(const Geometry& g) {
   const int need = int(ceil_div(16 + 2 * int64_t(g.R), 8));
   if (need <= 3) return 3;
   if (need <= 5) return 5;  // R <= 12: every FlowNet / PWC-Net configuration
+  // R <= 20, in the one-row tile with room for 168 registers only (plan_forward_mma_nhwc; at 128, the cap of the
+  // tile without one, ptxas spilled 104-132 bytes): the FFMA band kernel took 3.40 ms at R = 14, batch 9 in
+  // bfloat16 on the H100 (v77), six times the tensor-core backward of the same call
+  if (need <= 7) return 7;
   return 0;
 }
 
@@ -373,6 +377,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
                              const __grid_constant__ StageMaps maps) {
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900 || (__CUDA_ARCH__ >= 800 && !TMA))
   static_assert(!TMA || PITCH == kSwizzledPitch, "the copy engine writes the 64-byte swizzled stage layout");
+  static_assert(NT <= 5 || !SWAP, "the swapped roles hold two m-tiles of window a n-tile: R <= 12");
   using Mma = NhwcMma<scalar_t, kSplit>;
   constexpr int ROWS2 = NY + NP - 1;
   constexpr int EPC = 16 / sizeof(scalar_t);           // elements per 16-byte chunk
@@ -659,6 +664,7 @@ bool nhwc_chunks_aligned(const at::Tensor& f1, const at::Tensor& f2) {
 bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t element_size, size_t smem_limit,
                            bool tma, NhwcForwardTiling& t) {
   if (NT == 0 || g.s2 > 8) return false;
+  if (NT == 7 && !(tile == kForwardTileRoomy)) return false;  // the one tiling instantiated for R 13-20
   const int NY = tile.ny, NP = tile.np;
   t.tile = tile;
   const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
@@ -837,7 +843,10 @@ void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2,
 #define DISTANCENET_LAUNCH_TILE(tile)                                                                    \
   launch_forward_mma_nhwc<NT, tile.ny, tile.np, tile.maxnreg, tile.stages, tile.pitch, tile.swap, scalar_t>( \
       f1, f2, out, g, t, stream)
-  if (t.tile == a) DISTANCENET_LAUNCH_TILE(a);
+  if constexpr (NT == 7) {  // (the one tiling plan_forward_mma_nhwc gives NT = 7)
+    TORCH_INTERNAL_ASSERT(t.tile == b, "forward tile ", t.tile.ny, "x", t.tile.np, " has no NT = 7 instantiation");
+    DISTANCENET_LAUNCH_TILE(b);
+  } else if (t.tile == a) DISTANCENET_LAUNCH_TILE(a);
   else if (t.tile == b) DISTANCENET_LAUNCH_TILE(b);
   else if (t.tile == c) DISTANCENET_LAUNCH_TILE(c);
   else if (t.tile == d) DISTANCENET_LAUNCH_TILE(d);

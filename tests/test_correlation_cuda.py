@@ -114,12 +114,13 @@ NHWC_CASES = {
     # pixels x 80 B), beyond any GPU's per-block opt-in (227 KB on sm_90): the planner must refuse the tiling
     # (cudaFuncSetAttribute would fail) and the NCHW kernels take the call
     "s2_8_beyond_smem": ((1, 16, 12, 90), (1, 40, 1, 8, 40)),
-    # R 13-20: the forward's band needs seven n-tiles (NT = 7, the 1x3r168 tile only), the backward three k-steps
-    # up to R = 16 and the FFMA kernels beyond
+    # R 13-20: the forward's band needs seven n-tiles (NT = 7, the 1x3r168 tile only); the backward's three
+    # k-steps up to R = 16, four (KS = 4, the 128-channel tiles only) up to R = 24
     "r14_nt7": ((1, 32, 10, 80), (1, 28, 1, 2, 28)),
     "r20_nt7": ((1, 16, 9, 60), (1, 20, 1, 1, 20)),
-    # R = 21: past every tensor-core band, the FFMA kernels forward and backward
-    "r21_ffma": ((1, 16, 8, 50), (1, 21, 1, 1, 21)),
+    # R = 24: the FFMA forward, the widest KS = 4 backward; R = 25: the FFMA kernels forward and backward
+    "r24_ks4": ((1, 16, 8, 70), (1, 24, 1, 1, 24)),
+    "r25_ffma": ((1, 16, 8, 60), (1, 25, 1, 1, 25)),
 }
 
 
@@ -213,9 +214,9 @@ def test_default_forward_tile_is_the_two_row_swapped_tile_where_two_blocks_fit(m
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
 @pytest.mark.parametrize("case", ["r14_nt7", "r20_nt7"])
 def test_wide_bands_take_the_seven_tile_forward(monkeypatch, dtype, case):
-    """R 13-20 (NT = 7): the forward runs the one-row tile with room for 168 registers, whatever tile the knob asks
-    for (the other tiles are not instantiated for NT = 7, and their plans refuse it); R = 21 runs no tensor-core
-    forward."""
+    """R 13-20 (NT = 7): the forward runs the one-row tile with room for 168 registers, and no tensor-core forward
+    where the knob asks for another tile (the others are not instantiated for NT = 7, and their plans refuse it);
+    R = 24 runs no tensor-core forward."""
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
@@ -227,9 +228,34 @@ def test_wide_bands_take_the_seven_tile_forward(monkeypatch, dtype, case):
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "2x3r168w")  # not instantiated for NT = 7
     assert not any("mma_nhwc" in name for name in forward_kernel_names(input1, input2, config))
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE")
-    shape, config = NHWC_CASES["r21_ffma"]
+    shape, config = NHWC_CASES["r24_ks4"]
     input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
     assert not any("mma_nhwc" in name for name in forward_kernel_names(input1, input2, config))
+
+
+def backward_kernel_names(input1, input2, config):
+    grad = torch.randn_like(corr(input1, input2, config))
+    return profiled_kernel_names(lambda: torch.ops.distancenet_ops.correlation_backward(grad, input1, input2, *config))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
+@pytest.mark.parametrize("case", ["r20_nt7", "r24_ks4"])
+def test_wide_bands_take_the_four_step_backward(monkeypatch, dtype, case):
+    """R 17-24 (KS = 4): the backward runs the 128-channel tiles (grad1 and grad2 kernels), and the FFMA kernels
+    where the knob asks for 64 channels (not instantiated for KS = 4) or R = 25."""
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", raising=False)
+    shape, config = NHWC_CASES[case]
+    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
+    if torch.cuda.get_device_properties(input1.device).major < 8:
+        pytest.skip("the tensor-core kernels need sm_80+")
+    names = [name for name in backward_kernel_names(input1, input2, config) if "correlation_backward_mma_nhwc" in name]
+    assert len(names) == 2 and all(re.search(r"mma_nhwc<[^,]+, 4, (true|false), [^,]+, 128,", n) for n in names), names
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "64")
+    assert not any("mma_nhwc" in name for name in backward_kernel_names(input1, input2, config))
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB")
+    shape, config = NHWC_CASES["r25_ffma"]
+    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
+    assert not any("mma_nhwc" in name for name in backward_kernel_names(input1, input2, config))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])

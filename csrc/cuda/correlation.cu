@@ -1,14 +1,14 @@
 // CUDA kernels of distancenet_ops::correlation and ::correlation_backward (schema in csrc/correlation.cpp).
 //
 // Paths, chosen on the host:
-//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 20
-//    (R 13-20 in the 1x3r168 forward tile only; backward R <= 16), C a multiple of 16 bytes, the tiling within the
-//    block's shared memory: tensor-core band GEMMs on channels-last tensors (one transposing copy for NCHW ones:
-//    correlation_layout.cuh's tiled one, or ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging
-//    (the forward's by the tensor copy engine on sm_90 unless DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async),
-//    mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the
-//    caller allowed TF32 matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc,
-//    correlation_backward_mma_nhwc), whose comments state the tiling.
+//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 20 forward
+//    (13-20 in the 1x3r168 tile only) and R <= 24 backward (17-24 in the 128-channel tiles only), C a multiple of 16
+//    bytes, the tiling within the block's shared memory: tensor-core band GEMMs on channels-last tensors (one
+//    transposing copy for NCHW ones: correlation_layout.cuh's tiled one, or ATen's under
+//    DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the forward's by the tensor copy engine on sm_90 unless
+//    DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async), mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32
+//    (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in correlation_mma.cuh
+//    (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
@@ -772,7 +772,8 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (KS == 2) launch_backward_mma_nhwc_planned<2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-      else launch_backward_mma_nhwc_planned<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+      else if (KS == 3) launch_backward_mma_nhwc_planned<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+      else launch_backward_mma_nhwc_planned<4, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
     }
   });
   return true;

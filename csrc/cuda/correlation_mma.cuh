@@ -136,7 +136,9 @@ size_t block_smem_limit(const at::Tensor& t) {
 // k-steps of 16 a band of 16 + 2R window units needs; 0 when too wide for the instantiated ones.
 int mma_backward_ks(const Geometry& g) {
   const int64_t need = ceil_div(16 + 2 * int64_t(g.R), 16);
-  return need <= 2 ? 2 : need <= 3 ? 3 : 0;
+  // KS = 4 (R 17-24) in the 128-channel tiles only (plan_backward_mma_nhwc): the FFMA band kernel took 12.3 ms at
+  // R = 20, 8 x 128 x 64 x 96, on the H200 (v80), slower than the torch backend in bfloat16 (9.25 ms)
+  return need <= 2 ? 2 : need <= 3 ? 3 : need <= 4 ? 4 : 0;
 }
 
 // ---- forward on channels-last inputs: cp.async staging, 16-bit mma or float32 as 3xTF32 ------------------------
@@ -1130,7 +1132,8 @@ bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, int groups, size_
   if (KS == 0 || g.s2 > 8) return false;
   const bool instantiated = (CB == kNhwcBwdCB && (groups == 1 || groups == 2)) ||
                             (CB == kNhwcBwdCBNarrow && groups == 1) || (CB == kNhwcBwdCBWide && groups == 2);
-  if (!instantiated) return false;  // launch_backward_mma_nhwc_planned has no kernel for it
+  // launch_backward_mma_nhwc_planned has no kernel for these
+  if (!instantiated || (KS == 4 && CB != kNhwcBwdCB)) return false;
   t.cb = CB;
   t.groups = groups;
   const int NY = t.ny = CB == kNhwcBwdCBNarrow ? kNhwcBwdNYNarrow : kNhwcBwdNY;  // the rows paired with CB
@@ -1190,7 +1193,14 @@ template <int KS, typename scalar_t>
 void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                                       at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
                                       const NhwcBackwardTiling& t, cudaStream_t stream) {
-  if (t.cb == kNhwcBwdCBWide) {
+  if constexpr (KS == 4) {  // (the 128-channel tiles only: plan_backward_mma_nhwc)
+    TORCH_INTERNAL_ASSERT(t.cb == kNhwcBwdCB, "backward tile of ", t.cb, " channels has no KS = 4 instantiation");
+    if (t.groups == 2) {
+      launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+    } else {
+      launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+    }
+  } else if (t.cb == kNhwcBwdCBWide) {
     launch_backward_mma_nhwc<KS, kNhwcBwdCBWide, kNhwcBwdNY, 2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
   } else if (t.cb == kNhwcBwdCB && t.groups == 2) {
     launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);

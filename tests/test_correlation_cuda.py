@@ -211,6 +211,14 @@ def test_default_forward_tile_is_the_two_row_swapped_tile_where_two_blocks_fit(m
         assert "1, 3, 0, 2, 80, false, false>" in names[0], names[0]
 
 
+def tensor_core_case(case, dtype):
+    """NHWC_CASES[case]'s two inputs in channels-last layout and its config; skips where no tensor-core kernel runs."""
+    shape, config = NHWC_CASES[case]
+    if torch.cuda.get_device_properties(0).major < 8:
+        pytest.skip("the tensor-core kernels need sm_80+")
+    return (*make_inputs(shape, dtype, "cuda", "channels_last"), config)
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
 @pytest.mark.parametrize("case", ["r14_nt7", "r20_nt7"])
 def test_wide_bands_take_the_seven_tile_forward(monkeypatch, dtype, case):
@@ -218,18 +226,14 @@ def test_wide_bands_take_the_seven_tile_forward(monkeypatch, dtype, case):
     where the knob asks for another tile (the others are not instantiated for NT = 7, and their plans refuse it);
     R = 24 runs no tensor-core forward."""
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
-    shape, config = NHWC_CASES[case]
-    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
-    if torch.cuda.get_device_properties(input1.device).major < 8:
-        pytest.skip("the tensor-core kernels need sm_80+")
+    input1, input2, config = tensor_core_case(case, dtype)
     names = [name for name in forward_kernel_names(input1, input2, config) if "correlation_forward_mma_nhwc" in name]
     assert len(names) == 1 and re.search(r"mma_nhwc<[^,]+, 7,", names[0]), names
     assert "1, 3, 168, 2, 80, false, false>" in names[0], names[0]
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "2x3r168w")  # not instantiated for NT = 7
     assert not any("mma_nhwc" in name for name in forward_kernel_names(input1, input2, config))
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE")
-    shape, config = NHWC_CASES["r24_ks4"]
-    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
+    input1, input2, config = tensor_core_case("r24_ks4", dtype)
     assert not any("mma_nhwc" in name for name in forward_kernel_names(input1, input2, config))
 
 
@@ -244,17 +248,13 @@ def test_wide_bands_take_the_four_step_backward(monkeypatch, dtype, case):
     """R 17-24 (KS = 4): the backward runs the 128-channel tiles (grad1 and grad2 kernels), and the FFMA kernels
     where the knob asks for 64 channels (not instantiated for KS = 4) or R = 25."""
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", raising=False)
-    shape, config = NHWC_CASES[case]
-    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
-    if torch.cuda.get_device_properties(input1.device).major < 8:
-        pytest.skip("the tensor-core kernels need sm_80+")
+    input1, input2, config = tensor_core_case(case, dtype)
     names = [name for name in backward_kernel_names(input1, input2, config) if "correlation_backward_mma_nhwc" in name]
     assert len(names) == 2 and all(re.search(r"mma_nhwc<[^,]+, 4, (true|false), [^,]+, 128,", n) for n in names), names
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "64")
     assert not any("mma_nhwc" in name for name in backward_kernel_names(input1, input2, config))
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB")
-    shape, config = NHWC_CASES["r25_ffma"]
-    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
+    input1, input2, config = tensor_core_case("r25_ffma", dtype)
     assert not any("mma_nhwc" in name for name in backward_kernel_names(input1, input2, config))
 
 

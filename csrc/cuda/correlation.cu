@@ -1,15 +1,14 @@
 // CUDA kernels of distancenet_ops::correlation and ::correlation_backward (schema in csrc/correlation.cpp).
 //
 // Paths, chosen on the host:
-//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, any R forward
-//    (13-20 in the 1x3r168 tile only, beyond in launches of at most 41 horizontal displacements) and R <= 24 backward
-//    (17-24 in the 128-channel tiles only), C a multiple of 16 bytes, the tiling within the block's shared memory:
-//    tensor-core band GEMMs on channels-last tensors (one transposing copy for NCHW ones: correlation_layout.cuh's
-//    tiled one, or ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the forward's by the tensor
-//    copy engine on sm_90 unless DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async), mma.sync m16n8k16 for 16-bit, 3xTF32
-//    m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in
-//    correlation_mma.cuh (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the
-//    tiling.
+//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 20 forward
+//    (13-20 in the 1x3r168 tile only) and R <= 24 backward (17-24 in the 128-channel tiles only), C a multiple of 16
+//    bytes, the tiling within the block's shared memory: tensor-core band GEMMs on channels-last tensors (one
+//    transposing copy for NCHW ones: correlation_layout.cuh's tiled one, or ATen's under
+//    DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the forward's by the tensor copy engine on sm_90 unless
+//    DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async), mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32
+//    (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in correlation_mma.cuh
+//    (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
@@ -41,7 +40,6 @@
 #include <optional>
 #include <tuple>
 #include <utility>
-#include <vector>
 #include <type_traits>
 
 namespace distancenet_ops {
@@ -737,40 +735,23 @@ bool nhwc_applies(const at::Tensor& input1, const Geometry& g) {
 bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor& out, const Geometry& g,
                   cudaStream_t stream) {
   if (!nhwc_applies(input1, g)) return false;
+  const int NT = mma_forward_nt(g);
+  NhwcForwardTiling t;
+  const std::optional<ForwardTile> tile = forward_tile_knob();
   const bool tma = forward_copy_tma(input1);
-  const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
-  std::vector<std::pair<int, NhwcForwardTiling>> launches;  // (NT, tiling) of each launch
-  if (const int NT = mma_forward_nt(g); NT > 0) {
-    NhwcForwardTiling t;
-    const std::optional<ForwardTile> tile = forward_tile_knob();
-    const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, element_size, smem_limit, tma, t)
-                              : default_forward_tiling(g, NT, input1, tma, t);
-    if (!planned) return false;
-    launches.emplace_back(NT, t);
-  } else {
-    // A band wider than NT = 7 (R > 20): launches of at most kForwardMaxBand horizontal displacements each, in
-    // equal parts, each staging its own f2 window, in the one tiling every NT has (the tile knob is not asked)
-    const int parts = int(ceil_div(g.D, kForwardMaxBand)), width = int(ceil_div(g.D, parts));
-    for (int o_first = 0; o_first < g.D; o_first += width) {
-      const int dh = std::min(width, g.D - o_first), nt = mma_forward_nt(dh);
-      NhwcForwardTiling t;
-      if (!plan_forward_mma_nhwc(g, nt, kForwardTileRoomy, element_size, smem_limit, tma, t, o_first, dh)) {
-        return false;
-      }
-      launches.emplace_back(nt, t);
-    }
-  }
+  const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, input1.element_size(), block_smem_limit(input1),
+                                                    tma, t)
+                            : default_forward_tiling(g, NT, input1, tma, t);
+  if (!planned) return false;
   // one transposing copy for NCHW inputs (none for channels-last ones)
   const auto f1 = channels_last(input1, stream);
   const auto f2 = channels_last(input2, stream);
   if (!nhwc_chunks_aligned(f1, f2)) return false;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
-      for (const auto& [NT, t] : launches) {
-        if (NT == 3) launch_forward_mma_nhwc_planned<3, scalar_t>(f1, f2, out, g, t, stream);
-        else if (NT == 5) launch_forward_mma_nhwc_planned<5, scalar_t>(f1, f2, out, g, t, stream);
-        else launch_forward_mma_nhwc_planned<7, scalar_t>(f1, f2, out, g, t, stream);
-      }
+      if (NT == 3) launch_forward_mma_nhwc_planned<3, scalar_t>(f1, f2, out, g, t, stream);
+      else if (NT == 5) launch_forward_mma_nhwc_planned<5, scalar_t>(f1, f2, out, g, t, stream);
+      else launch_forward_mma_nhwc_planned<7, scalar_t>(f1, f2, out, g, t, stream);
     }
   });
   return true;

@@ -108,10 +108,9 @@ __device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4],
 #endif
 }
 
-// n-tiles a 16-unit m-tile's band of dh horizontal displacements needs, rounded up to an instantiated count; 0 when
-// the band is too wide.
-int mma_forward_nt(int64_t dh) {
-  const int need = int(ceil_div(15 + dh, 8));
+// n-tiles a 16-unit m-tile's band needs, rounded up to an instantiated count; 0 when the band is too wide.
+int mma_forward_nt(const Geometry& g) {
+  const int need = int(ceil_div(16 + 2 * int64_t(g.R), 8));
   if (need <= 3) return 3;
   if (need <= 5) return 5;  // R <= 12: every FlowNet / PWC-Net configuration
   // R <= 20, in the one-row tile with room for 168 registers only (plan_forward_mma_nhwc; at 128, the cap of the
@@ -120,8 +119,6 @@ int mma_forward_nt(int64_t dh) {
   if (need <= 7) return 7;
   return 0;
 }
-int mma_forward_nt(const Geometry& g) { return mma_forward_nt(g.D); }
-constexpr int kForwardMaxBand = 41;  // the most horizontal displacements one launch takes (NT = 7)
 
 // sm_80+: ldmatrix, cp.async and the m16n8k16 / m16n8k8 mma shapes these kernels use.
 bool device_has_mma(const at::Tensor& t) {
@@ -179,9 +176,6 @@ struct NhwcForwardTiling {
   // the pixel table (with tma: the row table) follows the stages (and the epilogue's band), the stage barriers
   // (tma) the table
   size_t stage_bytes, table_offset, barrier_offset, smem;
-  // the horizontal displacements this launch computes: oi = o_first .. o_first + dh - 1 of 0 .. D - 1 (all D but
-  // where a band wider than NT = 7 is split into launches: forward_nhwc in correlation.cu)
-  int o_first, dh;
 };
 
 // ---- stage copies by the tensor copy engine (TMA, sm_90) -----------------------------------------------------
@@ -425,7 +419,6 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     const int x0 = xt * t.cols;
     const int p0 = -g.R + pt * NP;
     const int yb = qy + s2 * yt * NY;
-    const int o_lead = g.R - t.o_first;  // the window's first column is this many class units left of the pixel
 
     // the previous block's epilogue wrote and read the band where the copy engine writes next
     if constexpr (TMA) fence_proxy_async_shared();
@@ -438,7 +431,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
       for (int row = threadIdx.x; row < rows; row += blockDim.x) {
         const bool second = row >= rows1;
         const int r = second ? row - rows1 : row;  // j (or m) * s2 + class
-        row_table[row] = second ? make_int4(int(t.pixels1 + r * t.u2) * PITCH, x0 + e - s2 * o_lead + r % s2,
+        row_table[row] = second ? make_int4(int(t.pixels1 + r * t.u2) * PITCH, x0 + e - s2 * g.R + r % s2,
                                             yb + e + s2 * (p0 + r / s2), 1)
                                 : make_int4(r * t.u1 * PITCH, x0 + e + r % s2, yb + s2 * (r / s2) + e, 0);
       }
@@ -458,7 +451,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
         } else {
           const int row = (pix - t.pixels1) / t.u2, unit = (pix - t.pixels1) % t.u2;  // row = m * s2 + class
           y = yb + e + int64_t(s2) * (p0 + row / s2);
-          x = int64_t(x0) + e - int64_t(s2) * o_lead + row % s2 + int64_t(s2) * unit;
+          x = int64_t(x0) + e - int64_t(s2) * g.R + row % s2 + int64_t(s2) * unit;
         }
         pixel_table[pix] = (y >= 0 && y < g.H && x >= 0 && x < g.W) ? int((y * g.W + x) * (g.C / EPC)) : -1;
       }
@@ -635,9 +628,9 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
             const int nt = n / MT2, mi = n % MT2;
             const int oi = SWAP ? 16 * mi + gq + 8 * (r >> 1) - 2 * tq - (r & 1)
                                 : 8 * n + 2 * tq + (r & 1) - gq - 8 * (r >> 1);
-            if (oi < 0 || oi >= t.dh) continue;
+            if (oi < 0 || oi >= g.D) continue;
             const int col = q + s2 * (16 * mt + (SWAP ? 8 * nt + 2 * tq + (r & 1) : gq + 8 * (r >> 1)));
-            os[((j * NP + pl) * t.dh + oi) * t.cols + col] = static_cast<scalar_t>(acc[j][pl][n][r] * scale);
+            os[((j * NP + pl) * g.D + oi) * t.cols + col] = static_cast<scalar_t>(acc[j][pl][n][r] * scale);
           }
     __syncthreads();
     // (nested loops: the (j, p, o) of a row without divisions)
@@ -646,9 +639,9 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
       const int64_t y = yb + int64_t(s2) * j;
       if (y >= g.Ho) break;
       for (int pl = 0; pl < NP && p0 + pl <= g.R; ++pl) {
-        for (int oi = warp; oi < t.dh; oi += nwarps) {
-          scalar_t* dst = out + ((b * DD + int64_t(p0 + pl + g.R) * g.D + t.o_first + oi) * g.Ho + y) * g.Wo + x0;
-          const scalar_t* src = os + int64_t((j * NP + pl) * t.dh + oi) * t.cols;
+        for (int oi = warp; oi < g.D; oi += nwarps) {
+          scalar_t* dst = out + ((b * DD + int64_t(p0 + pl + g.R) * g.D + oi) * g.Ho + y) * g.Wo + x0;
+          const scalar_t* src = os + int64_t((j * NP + pl) * g.D + oi) * t.cols;
           for (int col = lane; col < n_cols; col += 32) dst[col] = src[col];
         }
       }
@@ -671,9 +664,7 @@ bool nhwc_chunks_aligned(const at::Tensor& f1, const at::Tensor& f2) {
 // tma: stage by the copy engine where this tiling allows it (t.tma says whether it does; the layout is the cp.async
 // one plus the barriers, so the cp.async kernel can still take a tiling planned with tma)
 bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t element_size, size_t smem_limit,
-                           bool tma, NhwcForwardTiling& t, int o_first = 0, int dh = -1) {
-  t.o_first = o_first;
-  t.dh = dh < 0 ? g.D : dh;
+                           bool tma, NhwcForwardTiling& t) {
   if (NT == 0 || g.s2 > 8) return false;
   if (NT == 7 && !(tile == kForwardTileRoomy)) return false;  // the one tiling instantiated for R 13-20
   const int NY = tile.ny, NP = tile.np;
@@ -689,7 +680,7 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t e
   t.pixels1 = g.s2 * NY * t.u1;
   t.pixels = t.pixels1 + g.s2 * (NY + NP - 1) * t.u2;
   t.stage_bytes = size_t(t.pixels) * tile.pitch;
-  const size_t band = size_t(NY) * NP * t.dh * t.cols * element_size;
+  const size_t band = size_t(NY) * NP * g.D * t.cols * element_size;
   t.table_offset = std::max(tile.stages * t.stage_bytes, (band + 15) / 16 * 16);
   t.barrier_offset = (t.table_offset + sizeof(int) * size_t(t.pixels) + 7) / 8 * 8;
   t.smem = t.barrier_offset;

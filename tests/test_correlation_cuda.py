@@ -676,10 +676,8 @@ def test_pooled_patch_matches_float64_and_the_generic_kernels(monkeypatch, dtype
 def patch_kernels(config, shape=(1, 32, 20, 36)):
     """The band kernels and the generic kernels one forward and one backward launch, each as a list of names."""
     input1, input2 = make_inputs(shape, torch.float32, "cuda")
-    grad = torch.randn_like(corr(input1, input2, config))
-    forward = profiled_kernel_names(lambda: corr(input1, input2, config))
-    backward = profiled_kernel_names(lambda: torch.ops.distancenet_ops.correlation_backward(grad, input1, input2,
-                                                                                           *config))
+    forward = forward_kernel_names(input1, input2, config)
+    backward = backward_kernel_names(input1, input2, config)
     def split(names):
         generic = [name for name in names if "_generic" in name]
         band = [name for name in names if "correlation_" in name and "_generic" not in name and "copy" not in name]

@@ -118,9 +118,11 @@ NHWC_CASES = {
     # k-steps up to R = 16, four (KS = 4, the 128-channel tiles only) up to R = 24
     "r14_nt7": ((1, 32, 10, 80), (1, 28, 1, 2, 28)),
     "r20_nt7": ((1, 16, 9, 60), (1, 20, 1, 1, 20)),
-    # R = 24: the FFMA forward, the widest KS = 4 backward; R = 25: the FFMA kernels forward and backward
+    # R > 20: the forward in launches of at most 41 horizontal displacements (R = 24: two of NT = 5; R = 25: NT =
+    # 7 and 5; R = 45: three of NT = 7). R = 24 is the widest KS = 4 backward; past it the FFMA backward
     "r24_ks4": ((1, 16, 8, 70), (1, 24, 1, 1, 24)),
     "r25_ffma": ((1, 16, 8, 60), (1, 25, 1, 1, 25)),
+    "r45_parts": ((1, 16, 6, 100), (1, 45, 1, 1, 45)),
 }
 
 
@@ -203,12 +205,12 @@ def test_default_forward_tile_is_the_two_row_swapped_tile_where_two_blocks_fit(m
              if "correlation_forward_mma_nhwc" in name]
     assert len(names) == 1, names
     # sm_90 (H100 / H200): 228 KB of shared memory a SM; sm_80-89 at most 164 KB. sm_90 stages by the tensor copy
-    # engine (the last argument, TMA, true; DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async turns it off), sm_80-89 by
-    # cp.async
+    # engine (the argument before the last, TMA, true; DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async turns it off),
+    # sm_80-89 by cp.async. The last, PART, is false: the whole band in one launch
     if prop.major == 9:
-        assert "2, 3, 168, 2, 64, true, true>" in names[0], names[0]
+        assert "2, 3, 168, 2, 64, true, true, false>" in names[0], names[0]
     else:
-        assert "1, 3, 0, 2, 80, false, false>" in names[0], names[0]
+        assert "1, 3, 0, 2, 80, false, false, false>" in names[0], names[0]
 
 
 def tensor_core_case(case, dtype):
@@ -223,18 +225,31 @@ def tensor_core_case(case, dtype):
 @pytest.mark.parametrize("case", ["r14_nt7", "r20_nt7"])
 def test_wide_bands_take_the_seven_tile_forward(monkeypatch, dtype, case):
     """R 13-20 (NT = 7): the forward runs the one-row tile with room for 168 registers, and no tensor-core forward
-    where the knob asks for another tile (the others are not instantiated for NT = 7, and their plans refuse it);
-    R = 24 runs no tensor-core forward."""
+    where the knob asks for another tile (the others are not instantiated for NT = 7, and their plans refuse it)."""
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
     input1, input2, config = tensor_core_case(case, dtype)
     names = [name for name in forward_kernel_names(input1, input2, config) if "correlation_forward_mma_nhwc" in name]
     assert len(names) == 1 and re.search(r"mma_nhwc<[^,]+, 7,", names[0]), names
-    assert "1, 3, 168, 2, 80, false, false>" in names[0], names[0]
+    assert "1, 3, 168, 2, 80, false, false, false>" in names[0], names[0]
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", "2x3r168w")  # not instantiated for NT = 7
     assert not any("mma_nhwc" in name for name in forward_kernel_names(input1, input2, config))
-    monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE")
-    input1, input2, config = tensor_core_case("r24_ks4", dtype)
-    assert not any("mma_nhwc" in name for name in forward_kernel_names(input1, input2, config))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
+@pytest.mark.parametrize("case,band_tiles", [("r24_ks4", [5, 5]), ("r25_ffma", [7, 5]), ("r45_parts", [7, 7, 7])])
+def test_bands_past_seven_tiles_run_in_parts(monkeypatch, dtype, case, band_tiles):
+    """R > 20: the forward runs as launches of the 1x3r168 tile over equal parts of at most 41 horizontal
+    displacements each (their n-tiles: band_tiles), in the PART instantiations (the last template argument),
+    whatever tile the knob asks for."""
+    input1, input2, config = tensor_core_case(case, dtype)
+    for tile in (None, "2x3r168w"):
+        if tile:
+            monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", tile)
+        else:
+            monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
+        names = [n for n in forward_kernel_names(input1, input2, config) if "correlation_forward_mma_nhwc" in n]
+        assert [int(re.search(r"mma_nhwc<[^,]+, (\d+),", name).group(1)) for name in names] == band_tiles, names
+        assert all("1, 3, 168, 2, 80, false, false, true>" in name for name in names), names
 
 
 def backward_kernel_names(input1, input2, config):

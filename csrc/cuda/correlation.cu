@@ -1,14 +1,15 @@
 // CUDA kernels of distancenet_ops::correlation and ::correlation_backward (schema in csrc/correlation.cpp).
 //
 // Paths, chosen on the host:
-//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, R <= 20 forward
-//    (13-20 in the 1x3r168 tile only) and R <= 24 backward (17-24 in the 128-channel tiles only), C a multiple of 16
-//    bytes, the tiling within the block's shared memory: tensor-core band GEMMs on channels-last tensors (one
-//    transposing copy for NCHW ones: correlation_layout.cuh's tiled one, or ATen's under
-//    DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the forward's by the tensor copy engine on sm_90 unless
-//    DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async), mma.sync m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32
-//    (float32-accurate; one TF32 product only where the caller allowed TF32 matmuls), in correlation_mma.cuh
-//    (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc), whose comments state the tiling.
+//  * k = 1, s1 = 1 (every FlowNet / PWC-Net configuration), float16 / bfloat16 / float32 on sm_80+, any R forward
+//    (13-20 in the 1x3r168 tile only, beyond in launches of at most 41 horizontal displacements) and R <= 24
+//    backward (17-24 in the 128-channel tiles only), C a multiple of 16 bytes, the tiling within the block's shared
+//    memory: tensor-core band GEMMs on channels-last tensors (one transposing copy for NCHW ones:
+//    correlation_layout.cuh's tiled one, or ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the
+//    forward's by the tensor copy engine on sm_90 unless DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async), mma.sync
+//    m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller
+//    allowed TF32 matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc),
+//    whose comments state the tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
@@ -40,6 +41,7 @@
 #include <optional>
 #include <tuple>
 #include <utility>
+#include <vector>
 #include <type_traits>
 
 namespace distancenet_ops {
@@ -608,10 +610,10 @@ bool two_blocks_per_sm(const at::Tensor& t, const NhwcForwardTiling& tiling) {
 // The default forward tiling: 2x3r168w where two of its blocks fit one SM (sm_90: 2 x 101 KB at FlowNetC; on the
 // H200 at FlowNetC, batch 36, float32 1.62 vs 1.78 ms and bfloat16 0.853 vs 0.907 ms for 1x3, notes v3.7), else
 // 1x3 (sm_80's 164 KB a SM and sm_86/89's 99 KB a block hold one block of 2x3r168w at most). R 13-20 (NT = 7):
-// 1x3r168, the one tiling instantiated there.
+// kForwardTileWideBand, the one tiling instantiated there.
 bool default_forward_tiling(const Geometry& g, int NT, const at::Tensor& input1, bool tma, NhwcForwardTiling& t) {
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
-  if (NT == 7) return plan_forward_mma_nhwc(g, NT, kForwardTileRoomy, element_size, smem_limit, tma, t);
+  if (NT == 7) return plan_forward_mma_nhwc(g, NT, kForwardTileWideBand, element_size, smem_limit, tma, t);
   if (plan_forward_mma_nhwc(g, NT, kForwardTileWideSwapped, element_size, smem_limit, tma, t) &&
       two_blocks_per_sm(input1, t)) {
     return true;
@@ -735,23 +737,50 @@ bool nhwc_applies(const at::Tensor& input1, const Geometry& g) {
 bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor& out, const Geometry& g,
                   cudaStream_t stream) {
   if (!nhwc_applies(input1, g)) return false;
-  const int NT = mma_forward_nt(g);
-  NhwcForwardTiling t;
-  const std::optional<ForwardTile> tile = forward_tile_knob();
   const bool tma = forward_copy_tma(input1);
-  const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, input1.element_size(), block_smem_limit(input1),
-                                                    tma, t)
-                            : default_forward_tiling(g, NT, input1, tma, t);
-  if (!planned) return false;
+  const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
+  std::vector<std::pair<int, NhwcForwardTiling>> launches;  // (NT, tiling) of each launch
+  if (const int NT = mma_forward_nt(g); NT > 0) {
+    NhwcForwardTiling t;
+    const std::optional<ForwardTile> tile = forward_tile_knob();
+    const bool planned = tile ? plan_forward_mma_nhwc(g, NT, *tile, element_size, smem_limit, tma, t)
+                              : default_forward_tiling(g, NT, input1, tma, t);
+    if (!planned) return false;
+    launches.emplace_back(NT, t);
+  } else {
+    // A band wider than NT = 7 (R > 20): launches over equal parts of at most kForwardMaxBand horizontal
+    // displacements, each staging its own f2 window, in kForwardTileWideBand (the tile knob is not asked). The H100
+    // (v83, 8 x 128 x 64 x 96, R = 24, bfloat16) timed it at 0.779 ms against the FFMA kernel's 6.41.
+    const int parts = int(ceil_div(g.D, kForwardMaxBand)), width = int(ceil_div(g.D, parts));
+    for (int o_first = 0; o_first < g.D; o_first += width) {
+      const int dh = std::min(width, g.D - o_first);
+      NhwcForwardTiling t;
+      if (!plan_forward_mma_nhwc(g, mma_forward_nt(dh), kForwardTileWideBand, element_size, smem_limit, tma, t,
+                                 o_first, dh)) {
+        return false;
+      }
+      launches.emplace_back(mma_forward_nt(dh), t);
+    }
+  }
   // one transposing copy for NCHW inputs (none for channels-last ones)
   const auto f1 = channels_last(input1, stream);
   const auto f2 = channels_last(input2, stream);
   if (!nhwc_chunks_aligned(f1, f2)) return false;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
-      if (NT == 3) launch_forward_mma_nhwc_planned<3, scalar_t>(f1, f2, out, g, t, stream);
-      else if (NT == 5) launch_forward_mma_nhwc_planned<5, scalar_t>(f1, f2, out, g, t, stream);
-      else launch_forward_mma_nhwc_planned<7, scalar_t>(f1, f2, out, g, t, stream);
+      for (const auto& [NT, t] : launches) {
+        if (t.dh < g.D) {
+          // (a part is at least kForwardMaxBand / 2 wide: NT 5 or 7)
+          if (NT == 5) launch_forward_mma_nhwc_planned<5, true, scalar_t>(f1, f2, out, g, t, stream);
+          else launch_forward_mma_nhwc_planned<7, true, scalar_t>(f1, f2, out, g, t, stream);
+        } else if (NT == 3) {
+          launch_forward_mma_nhwc_planned<3, false, scalar_t>(f1, f2, out, g, t, stream);
+        } else if (NT == 5) {
+          launch_forward_mma_nhwc_planned<5, false, scalar_t>(f1, f2, out, g, t, stream);
+        } else {
+          launch_forward_mma_nhwc_planned<7, false, scalar_t>(f1, f2, out, g, t, stream);
+        }
+      }
     }
   });
   return true;
@@ -845,9 +874,10 @@ at::Tensor correlation_cuda(const at::Tensor& input1, const at::Tensor& input2, 
                             int64_t max_displacement, int64_t stride1, int64_t stride2, int64_t padding) {
   const Geometry g = check_and_describe(input1, input2, kernel_size, max_displacement, stride1, stride2, padding);
   const c10::cuda::CUDAGuard guard(input1.device());
+  // (before the allocation: the pooled path makes its own output)
+  if (g.B * g.Ho * g.Wo > 0 && patch_by_pool(input1, g, true)) return correlation_by_pool(input1, input2, g);
   auto out = at::empty({g.B, int64_t(g.D) * g.D, g.Ho, g.Wo}, input1.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
-  if (patch_by_pool(input1, g, true)) return correlation_by_pool(input1, input2, g);
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   if (forward_nhwc(input1, input2, out, g, stream)) return out;
   // The other kernels read NCHW; channels_last or sliced inputs get one contiguous copy (a no-op when already so).
@@ -890,11 +920,14 @@ std::tuple<at::Tensor, at::Tensor> correlation_backward_cuda(const at::Tensor& g
   TORCH_CHECK(grad_output.sizes() == at::IntArrayRef(expected), "correlation_backward: grad_output must have shape ",
               at::IntArrayRef(expected), " (the output's), got ", grad_output.sizes());
   const c10::cuda::CUDAGuard guard(input1.device());
+  // (before the allocations: the pooled path makes its own gradients)
+  if (input1.numel() > 0 && patch_by_pool(input1, g, false)) {
+    return correlation_backward_by_pool(grad_output, input1, input2, g);
+  }
   const auto opts = input1.options().memory_format(at::MemoryFormat::Contiguous);
   auto grad1 = at::empty(input1.sizes(), opts);
   auto grad2 = at::empty(input2.sizes(), opts);
   if (grad1.numel() == 0) return {grad1, grad2};
-  if (patch_by_pool(input1, g, false)) return correlation_backward_by_pool(grad_output, input1, input2, g);
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   if (backward_nhwc(grad_output, input1, input2, grad1, grad2, g, stream)) return {grad1, grad2};
   const auto grad = grad_output.contiguous();

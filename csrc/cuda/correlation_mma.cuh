@@ -67,6 +67,9 @@ constexpr ForwardTile kForwardTileWideRoomy{2, 3, 168, 2, kSwizzledPitch, false}
 constexpr ForwardTile kForwardTileDeep{1, 3, 0, 3, kSwizzledPitch, false};
 constexpr ForwardTile kForwardTileSwapped{1, 3, 0, 2, kPaddedPitch, true};
 constexpr ForwardTile kForwardTileWideSwapped{2, 3, 168, 2, kSwizzledPitch, true};
+// The one tile instantiated for bands wider than R = 12 (NT = 7) and for the parts of bands past R = 20 (the
+// launches of forward_nhwc in correlation.cu): at the 128-register cap of the others NT = 7 spilled 104-132 bytes.
+constexpr ForwardTile kForwardTileWideBand = kForwardTileRoomy;
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
@@ -108,9 +111,10 @@ __device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4],
 #endif
 }
 
-// n-tiles a 16-unit m-tile's band needs, rounded up to an instantiated count; 0 when the band is too wide.
-int mma_forward_nt(const Geometry& g) {
-  const int need = int(ceil_div(16 + 2 * int64_t(g.R), 8));
+// n-tiles a 16-unit m-tile's band of dh horizontal displacements needs, rounded up to an instantiated count; 0 when
+// the band is too wide.
+int mma_forward_nt(int64_t dh) {
+  const int need = int(ceil_div(15 + dh, 8));
   if (need <= 3) return 3;
   if (need <= 5) return 5;  // R <= 12: every FlowNet / PWC-Net configuration
   // R <= 20, in the one-row tile with room for 168 registers only (plan_forward_mma_nhwc; at 128, the cap of the
@@ -119,6 +123,9 @@ int mma_forward_nt(const Geometry& g) {
   if (need <= 7) return 7;
   return 0;
 }
+int mma_forward_nt(const Geometry& g) { return mma_forward_nt(g.D); }
+// The most horizontal displacements one launch takes (NT = 7); a wider band runs as launches over equal parts of it.
+constexpr int kForwardMaxBand = 41;
 
 // sm_80+: ldmatrix, cp.async and the m16n8k16 / m16n8k8 mma shapes these kernels use.
 bool device_has_mma(const at::Tensor& t) {
@@ -176,6 +183,11 @@ struct NhwcForwardTiling {
   // the pixel table (with tma: the row table) follows the stages (and the epilogue's band), the stage barriers
   // (tma) the table
   size_t stage_bytes, table_offset, barrier_offset, smem;
+  // The horizontal displacements this launch computes: oi = o_first .. o_first + dh - 1 of 0 .. D - 1. All D but
+  // where a band wider than kForwardMaxBand runs in parts (forward_nhwc in correlation.cu), whose launches take the
+  // PART instantiations: the others read g.D and 0, so that they compile as they did before parts existed (v83: the
+  // FlowNetC kernel reading these fields was 4-5 % slower in float32).
+  int o_first, dh;
 };
 
 // ---- stage copies by the tensor copy engine (TMA, sm_90) -----------------------------------------------------
@@ -371,7 +383,7 @@ struct NhwcMma {
 #define DISTANCENET_MAXNREG(n)  // older nvcc: the 2 x 2 tile then runs one block per SM, or spills
 #endif
 template <typename scalar_t, int NT, Tf32Split kSplit, int NY, int NP, int MAXNREG, int STAGES, int PITCH, bool SWAP,
-          bool TMA>
+          bool TMA, bool PART>
 __global__ void __launch_bounds__(kMaxThreads, MAXNREG == 0 && NY * NP <= 3 ? 2 : 1)
     DISTANCENET_MAXNREG(MAXNREG == 0 ? 255 : MAXNREG)
 correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2,
@@ -380,6 +392,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900 || (__CUDA_ARCH__ >= 800 && !TMA))
   static_assert(!TMA || PITCH == kSwizzledPitch, "the copy engine writes the 64-byte swizzled stage layout");
   static_assert(NT <= 5 || !SWAP, "the swapped roles hold two m-tiles of window a n-tile: R <= 12");
+  static_assert(!PART || (!SWAP && !TMA), "a part of a band runs in the kForwardTileWideBand tile");
   using Mma = NhwcMma<scalar_t, kSplit>;
   constexpr int ROWS2 = NY + NP - 1;
   constexpr int EPC = 16 / sizeof(scalar_t);           // elements per 16-byte chunk
@@ -395,6 +408,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
   const size_t f2_offset = size_t(t.pixels1) * PITCH;  // f2 rows follow the f1 rows within a stage
   int* pixel_table = reinterpret_cast<int*>(smem_bytes + t.table_offset);
   const int64_t DD = int64_t(g.D) * g.D;
+  const int band = PART ? t.dh : g.D, o_first = PART ? t.o_first : 0;  // this launch's horizontal displacements
   const float scale = g.inv_C;
   const int64_t total = g.B * s2 * t.n_ytiles * t.n_ptiles * t.n_xtiles;
   const int n_stages = int((g.C + CC - 1) / CC);
@@ -419,6 +433,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     const int x0 = xt * t.cols;
     const int p0 = -g.R + pt * NP;
     const int yb = qy + s2 * yt * NY;
+    const int o_lead = g.R - o_first;  // the f2 window starts this many class units left of the pixel
 
     // the previous block's epilogue wrote and read the band where the copy engine writes next
     if constexpr (TMA) fence_proxy_async_shared();
@@ -431,7 +446,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
       for (int row = threadIdx.x; row < rows; row += blockDim.x) {
         const bool second = row >= rows1;
         const int r = second ? row - rows1 : row;  // j (or m) * s2 + class
-        row_table[row] = second ? make_int4(int(t.pixels1 + r * t.u2) * PITCH, x0 + e - s2 * g.R + r % s2,
+        row_table[row] = second ? make_int4(int(t.pixels1 + r * t.u2) * PITCH, x0 + e - s2 * o_lead + r % s2,
                                             yb + e + s2 * (p0 + r / s2), 1)
                                 : make_int4(r * t.u1 * PITCH, x0 + e + r % s2, yb + s2 * (r / s2) + e, 0);
       }
@@ -451,7 +466,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
         } else {
           const int row = (pix - t.pixels1) / t.u2, unit = (pix - t.pixels1) % t.u2;  // row = m * s2 + class
           y = yb + e + int64_t(s2) * (p0 + row / s2);
-          x = int64_t(x0) + e - int64_t(s2) * g.R + row % s2 + int64_t(s2) * unit;
+          x = int64_t(x0) + e - int64_t(s2) * o_lead + row % s2 + int64_t(s2) * unit;
         }
         pixel_table[pix] = (y >= 0 && y < g.H && x >= 0 && x < g.W) ? int((y * g.W + x) * (g.C / EPC)) : -1;
       }
@@ -628,9 +643,9 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
             const int nt = n / MT2, mi = n % MT2;
             const int oi = SWAP ? 16 * mi + gq + 8 * (r >> 1) - 2 * tq - (r & 1)
                                 : 8 * n + 2 * tq + (r & 1) - gq - 8 * (r >> 1);
-            if (oi < 0 || oi >= g.D) continue;
+            if (oi < 0 || oi >= band) continue;
             const int col = q + s2 * (16 * mt + (SWAP ? 8 * nt + 2 * tq + (r & 1) : gq + 8 * (r >> 1)));
-            os[((j * NP + pl) * g.D + oi) * t.cols + col] = static_cast<scalar_t>(acc[j][pl][n][r] * scale);
+            os[((j * NP + pl) * band + oi) * t.cols + col] = static_cast<scalar_t>(acc[j][pl][n][r] * scale);
           }
     __syncthreads();
     // (nested loops: the (j, p, o) of a row without divisions)
@@ -639,9 +654,9 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
       const int64_t y = yb + int64_t(s2) * j;
       if (y >= g.Ho) break;
       for (int pl = 0; pl < NP && p0 + pl <= g.R; ++pl) {
-        for (int oi = warp; oi < g.D; oi += nwarps) {
-          scalar_t* dst = out + ((b * DD + int64_t(p0 + pl + g.R) * g.D + oi) * g.Ho + y) * g.Wo + x0;
-          const scalar_t* src = os + int64_t((j * NP + pl) * g.D + oi) * t.cols;
+        for (int oi = warp; oi < band; oi += nwarps) {
+          scalar_t* dst = out + ((b * DD + int64_t(p0 + pl + g.R) * g.D + o_first + oi) * g.Ho + y) * g.Wo + x0;
+          const scalar_t* src = os + int64_t((j * NP + pl) * band + oi) * t.cols;
           for (int col = lane; col < n_cols; col += 32) dst[col] = src[col];
         }
       }
@@ -662,11 +677,15 @@ bool nhwc_chunks_aligned(const at::Tensor& f1, const at::Tensor& f2) {
 }
 
 // tma: stage by the copy engine where this tiling allows it (t.tma says whether it does; the layout is the cp.async
-// one plus the barriers, so the cp.async kernel can still take a tiling planned with tma)
+// one plus the barriers, so the cp.async kernel can still take a tiling planned with tma). o_first, dh: the part of
+// the band this launch computes (dh < 0: all of it).
 bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t element_size, size_t smem_limit,
-                           bool tma, NhwcForwardTiling& t) {
+                           bool tma, NhwcForwardTiling& t, int o_first = 0, int dh = -1) {
+  t.o_first = o_first;
+  t.dh = dh < 0 ? g.D : dh;
   if (NT == 0 || g.s2 > 8) return false;
-  if (NT == 7 && !(tile == kForwardTileRoomy)) return false;  // the one tiling instantiated for R 13-20
+  // NT = 7 and the parts are instantiated in one tile only
+  if ((NT == 7 || t.dh < g.D) && !(tile == kForwardTileWideBand)) return false;
   const int NY = tile.ny, NP = tile.np;
   t.tile = tile;
   const int64_t class_w = ceil_div(g.Wo, g.s2), class_h = ceil_div(g.Ho, g.s2);
@@ -680,7 +699,7 @@ bool plan_forward_mma_nhwc(const Geometry& g, int NT, ForwardTile tile, size_t e
   t.pixels1 = g.s2 * NY * t.u1;
   t.pixels = t.pixels1 + g.s2 * (NY + NP - 1) * t.u2;
   t.stage_bytes = size_t(t.pixels) * tile.pitch;
-  const size_t band = size_t(NY) * NP * g.D * t.cols * element_size;
+  const size_t band = size_t(NY) * NP * t.dh * t.cols * element_size;
   t.table_offset = std::max(tile.stages * t.stage_bytes, (band + 15) / 16 * 16);
   t.barrier_offset = (t.table_offset + sizeof(int) * size_t(t.pixels) + 7) / 8 * 8;
   t.smem = t.barrier_offset;
@@ -816,38 +835,42 @@ void launch_forward_kernel(Kernel kernel, const at::Tensor& f1, const at::Tensor
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-template <int NT, int NY, int NP, int MAXNREG, int STAGES, int PITCH, bool SWAP, typename scalar_t>
+template <int NT, int NY, int NP, int MAXNREG, int STAGES, int PITCH, bool SWAP, bool PART, typename scalar_t>
 void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                              const NhwcForwardTiling& t, cudaStream_t stream) {
   with_float32_split<scalar_t>([&](auto split) {
     constexpr Tf32Split kSplit = decltype(split)::value;
     StageMaps maps{};
-    if constexpr (PITCH == kSwizzledPitch) {
-      auto tma_kernel = correlation_forward_mma_nhwc<scalar_t, NT, kSplit, NY, NP, MAXNREG, STAGES, PITCH, SWAP, true>;
+    if constexpr (PITCH == kSwizzledPitch && !PART) {
+      auto tma_kernel =
+          correlation_forward_mma_nhwc<scalar_t, NT, kSplit, NY, NP, MAXNREG, STAGES, PITCH, SWAP, true, false>;
       if (t.tma && forward_tma_compiled(tma_kernel) && encode_stage_map(f1, g, t.u1, maps.f1) &&
           encode_stage_map(f2, g, t.u2, maps.f2)) {
         return launch_forward_kernel<decltype(tma_kernel), scalar_t>(tma_kernel, f1, f2, out, g, t, maps, stream);
       }
     }
-    auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, kSplit, NY, NP, MAXNREG, STAGES, PITCH, SWAP, false>;
+    auto kernel = correlation_forward_mma_nhwc<scalar_t, NT, kSplit, NY, NP, MAXNREG, STAGES, PITCH, SWAP, false, PART>;
     launch_forward_kernel<decltype(kernel), scalar_t>(kernel, f1, f2, out, g, t, maps, stream);
   });
 }
 
-// The instantiation a forward tiling names: NT from the band, NY x NP from the knob.
-template <int NT, typename scalar_t>
+// The instantiation a forward tiling names: NT from the band (or its part: PART), NY x NP from the knob.
+template <int NT, bool PART, typename scalar_t>
 void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2, at::Tensor& out, const Geometry& g,
                                      const NhwcForwardTiling& t, cudaStream_t stream) {
   // (one letter a tile, g skipped: it names the Geometry)
   constexpr ForwardTile a = kForwardTile, b = kForwardTileRoomy, c = kForwardTileWide, d = kForwardTileSquare,
                         e = kForwardTileWideRoomy, f = kForwardTileDeep, h = kForwardTileSwapped,
                         i = kForwardTileWideSwapped;
-#define DISTANCENET_LAUNCH_TILE(tile)                                                                    \
-  launch_forward_mma_nhwc<NT, tile.ny, tile.np, tile.maxnreg, tile.stages, tile.pitch, tile.swap, scalar_t>( \
+#define DISTANCENET_LAUNCH_TILE(tile)                                                                          \
+  launch_forward_mma_nhwc<NT, tile.ny, tile.np, tile.maxnreg, tile.stages, tile.pitch, tile.swap, PART, scalar_t>( \
       f1, f2, out, g, t, stream)
-  if constexpr (NT == 7) {  // (the one tiling plan_forward_mma_nhwc gives NT = 7)
-    TORCH_INTERNAL_ASSERT(t.tile == b, "forward tile ", t.tile.ny, "x", t.tile.np, " has no NT = 7 instantiation");
-    DISTANCENET_LAUNCH_TILE(b);
+  TORCH_INTERNAL_ASSERT(PART == (t.dh < g.D), "forward launch of displacements ", t.o_first, "+", t.dh, " of ", g.D,
+                        " in the wrong instantiation");
+  if constexpr (NT == 7 || PART) {  // (the one tiling plan_forward_mma_nhwc gives NT = 7 and parts)
+    TORCH_INTERNAL_ASSERT(t.tile == kForwardTileWideBand, "forward tile ", t.tile.ny, "x", t.tile.np,
+                          " has no instantiation for NT = ", NT, PART ? " in parts" : "");
+    DISTANCENET_LAUNCH_TILE(kForwardTileWideBand);
   } else if (t.tile == a) DISTANCENET_LAUNCH_TILE(a);
   else if (t.tile == b) DISTANCENET_LAUNCH_TILE(b);
   else if (t.tile == c) DISTANCENET_LAUNCH_TILE(c);
@@ -1193,21 +1216,22 @@ template <int KS, typename scalar_t>
 void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                                       at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
                                       const NhwcBackwardTiling& t, cudaStream_t stream) {
-  if constexpr (KS == 4) {  // (the 128-channel tiles only: plan_backward_mma_nhwc)
-    TORCH_INTERNAL_ASSERT(t.cb == kNhwcBwdCB, "backward tile of ", t.cb, " channels has no KS = 4 instantiation");
-    if (t.groups == 2) {
-      launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-    } else {
-      launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
+  // KS = 4 is instantiated in the 128-channel tiles only (plan_backward_mma_nhwc)
+  TORCH_INTERNAL_ASSERT(KS != 4 || t.cb == kNhwcBwdCB, "backward tile of ", t.cb, " channels has no KS = ", KS,
+                        " instantiation");
+  if constexpr (KS != 4) {
+    if (t.cb == kNhwcBwdCBWide) {
+      return launch_backward_mma_nhwc<KS, kNhwcBwdCBWide, kNhwcBwdNY, 2, scalar_t>(grad, f1, f2, grad1, grad2, g, t,
+                                                                                  stream);
     }
-  } else if (t.cb == kNhwcBwdCBWide) {
-    launch_backward_mma_nhwc<KS, kNhwcBwdCBWide, kNhwcBwdNY, 2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-  } else if (t.cb == kNhwcBwdCB && t.groups == 2) {
+    if (t.cb == kNhwcBwdCBNarrow) {
+      return launch_backward_mma_nhwc<KS, kNhwcBwdCBNarrow, kNhwcBwdNYNarrow, 1, scalar_t>(grad, f1, f2, grad1,
+                                                                                          grad2, g, t, stream);
+    }
+  }
+  if (t.groups == 2) {
     launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
-  } else if (t.cb == kNhwcBwdCB) {
-    launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
   } else {
-    launch_backward_mma_nhwc<KS, kNhwcBwdCBNarrow, kNhwcBwdNYNarrow, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t,
-                                                                                 stream);
+    launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
   }
 }

@@ -300,8 +300,8 @@ def test_copy_engine_stages_give_cp_async_results_bit_for_bit(monkeypatch, tile,
 
 
 def test_forward_copy_knob_picks_the_kernel(monkeypatch):
-    """tma (and the knob unset) launches the copy-engine instantiation (its last template argument true) on sm_90,
-    cp.async the other one; on sm_80-89 all run the cp.async one."""
+    """tma (and the knob unset) launches the copy-engine instantiation (its template argument TMA, the one before the
+    last, PART, true) on sm_90, cp.async the other one; on sm_80-89 all run the cp.async one."""
     input1, input2 = make_inputs((1, 64, 32, 96), torch.float32, "cuda", "channels_last")
     sm90 = torch.cuda.get_device_capability()[0] == 9
     tile = "2, 3, 168, 2, 64, true" if sm90 else "1, 3, 0, 2, 80, false"  # the default tile (see above)
@@ -312,7 +312,7 @@ def test_forward_copy_knob_picks_the_kernel(monkeypatch):
             monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_COPY", copy)
         names = [name for name in forward_kernel_names(input1, input2, FLOWNETC)
                  if "correlation_forward_mma_nhwc" in name]
-        assert len(names) == 1 and f"{tile}, {'true' if tma else 'false'}>" in names[0], (copy, names)
+        assert len(names) == 1 and f"{tile}, {'true' if tma else 'false'}, false>" in names[0], (copy, names)
 
 
 def test_forward_copy_knob_rejects_unknown_values(monkeypatch):

@@ -118,11 +118,13 @@ NHWC_CASES = {
     # k-steps up to R = 16, four (KS = 4, the 128-channel tiles only) up to R = 24
     "r14_nt7": ((1, 32, 10, 80), (1, 28, 1, 2, 28)),
     "r20_nt7": ((1, 16, 9, 60), (1, 20, 1, 1, 20)),
-    # R > 20: the forward in launches of at most 41 horizontal displacements (R = 24: two of NT = 5; R = 25: NT =
-    # 7 and 5; R = 45: three of NT = 7). R = 24 is the widest KS = 4 backward; past it the FFMA backward
+    # R > 20: the forward in launches over parts of at most 41 horizontal displacements, equal to within one (R =
+    # 24: 25 + 24, two of NT = 5; R = 25: 26 + 25, NT = 7 and 5; R = 45: 31 + 30 + 30, NT = 7; R = 100: 41 + 4 x 40).
+    # R = 24 is the widest KS = 4 backward; past it the FFMA backward
     "r24_ks4": ((1, 16, 8, 70), (1, 24, 1, 1, 24)),
     "r25_ffma": ((1, 16, 8, 60), (1, 25, 1, 1, 25)),
     "r45_parts": ((1, 16, 6, 100), (1, 45, 1, 1, 45)),
+    "r100_parts": ((1, 16, 2, 40), (1, 100, 1, 1, 100)),
 }
 
 
@@ -236,7 +238,8 @@ def test_wide_bands_take_the_seven_tile_forward(monkeypatch, dtype, case):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
-@pytest.mark.parametrize("case,band_tiles", [("r24_ks4", [5, 5]), ("r25_ffma", [7, 5]), ("r45_parts", [7, 7, 7])])
+@pytest.mark.parametrize("case,band_tiles", [("r24_ks4", [5, 5]), ("r25_ffma", [7, 5]), ("r45_parts", [7, 7, 7]),
+                                             ("r100_parts", [7] * 5)])
 def test_bands_past_seven_tiles_run_in_parts(monkeypatch, dtype, case, band_tiles):
     """R > 20: the forward runs as launches of the 1x3r168 tile over equal parts of at most 41 horizontal
     displacements each (their n-tiles: band_tiles), in the PART instantiations (the last template argument),

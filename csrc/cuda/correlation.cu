@@ -751,15 +751,18 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
     // A band wider than NT = 7 (R > 20): launches over equal parts of at most kForwardMaxBand horizontal
     // displacements, each staging its own f2 window, in kForwardTileWideBand (the tile knob is not asked). The H100
     // (v83, 8 x 128 x 64 x 96, R = 24, bfloat16) timed it at 0.779 ms against the FFMA kernel's 6.41.
-    const int parts = int(ceil_div(g.D, kForwardMaxBand)), width = int(ceil_div(g.D, parts));
-    for (int o_first = 0; o_first < g.D; o_first += width) {
-      const int dh = std::min(width, g.D - o_first);
+    // (Equal to within one, so that no part is narrow: each is 21-41 wide, NT 5 or 7. The first version took parts of
+    // ceil(D / parts) and the rest as the last, which left it a few displacements wide past R = 1000.)
+    const int parts = int(ceil_div(g.D, kForwardMaxBand)), narrow = g.D / parts, wide_parts = g.D % parts;
+    for (int part = 0, o_first = 0; part < parts; ++part) {
+      const int dh = narrow + (part < wide_parts ? 1 : 0);
       NhwcForwardTiling t;
       if (!plan_forward_mma_nhwc(g, mma_forward_nt(dh), kForwardTileWideBand, element_size, smem_limit, tma, t,
                                  o_first, dh)) {
         return false;
       }
       launches.emplace_back(mma_forward_nt(dh), t);
+      o_first += dh;
     }
   }
   // one transposing copy for NCHW inputs (none for channels-last ones)
@@ -770,7 +773,6 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
     if constexpr (!std::is_same_v<scalar_t, double>) {
       for (const auto& [NT, t] : launches) {
         if (t.dh < g.D) {
-          // (a part is at least kForwardMaxBand / 2 wide: NT 5 or 7)
           if (NT == 5) launch_forward_mma_nhwc_planned<5, true, scalar_t>(f1, f2, out, g, t, stream);
           else launch_forward_mma_nhwc_planned<7, true, scalar_t>(f1, f2, out, g, t, stream);
         } else if (NT == 3) {

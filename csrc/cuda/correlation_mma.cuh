@@ -867,6 +867,8 @@ void launch_forward_mma_nhwc_planned(const at::Tensor& f1, const at::Tensor& f2,
       f1, f2, out, g, t, stream)
   TORCH_INTERNAL_ASSERT(PART == (t.dh < g.D), "forward launch of displacements ", t.o_first, "+", t.dh, " of ", g.D,
                         " in the wrong instantiation");
+  // the staged window the tiling was planned for is the one this NT's kernel reads
+  TORCH_INTERNAL_ASSERT(t.u2 == 16 * (t.mt - 1) + 8 * NT, "forward tiling planned for another NT than ", NT);
   if constexpr (NT == 7 || PART) {  // (the one tiling plan_forward_mma_nhwc gives NT = 7 and parts)
     TORCH_INTERNAL_ASSERT(t.tile == kForwardTileWideBand, "forward tile ", t.tile.ny, "x", t.tile.np,
                           " has no instantiation for NT = ", NT, PART ? " in parts" : "");

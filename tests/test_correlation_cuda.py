@@ -397,10 +397,11 @@ def test_default_backward_tiling_follows_the_shared_memory_rules(monkeypatch, dt
     """With 128 channels a block, two channel groups where one block of one group fills the SM's shared memory
     (float32 at FlowNetC on sm_90: 195 KB of the SM's 228 KB), else one (bfloat16: two blocks of 98 KB fit); 1 and
     2 force it. Unset, the channels: 256 (two groups) where C > 128 and its stages fit (16-bit), else 128; a forced
-    single group keeps 128. The profiler's kernel names end in (CB, NY, NG)."""
+    single group keeps 128. The profiler's kernel names end in (CB, NY, NG). Batch 4: 128 blocks of 256 channels,
+    more than half of any sm_90 GPU's SMs (see the next test for fewer)."""
     if torch.cuda.get_device_capability()[0] != 9:
         pytest.skip("the rules' outcomes at FlowNetC are worked out for sm_90's 228 KB of shared memory an SM")
-    input1, input2 = make_inputs((1, 256, 32, 96), dtype, "cuda", "channels_last")
+    input1, input2 = make_inputs((4, 256, 32, 96), dtype, "cuda", "channels_last")
     sixteen_bit = dtype != torch.float32
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "128")
     auto = "1" if sixteen_bit else "2"
@@ -423,10 +424,27 @@ def test_default_backward_tiling_follows_the_shared_memory_rules(monkeypatch, dt
         names = nhwc_backward_kernels(input1, input2)
         assert len(names) == 2 and all(tiling in name for name in names), (channels, groups, names)
     # C = 128: one channel tile of 128 already covers it
-    narrow1, narrow2 = make_inputs((1, 128, 32, 96), dtype, "cuda", "channels_last")
+    narrow1, narrow2 = make_inputs((4, 128, 32, 96), dtype, "cuda", "channels_last")
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", raising=False)
     names = nhwc_backward_kernels(narrow1, narrow2)
     assert len(names) == 2 and all(f"128, 1, {auto}>" in name for name in names), names
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])
+def test_default_backward_takes_more_blocks_where_few_fill_the_gpu(monkeypatch, dtype):
+    """16-bit at FlowNetC, batch 1: 256-channel blocks would number 32 (2 classes x 16 rows), leaving more than half
+    the SMs idle, so the default runs 128 channels in two groups (64 blocks); forcing 256 channels keeps them."""
+    if torch.cuda.get_device_capability()[0] != 9:
+        pytest.skip("the rules' outcomes at FlowNetC are worked out for sm_90's 228 KB of shared memory an SM")
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", raising=False)
+    input1, input2 = make_inputs((1, 256, 32, 96), dtype, "cuda", "channels_last")
+    for channels, tiling in ((None, "128, 1, 2>"), ("auto", "128, 1, 2>"), ("256", "256, 1, 2>")):
+        if channels is None:
+            monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", raising=False)
+        else:
+            monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
+        names = nhwc_backward_kernels(input1, input2)
+        assert len(names) == 2 and all(tiling in name for name in names), (channels, names)
 
 
 def test_backward_groups_knob_rejects_unknown_values(monkeypatch):

@@ -634,9 +634,10 @@ bool forward_copy_tma(const at::Tensor& input1) {
 
 // DISTANCENET_OPS_CUDA_BACKWARD_CB: the gradient channels of a channels-last backward block. Unset (or auto): 256
 // in two channel groups where C > 128 and its stages fit a block (16-bit at FlowNetC: each row's bands are filled
-// once for all 256 channels instead of twice; the H100, v50, at batch 36: bfloat16 1.638 against 1.876 ms), else
-// 128. 128, 256 (falling back to 128 where its stages do not fit) or 64 (64 channels and two input rows per block,
-// the default until the H100 timed it against 128) force it. Returns 0 for auto.
+// once for all 256 channels instead of twice; the H100, v50, at batch 36: bfloat16 1.638 against 1.876 ms), unless
+// its blocks would leave more than half the SMs idle (plan_backward_nhwc), else 128. 128, 256 (falling back to 128
+// where its stages do not fit) or 64 (64 channels and two input rows per block, the default until the H100 timed it
+// against 128) force it. Returns 0 for auto.
 int backward_channels_per_block() {
   const char* value = std::getenv("DISTANCENET_OPS_CUDA_BACKWARD_CB");
   if (value == nullptr || std::strcmp(value, "auto") == 0) return 0;
@@ -663,11 +664,24 @@ std::optional<int> backward_groups_knob() {
 // The channels-last backward's tiling: CB and the channel groups from their knobs or by the rules above.
 bool plan_backward_nhwc(const Geometry& g, int KS, const at::Tensor& input1, NhwcBackwardTiling& t) {
   const std::optional<int> forced_groups = backward_groups_knob();
-  int CB = backward_channels_per_block();
+  const int forced_channels = backward_channels_per_block();
+  int CB = forced_channels;
   if (CB == 0) CB = g.C > kNhwcBwdCB && forced_groups.value_or(2) == 2 ? kNhwcBwdCBWide : kNhwcBwdCB;
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
   if (CB == kNhwcBwdCBWide) {
-    if (plan_backward_mma_nhwc(g, KS, CB, 2, element_size, smem_limit, t)) return true;
+    if (plan_backward_mma_nhwc(g, KS, CB, 2, element_size, smem_limit, t)) {
+      // A grid of 256-channel blocks that leaves more than half the SMs idle (FlowNetC at batches 1 and 2: 32 and
+      // 64 blocks) runs 128 channels in two groups instead, twice the blocks of the same warps. The H100 (v86,
+      // bfloat16, as CUDA graphs): batch 1 0.127 against 0.165 ms, batch 2 0.133 against 0.170; at batch 4 (128
+      // blocks) 256 channels stay ahead, 0.182 against 0.263.
+      const int sms = at::cuda::getDeviceProperties(input1.device().index())->multiProcessorCount;
+      NhwcBackwardTiling narrower;
+      if (forced_channels == 0 && 2 * t.blocks <= sms &&
+          plan_backward_mma_nhwc(g, KS, kNhwcBwdCB, 2, element_size, smem_limit, narrower)) {
+        t = narrower;
+      }
+      return true;
+    }
     CB = kNhwcBwdCB;
   }
   if (!plan_backward_mma_nhwc(g, KS, CB, 1, element_size, smem_limit, t)) return false;

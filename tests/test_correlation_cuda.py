@@ -255,11 +255,6 @@ def test_bands_past_seven_tiles_run_in_parts(monkeypatch, dtype, case, band_tile
         assert all("1, 3, 168, 2, 80, false, false, true>" in name for name in names), names
 
 
-def backward_kernel_names(input1, input2, config):
-    grad = torch.randn_like(corr(input1, input2, config))
-    return profiled_kernel_names(lambda: torch.ops.distancenet_ops.correlation_backward(grad, input1, input2, *config))
-
-
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
 @pytest.mark.parametrize("case", ["r20_nt7", "r24_ks4"])
 def test_wide_bands_take_the_four_step_backward(monkeypatch, dtype, case):
@@ -452,6 +447,63 @@ def test_backward_groups_knob_rejects_unknown_values(monkeypatch):
     grad = torch.randn(corr(input1, input2, FLOWNETC).shape, device="cuda").to(torch.bfloat16)
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", "3")
     with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_GROUPS must be auto, 1 or 2, got '3'"):
+        grads(input1, input2, FLOWNETC, grad)
+
+
+SWAPPED_BACKWARD = "correlation_backward_swapped_nhwc"
+
+
+def swapped_backward_applies(config):
+    """Whether the swapped backward is built for a k = 1, s1 = 1 config: an n-tile's window of 8 + 2R units in at
+    most three k-steps of 16 (R <= 20)."""
+    k, d, s1, s2, pad = config
+    return 8 + 2 * (d // s2) <= 48
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
+@pytest.mark.parametrize("case", list(NHWC_CASES))
+def test_swapped_backward_matches_float64_with_either_channel_tile(monkeypatch, dtype, layout, case):
+    """DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS=swapped: the 16-bit backward with the other input as the A operand
+    and the band loaded from grad_out into B fragments. Both gradients within the float64 bounds, in every input
+    layout, and the same bit for bit with 128 or 256 channels a block: each element is summed by one thread in the
+    same order in both."""
+    shape, config = NHWC_CASES[case]
+    input1, input2 = make_inputs(shape, dtype, "cuda", layout)
+    grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
+    refs = grads(input1.double(), input2.double(), config, grad.double())
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "swapped")
+    got = {}
+    for channels in ("128", "256"):
+        monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
+        got[channels] = grads(input1, input2, config, grad)
+        for value, ref in zip(got[channels], refs):
+            assert value.dtype == dtype and value.is_contiguous() and torch.isfinite(value).all()
+            assert max_error(value, ref) <= dtype_bound(ref, dtype), channels
+    for one, other in zip(got["128"], got["256"]):
+        assert torch.equal(one, other), max_error(one, other)
+
+
+@pytest.mark.parametrize("case", list(NHWC_CASES))
+def test_swapped_backward_takes_the_calls_it_is_built_for(monkeypatch, case):
+    """Under the knob both gradient kernels are the swapped ones wherever R <= 20 (the band or FFMA kernels past
+    it), for 16-bit inputs only: float32 keeps the band kernel."""
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", raising=False)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "swapped")
+    input1, input2, config = tensor_core_case(case, torch.bfloat16)
+    names = [name for name in backward_kernel_names(input1, input2, config) if SWAPPED_BACKWARD in name]
+    assert len(names) == (2 if swapped_backward_applies(config) else 0), names
+    wide1, wide2 = (t.float() for t in (input1, input2))
+    assert not any(SWAPPED_BACKWARD in name for name in backward_kernel_names(wide1, wide2, config))
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band")
+    assert not any(SWAPPED_BACKWARD in name for name in backward_kernel_names(input1, input2, config))
+
+
+def test_backward_operands_knob_rejects_unknown_values(monkeypatch):
+    input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
+    grad = torch.randn(corr(input1, input2, FLOWNETC).shape, device="cuda").to(torch.bfloat16)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "rows")
+    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS must be band or swapped, got 'rows'"):
         grads(input1, input2, FLOWNETC, grad)
 
 

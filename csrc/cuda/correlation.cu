@@ -30,6 +30,7 @@
 #include <ATen/cuda/CUDAContext.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
+#include <c10/util/SmallVector.h>
 #include <cuda.h>  // CUtensorMap and its enums (types only: the driver's encoder is looked up at run time)
 #include <torch/library.h>
 
@@ -753,7 +754,8 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   if (!nhwc_applies(input1, g)) return false;
   const bool tma = forward_copy_tma(input1);
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
-  std::vector<std::pair<int, NhwcForwardTiling>> launches;  // (NT, tiling) of each launch
+  // (NT, tiling) of each launch: one but for bands past R = 20, so no heap allocation on FlowNetC's call
+  c10::SmallVector<std::pair<int, NhwcForwardTiling>, 1> launches;
   if (const int NT = mma_forward_nt(g); NT > 0) {
     NhwcForwardTiling t;
     const std::optional<ForwardTile> tile = forward_tile_knob();
@@ -769,13 +771,12 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
     // ceil(D / parts) and the rest as the last, which left it a few displacements wide past R = 1000.)
     const int parts = int(ceil_div(g.D, kForwardMaxBand)), narrow = g.D / parts, wide_parts = g.D % parts;
     for (int part = 0, o_first = 0; part < parts; ++part) {
-      const int dh = narrow + (part < wide_parts ? 1 : 0);
+      const int dh = narrow + (part < wide_parts ? 1 : 0), NT = mma_forward_nt(dh);
       NhwcForwardTiling t;
-      if (!plan_forward_mma_nhwc(g, mma_forward_nt(dh), kForwardTileWideBand, element_size, smem_limit, tma, t,
-                                 o_first, dh)) {
+      if (!plan_forward_mma_nhwc(g, NT, kForwardTileWideBand, element_size, smem_limit, tma, t, o_first, dh)) {
         return false;
       }
-      launches.emplace_back(mma_forward_nt(dh), t);
+      launches.emplace_back(NT, t);
       o_first += dh;
     }
   }
@@ -802,13 +803,47 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   return true;
 }
 
+// DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS: which 16-bit channels-last backward runs: "band" (the default,
+// correlation_backward_mma_nhwc: the band of grad_out the A operand, filled in shared memory) or "swapped"
+// (correlation_backward_swapped_nhwc: the other input the A operand, the band loaded into B fragments from
+// grad_out). float32 always runs the band kernel. Read on every call.
+bool backward_swapped_operands() {
+  return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band", "swapped");
+}
+
+// The swapped backward's tiling: 128 or 256 channels a block from DISTANCENET_OPS_CUDA_BACKWARD_CB (256 falling
+// back to 128 where its block does not fit, as in the band kernel; 64 is the band kernel's only), else by the band
+// kernel's rules: 256 where C > 128 unless its blocks would leave more than half the SMs idle.
+bool plan_backward_swapped(const Geometry& g, const at::Tensor& input1, NhwcSwappedTiling& t) {
+  const int forced_channels = backward_channels_per_block();
+  const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
+  if (forced_channels == kNhwcBwdCBNarrow) return false;
+  if (forced_channels == kNhwcBwdCBWide) {
+    return plan_backward_swapped_nhwc(g, kNhwcBwdCBWide, element_size, smem_limit, t) ||
+           plan_backward_swapped_nhwc(g, kNhwcBwdCB, element_size, smem_limit, t);
+  }
+  if (forced_channels != 0) return plan_backward_swapped_nhwc(g, forced_channels, element_size, smem_limit, t);
+  if (g.C > kNhwcBwdCB && plan_backward_swapped_nhwc(g, kNhwcBwdCBWide, element_size, smem_limit, t)) {
+    const int sms = at::cuda::getDeviceProperties(input1.device().index())->multiProcessorCount;
+    NhwcSwappedTiling narrower;
+    if (2 * t.blocks <= sms && plan_backward_swapped_nhwc(g, kNhwcBwdCB, element_size, smem_limit, narrower)) {
+      t = narrower;
+    }
+    return true;
+  }
+  return plan_backward_swapped_nhwc(g, kNhwcBwdCB, element_size, smem_limit, t);
+}
+
 // The channels-last tensor-core backward, if it takes this call.
 bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, const at::Tensor& input2,
                    at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, cudaStream_t stream) {
   if (!nhwc_applies(input1, g)) return false;
+  NhwcSwappedTiling swapped;
+  const bool swap = input1.element_size() == 2 && backward_swapped_operands() &&
+                    plan_backward_swapped(g, input1, swapped);
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;
-  if (!plan_backward_nhwc(g, KS, input1, t)) return false;
+  if (!swap && !plan_backward_nhwc(g, KS, input1, t)) return false;
   const auto f1 = channels_last(input1, stream);
   const auto f2 = channels_last(input2, stream);
   if (!nhwc_chunks_aligned(f1, f2)) return false;
@@ -816,6 +851,10 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   const auto grad = channels_last(grad_output, stream);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
+      if constexpr (sizeof(scalar_t) == 2) {
+        if (swap) return launch_backward_swapped_nhwc_planned<scalar_t>(grad, f1, f2, grad1, grad2, g, swapped,
+                                                                         stream);
+      }
       if (KS == 2) launch_backward_mma_nhwc_planned<2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
       else if (KS == 3) launch_backward_mma_nhwc_planned<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
       else launch_backward_mma_nhwc_planned<4, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);

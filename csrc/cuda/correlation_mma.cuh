@@ -1237,3 +1237,306 @@ void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& 
     launch_backward_mma_nhwc<KS, kNhwcBwdCB, kNhwcBwdNY, 1, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
   }
 }
+
+// ---- backward on channels-last tensors with the mma roles swapped (16-bit) ------------------------------------
+// The products of correlation_backward_mma_nhwc, transposed: grad^T[c, u] = sum_w other^T[c, w] * G^T[w, u], so
+//  * A is the other input's staged row, 16 channels x 16 window units, read by ldmatrix.trans from the same
+//    [class][window unit][CB channels] stages (and the same staging: one 16-byte part of every kParts-th pixel a
+//    thread);
+//  * B is the band, 16 window units x 8 output units (an n-tile). An n-tile's units u meet the window units
+//    w - u in [0, 2R] of its own, 8 + 2R of them: KS k-steps of 16 (two at FlowNetC, 21 of 32 units useful, against
+//    21 of 48 for a 16-unit m-tile of the band kernel), and 1008 nonzero entries of 1536 (against 2304) a class row.
+//  * No band in shared memory: each thread loads its B fragment elements straight from channels-last grad_out into
+//    registers (grad1: one output pixel a lane group, its D displacements o of one p contiguous, so the 4 * KS
+//    elements sit at fixed offsets of one address; grad2: one element a pixel). Which of them exist is a mask
+//    fixed per block, and the loads for the next walked row are in flight during this row's products.
+//  * warp (class q, channel group of kSwappedMT m-tiles, n group of kSwappedNT n-tiles): 4 x 3 tiles, 48
+//    accumulators; each A fragment serves the n-tiles whose window it covers, each B fragment 4 m-tiles.
+// At FlowNetC (s2 = 2, R = 10, 48 units a class row, 256 channels) a (row, p) pair takes 192 m16n8k16 mmas here
+// against 288 (notes v3.30). Every gradient element is summed by one thread in a fixed order: deterministic.
+constexpr int kSwappedMT = 4;            // channel m-tiles of 16 a warp
+constexpr int kSwappedNT = 3;            // n-tiles of 8 output units a warp
+constexpr int kSwappedMaxThreads = 512;  // at most 128 registers a thread: 4 x 3 x 4 accumulators fit
+
+struct NhwcSwappedTiling {
+  int cb, ks;                          // CB and KS of the instantiation to launch
+  int n_groups, nt, u2, window, cols, threads, pitch;  // nt = n-tiles a class row; pitch: bytes a staged pixel
+  int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
+  size_t b_bytes, table_offset, smem;  // two stage buffers, then the window table
+};
+
+// Element i of a thread's B elements of one n-tile, as a window unit of the n-tile's window: k-step i / 4, then
+// b0's two k (2tq, 2tq + 1) and b1's (2tq + 8, 2tq + 9); this is kl - 2tq.
+__device__ __forceinline__ constexpr int swapped_b_k(int i) { return 16 * (i / 4) + (i & 1) + 8 * ((i >> 1) & 1); }
+
+template <typename scalar_t, int KS, bool kGrad2, int CB>
+__global__ void __launch_bounds__(kSwappedMaxThreads, 1)
+correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
+                                  scalar_t* __restrict__ out, Geometry g, NhwcSwappedTiling t) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  static_assert(sizeof(scalar_t) == 2, "the swapped backward multiplies 16-bit types");
+  constexpr int EPC = 8;                          // elements a 16-byte chunk
+  constexpr int NE = 4 * KS;                      // B elements a thread loads an n-tile
+  constexpr int NMT = kSwappedMT, NNT = kSwappedNT;
+  constexpr int NCH = NNT + 2 * (KS - 1);         // A chunks of 16 window units, 8 apart, a warp's n-tiles meet
+  constexpr int kGroups = CB / (16 * NMT);        // channel groups of warps
+  extern __shared__ __align__(16) unsigned char smem_bytes[];
+  int* window_table = reinterpret_cast<int*>(smem_bytes + t.table_offset);  // [window]
+  scalar_t* os = reinterpret_cast<scalar_t*>(smem_bytes);  // epilogue [CB][cols], over the stage buffers
+  const uint16_t* grad_bits = reinterpret_cast<const uint16_t*>(grad);
+  const int s2 = g.s2, e = g.d - g.P, R = g.R;
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, nwarps = blockDim.x / 32;
+  const int q = warp % s2, cgroup = warp / s2 % kGroups, nt0 = NNT * (warp / (s2 * kGroups));
+  const int gq = lane >> 2, tq = lane & 3;
+  const int64_t DD = int64_t(g.D) * g.D, plane = g.H * g.W;
+  const float scale = g.inv_C;
+  // A by ldmatrix.trans: lanes 0-7 / 8-15 / 16-23 / 24-31 address window units 0-7 / 0-7 / 8-15 / 8-15 of a chunk
+  // at channels +0 / +8 / +0 / +8, which become a0 / a1 / a2 / a3 (m = channels, k = units)
+  const int a_unit = (lane & 7) + 8 * (lane >> 4), a_channel = 8 * ((lane >> 3) & 1);
+  // The thread's B elements B[k = 2tq + swapped_b_k(i)][n = gq] lie in the band where 0 <= k - gq <= 2R.
+  uint32_t band_mask = 0;
+#pragma unroll
+  for (int i = 0; i < NE; ++i) {
+    const int d = 2 * tq + swapped_b_k(i) - gq;
+    if (d >= 0 && d <= 2 * R) band_mask |= 1u << i;
+  }
+  // grad2 steps one window unit (s2 columns) and one displacement back per element: s2*DD - 1 elements
+  const int unit_step = int(int64_t(s2) * DD - 1);
+
+  for (int64_t bid = blockIdx.x; bid < t.blocks; bid += gridDim.x) {
+    const auto [b, qy, yt, ct, xt] = class_tile(bid, s2, t.n_ytiles, t.n_ctiles, t.n_xtiles);
+    const int X0 = xt * t.cols, c0 = ct * CB, Y = qy + s2 * yt;
+    // the other input's rows Y + s2*(m - R) inside the image: one contiguous range of m
+    int m_lo = 0, m_hi = 2 * R;
+    while (m_lo <= m_hi && Y + int64_t(s2) * (m_lo - R) < 0) ++m_lo;
+    while (m_hi >= m_lo && Y + int64_t(s2) * (m_hi - R) >= g.H) --m_hi;
+
+    for (int w = threadIdx.x; w < t.window; w += blockDim.x) {
+      const int64_t xw = int64_t(X0) - int64_t(s2) * R + w / t.u2 + int64_t(s2) * (w % t.u2);
+      window_table[w] = (xw >= 0 && xw < g.W) ? int(xw) : -1;
+    }
+
+    // Where this thread's B elements come from, per n-tile: offsets (elements, 32-bit: plan_backward_swapped_nhwc
+    // bounds them) within the grad_out row of the walked row m, and which of them exist.
+    //  grad1: pixel (Y - e, Xu - e), Xu = X0 + q + s2*u, u = 8*(nt0 + n) + gq; element oi = k - gq of row p = m - R
+    //  grad2: pixel (Y - e - p*s2, Xw - e), Xw = X0 + q + s2*(w - R), w = 8*(nt0 + n) + k; oi = 2R + gq - k of
+    //         row p = R - m
+    int offset[NNT];
+    uint32_t mask[NNT];
+    const bool y_ok = Y < g.H;
+#pragma unroll
+    for (int n = 0; n < NNT; ++n) {
+      const int u0 = 8 * (nt0 + n);
+      if constexpr (kGrad2) {
+        const int64_t x_first = int64_t(X0) + q - e + int64_t(s2) * (u0 + 2 * tq - R);  // column of element 0
+        uint32_t m_n = 0;
+#pragma unroll
+        for (int i = 0; i < NE; ++i) {
+          const int64_t x = x_first + int64_t(s2) * swapped_b_k(i);
+          if (x >= 0 && x < g.Wo) m_n |= 1u << i;
+        }
+        mask[n] = y_ok ? (band_mask & m_n) : 0u;
+        offset[n] = int(x_first * DD + 2 * R + gq - 2 * tq);
+      } else {
+        const int64_t x = int64_t(X0) + q + int64_t(s2) * (u0 + gq) - e;
+        const int64_t y = int64_t(Y) - e;
+        const bool ok = y_ok && y >= 0 && y < g.Ho && x >= 0 && x < g.Wo;
+        mask[n] = ok ? band_mask : 0u;
+        offset[n] = int(x * DD + 2 * tq - gq);
+      }
+    }
+    // grad_out row of walked row m (its p-run first), -1 row where that output row does not exist (grad2)
+    auto grad_row = [&](int m, bool& ok) -> const uint16_t* {
+      if constexpr (kGrad2) {
+        const int p = R - m;
+        const int64_t y = int64_t(Y) - e - int64_t(p) * s2;
+        ok = y >= 0 && y < g.Ho;
+        return grad_bits + ((b * g.Ho + (ok ? y : 0)) * g.Wo) * DD + int64_t(p + R) * g.D;
+      } else {
+        ok = true;
+        return grad_bits + ((b * g.Ho + std::max<int64_t>(int64_t(Y) - e, 0)) * g.Wo) * DD + int64_t(m) * g.D;
+      }
+    };
+    uint16_t raw[NNT][NE];
+    auto load_band = [&](int m) {
+      bool row_ok;
+      const uint16_t* row = grad_row(m, row_ok);
+#pragma unroll
+      for (int n = 0; n < NNT; ++n) {
+        const uint32_t mk = row_ok ? mask[n] : 0u;
+        const uint16_t* src = row + offset[n];
+#pragma unroll
+        for (int i = 0; i < NE; ++i) {
+          const int step = kGrad2 ? swapped_b_k(i) * unit_step : swapped_b_k(i);
+          raw[n][i] = (mk >> i) & 1u ? src[step] : uint16_t(0);
+        }
+      }
+    };
+    __syncthreads();  // the window table is in place; the previous block's epilogue has left the stage buffers
+
+    constexpr int kParts = CB / EPC;  // 16-byte chunks a staged pixel
+    auto issue = [&](int m, int buffer) {
+      const int part = threadIdx.x % kParts, w_step = blockDim.x / kParts;
+      const int64_t c_part = c0 + int64_t(part) * EPC;
+      const bool part_ok = c_part < g.C;
+      unsigned char* dst = smem_bytes + size_t(buffer) * t.b_bytes + part * 16;
+      const scalar_t* row_other = other + (b * g.H + Y + int64_t(s2) * (m - R)) * g.W * g.C + c_part;
+      for (int w = threadIdx.x / kParts; w < t.window; w += w_step) {
+        const int xw = window_table[w];
+        const bool valid = part_ok && xw >= 0;
+        cp_async_16(dst + size_t(w) * t.pitch, valid ? row_other + int64_t(xw) * g.C : other, valid);
+      }
+      cp_async_commit();
+    };
+
+    float acc[NMT][NNT][4];
+#pragma unroll
+    for (int i = 0; i < NMT; ++i)
+#pragma unroll
+      for (int n = 0; n < NNT; ++n)
+#pragma unroll
+        for (int r = 0; r < 4; ++r) acc[i][n][r] = 0.f;
+
+    if (m_lo <= m_hi) {
+      issue(m_lo, 0);
+      load_band(m_lo);
+    }
+    for (int m = m_lo; m <= m_hi; ++m) {
+      const int it = m - m_lo;
+      if (m < m_hi) issue(m + 1, (it + 1) % 2);
+      if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
+      __syncthreads();  // this row's window is in place
+      uint32_t bfrag[NNT][KS][2];
+#pragma unroll
+      for (int n = 0; n < NNT; ++n)
+#pragma unroll
+        for (int ks = 0; ks < KS; ++ks)
+#pragma unroll
+          for (int h = 0; h < 2; ++h)
+            bfrag[n][ks][h] = uint32_t(raw[n][4 * ks + 2 * h]) | (uint32_t(raw[n][4 * ks + 2 * h + 1]) << 16);
+      if (m < m_hi) load_band(m + 1);  // in flight during this row's products
+      const unsigned char* as = smem_bytes + size_t(it % 2) * t.b_bytes +
+                                (size_t(q) * t.u2 + 8 * nt0 + a_unit) * t.pitch +
+                                (size_t(16 * NMT * cgroup) + a_channel) * sizeof(scalar_t);
+#pragma unroll
+      for (int i = 0; i < NMT; ++i) {
+#pragma unroll
+        for (int j = 0; j < NCH; ++j) {
+          uint32_t a[4];
+          ldmatrix_x4_trans_bytes(a, as + size_t(8 * j) * t.pitch + 16 * i * sizeof(scalar_t));
+#pragma unroll
+          for (int n = 0; n < NNT; ++n) {
+            // chunk j is k-step (j - n) / 2 of n-tile n where that is whole and below KS
+            if ((j - n) % 2 != 0 || j < n || (j - n) / 2 >= KS) continue;
+            const int ks = (j - n) / 2;
+            mma_16816<scalar_t>(acc[i][n], a, bfrag[n][ks][0], bfrag[n][ks][1]);
+          }
+        }
+      }
+      __syncthreads();  // buffer it % 2 is consumed
+    }
+
+    // Tiles to shared memory (rounded once), then contiguous runs along x of one channel row of the NCHW gradient.
+    // Fragment element r of lane (gq, tq): channel 16*i + gq + 8*(r/2), unit 8*n + 2*tq + r%2.
+#pragma unroll
+    for (int i = 0; i < NMT; ++i)
+#pragma unroll
+      for (int n = 0; n < NNT; ++n)
+#pragma unroll
+        for (int r = 0; r < 4; ++r) {
+          const int channel = 16 * (NMT * cgroup + i) + gq + 8 * (r >> 1);
+          const int col = q + s2 * (8 * (nt0 + n) + 2 * tq + (r & 1));
+          os[channel * t.cols + col] = static_cast<scalar_t>(acc[i][n][r] * scale);
+        }
+    __syncthreads();
+    if (Y < g.H) {
+      const int n_cols = int(std::min<int64_t>(t.cols, g.W - X0));
+      for (int row = warp; row < CB; row += nwarps) {
+        const int64_t c = c0 + row;
+        if (c >= g.C) break;
+        scalar_t* dst = out + (b * g.C + c) * plane + int64_t(Y) * g.W + X0;
+        const scalar_t* src = os + int64_t(row) * t.cols;
+        for (int col = lane; col < n_cols; col += 32) dst[col] = src[col];
+      }
+    }
+  }
+#elif defined(__CUDA_ARCH__)
+  __trap();  // see correlation_forward_mma_nhwc
+#endif
+}
+
+// k-steps of 16 window units an n-tile of 8 output units needs (8 + 2R), 0 past the instantiated three (R > 20).
+int swapped_backward_ks(const Geometry& g) {
+  const int64_t need = ceil_div(8 + 2 * int64_t(g.R), 16);
+  return need <= 3 ? static_cast<int>(need) : 0;
+}
+
+bool plan_backward_swapped_nhwc(const Geometry& g, int CB, size_t element_size, size_t smem_limit,
+                                NhwcSwappedTiling& t) {
+  const int KS = swapped_backward_ks(g);
+  if (KS == 0 || element_size != 2 || g.s2 > 8 || (CB != 128 && CB != 256)) return false;
+  t.cb = CB;
+  t.ks = KS;
+  const int groups = CB / (16 * kSwappedMT);
+  const int max_n_groups = kSwappedMaxThreads / (32 * g.s2 * groups);
+  if (max_n_groups < 1) return false;  // s2 = 8 at 256 channels
+  const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
+  t.n_groups = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 8 * kSwappedNT), 1, max_n_groups));
+  t.nt = kSwappedNT * t.n_groups;
+  t.u2 = 8 * (t.nt - 1) + 16 * KS;
+  t.window = g.s2 * t.u2;
+  t.cols = g.s2 * 8 * t.nt;
+  t.threads = 32 * g.s2 * groups * t.n_groups;
+  // 16 bytes past the channels: the 8 rows one ldmatrix phase reads fall on distinct bank groups
+  t.pitch = int(CB * element_size + 16);
+  t.b_bytes = size_t(g.s2) * t.u2 * t.pitch;
+  t.table_offset = 2 * t.b_bytes;  // (the epilogue's CB x cols tile fits one buffer)
+  t.smem = t.table_offset + sizeof(int) * size_t(t.window);
+  if (t.smem > smem_limit) return false;
+  // A thread's band offsets are ints within one grad_out row: columns from -(s2*R + |e|) to past the last x tile's
+  // units (fewer than 24 past W) and grad2's elements 16 * KS window units on
+  const int64_t reach =
+      (int64_t(g.W) + int64_t(g.s2) * (g.R + 16 * KS + 32) + 2 * int64_t(g.d) + g.P + 1) * g.D * g.D + g.D;
+  if (reach > INT_MAX) return false;
+  t.n_xtiles = ceil_div(g.W, t.cols);
+  t.n_ctiles = ceil_div(g.C, CB);
+  t.n_ytiles = class_h;
+  t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
+  return true;
+}
+
+template <int KS, int CB, typename scalar_t>
+void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
+                                  at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
+                                  const NhwcSwappedTiling& t, cudaStream_t stream) {
+  auto kernel1 = correlation_backward_swapped_nhwc<scalar_t, KS, false, CB>;
+  auto kernel2 = correlation_backward_swapped_nhwc<scalar_t, KS, true, CB>;
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
+                                                            f2.const_data_ptr<scalar_t>(),
+                                                            grad1.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
+                                                            f1.const_data_ptr<scalar_t>(),
+                                                            grad2.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// The instantiation a swapped tiling names.
+template <typename scalar_t>
+void launch_backward_swapped_nhwc_planned(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
+                                          at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
+                                          const NhwcSwappedTiling& t, cudaStream_t stream) {
+#define DISTANCENET_LAUNCH_SWAPPED(KS, CB)                                                    \
+  if (t.ks == KS && t.cb == CB)                                                                \
+    return launch_backward_swapped_nhwc<KS, CB, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream)
+  DISTANCENET_LAUNCH_SWAPPED(1, 128);
+  DISTANCENET_LAUNCH_SWAPPED(2, 128);
+  DISTANCENET_LAUNCH_SWAPPED(3, 128);
+  DISTANCENET_LAUNCH_SWAPPED(1, 256);
+  DISTANCENET_LAUNCH_SWAPPED(2, 256);
+  DISTANCENET_LAUNCH_SWAPPED(3, 256);
+#undef DISTANCENET_LAUNCH_SWAPPED
+  TORCH_INTERNAL_ASSERT(false, "swapped backward tiling of KS = ", t.ks, ", ", t.cb, " channels has no instantiation");
+}

@@ -94,10 +94,11 @@ def parse_args(argv=None):
                         "cuda[f32mask] (the default split, named), cuda[cpasync] (the forward's stages copied by "
                         "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named), "
                         "cuda[bwdg1] / cuda[bwdg2] (the backward with one or two channel groups of warps), "
-                        "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a backward block; the default: "
-                        "256 where C > 128 and its stages fit), cuda[bwdswap] / cuda[bwdband] (the 16-bit "
-                        "backward with the other input as the mma's A operand and the band in B fragments, or the "
-                        "band kernel), cuda[direct] / cuda[pool] (at kernel_size > 1 or "
+                        "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a backward block; the default: 128 "
+                        "in the swapped 16-bit backward, 256 in the band kernel where C > 128 and its stages fit), cuda[bwdswap] / cuda[bwdband] (the 16-bit "
+                        "backward with the other input as the mma's A operand and the band in B fragments, the "
+                        "default, or the band kernel), cuda[bwdn2] / cuda[bwdn3] (the swapped backward's n-tiles a "
+                        "warp), cuda[direct] / cuda[pool] (at kernel_size > 1 or "
                         "stride1 > 1: the generic kernels, or the k = 1 band kernels plus an average pool, in both "
                         "passes; the default pools the backward always and the forward where stride1 <= "
                         "2 kernel_size)")
@@ -307,6 +308,8 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_GROUPS"] = part[4:]
             elif part in ("bwdband", "bwdswap"):  # the 16-bit backward's operands: band as A, or the other input
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS"] = "band" if part == "bwdband" else "swapped"
+            elif part in ("bwdn2", "bwdn3"):  # the swapped backward's n-tiles a warp (unset: the planner's rule)
+                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_NTILES"] = part[4:]
             elif part in ("f32mask", "f32cvt"):
                 os.environ["DISTANCENET_OPS_CUDA_F32_SPLIT"] = part[3:]
             elif part in ("tiled", "aten"):  # tiled: the default, named so that earlier runs' commands still run
@@ -318,7 +321,7 @@ def use_variant(backend):
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
                          f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, bwd128, bwd256, bwdg1, "
-                         f"bwdg2, bwdband, bwdswap, f32mask, f32cvt, tiled, aten, tma, cpasync, pool, direct, joined by +)")
+                         f"bwdg2, bwdband, bwdswap, bwdn2, bwdn3, f32mask, f32cvt, tiled, aten, tma, cpasync, pool, direct, joined by +)")
 
 
 def report_autotune():

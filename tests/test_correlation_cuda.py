@@ -259,8 +259,10 @@ def test_bands_past_seven_tiles_run_in_parts(monkeypatch, dtype, case, band_tile
 @pytest.mark.parametrize("case", ["r20_nt7", "r24_ks4"])
 def test_wide_bands_take_the_four_step_backward(monkeypatch, dtype, case):
     """R 17-24 (KS = 4): the backward runs the 128-channel tiles (grad1 and grad2 kernels), and the FFMA kernels
-    where the knob asks for 64 channels (not instantiated for KS = 4) or R = 25."""
+    where the knob asks for 64 channels (not instantiated for KS = 4) or R = 25. (16-bit R <= 20 runs the swapped
+    backward by default: DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS=band asks for the band kernel.)"""
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", raising=False)
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band")
     input1, input2, config = tensor_core_case(case, dtype)
     names = [name for name in backward_kernel_names(input1, input2, config) if "correlation_backward_mma_nhwc" in name]
     assert len(names) == 2 and all(re.search(r"mma_nhwc<[^,]+, 4, (true|false), [^,]+, 128,", n) for n in names), names
@@ -366,7 +368,9 @@ def test_backward_channel_tilings_match_float64_and_each_other_bit_for_bit(monke
     """DISTANCENET_OPS_CUDA_BACKWARD_GROUPS=1 / 2: the warps of a block split its 128 gradient channels one or two
     ways; DISTANCENET_OPS_CUDA_BACKWARD_CB=256: 256 channels in two groups (16-bit; float32 falls back to 128).
     Every gradient element is summed by the same mma sequence in all three, so the gradients must be identical
-    bit for bit, and within the float64 bounds."""
+    bit for bit, and within the float64 bounds. (The band kernel, which 16-bit runs under
+    DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS=band.)"""
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band")
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
     grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
@@ -393,9 +397,11 @@ def test_default_backward_tiling_follows_the_shared_memory_rules(monkeypatch, dt
     (float32 at FlowNetC on sm_90: 195 KB of the SM's 228 KB), else one (bfloat16: two blocks of 98 KB fit); 1 and
     2 force it. Unset, the channels: 256 (two groups) where C > 128 and its stages fit (16-bit), else 128; a forced
     single group keeps 128. The profiler's kernel names end in (CB, NY, NG). Batch 4: 128 blocks of 256 channels,
-    more than half of any sm_90 GPU's SMs (see the next test for fewer)."""
+    more than half of any sm_90 GPU's SMs (see the next test for fewer). (The band kernel's rules: 16-bit runs it
+    under DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS=band.)"""
     if torch.cuda.get_device_capability()[0] != 9:
         pytest.skip("the rules' outcomes at FlowNetC are worked out for sm_90's 228 KB of shared memory an SM")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band")
     input1, input2 = make_inputs((4, 256, 32, 96), dtype, "cuda", "channels_last")
     sixteen_bit = dtype != torch.float32
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "128")
@@ -428,9 +434,10 @@ def test_default_backward_tiling_follows_the_shared_memory_rules(monkeypatch, dt
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])
 def test_default_backward_takes_more_blocks_where_few_fill_the_gpu(monkeypatch, dtype):
     """16-bit at FlowNetC, batch 1: 256-channel blocks would number 32 (2 classes x 16 rows), leaving more than half
-    the SMs idle, so the default runs 128 channels in two groups (64 blocks); forcing 256 channels keeps them."""
+    the SMs idle, so the band kernel runs 128 channels in two groups (64 blocks); forcing 256 channels keeps them."""
     if torch.cuda.get_device_capability()[0] != 9:
         pytest.skip("the rules' outcomes at FlowNetC are worked out for sm_90's 228 KB of shared memory an SM")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band")
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", raising=False)
     input1, input2 = make_inputs((1, 256, 32, 96), dtype, "cuda", "channels_last")
     for channels, tiling in ((None, "128, 1, 2>"), ("auto", "128, 1, 2>"), ("256", "256, 1, 2>")):
@@ -463,47 +470,79 @@ def swapped_backward_applies(config):
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
-def test_swapped_backward_matches_float64_with_either_channel_tile(monkeypatch, dtype, layout, case):
-    """DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS=swapped: the 16-bit backward with the other input as the A operand
-    and the band loaded from grad_out into B fragments. Both gradients within the float64 bounds, in every input
-    layout, and the same bit for bit with 128 or 256 channels a block: each element is summed by one thread in the
-    same order in both."""
+def test_swapped_backward_matches_float64_in_every_tiling(monkeypatch, dtype, layout, case):
+    """The swapped 16-bit backward (the other input as the A operand, the band loaded from grad_out into B
+    fragments; the default): both gradients within the float64 bounds in every input layout, and the same bit for
+    bit with 128 or 256 channels a block and 2 or 3 n-tiles a warp, since each element is summed by one thread in
+    the same order in all four."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", layout)
     grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
     refs = grads(input1.double(), input2.double(), config, grad.double())
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "swapped")
     got = {}
     for channels in ("128", "256"):
-        monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
-        got[channels] = grads(input1, input2, config, grad)
-        for value, ref in zip(got[channels], refs):
-            assert value.dtype == dtype and value.is_contiguous() and torch.isfinite(value).all()
-            assert max_error(value, ref) <= dtype_bound(ref, dtype), channels
-    for one, other in zip(got["128"], got["256"]):
-        assert torch.equal(one, other), max_error(one, other)
+        for ntiles in ("2", "3"):
+            monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
+            monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_NTILES", ntiles)
+            got[channels, ntiles] = grads(input1, input2, config, grad)
+            for value, ref in zip(got[channels, ntiles], refs):
+                assert value.dtype == dtype and value.is_contiguous() and torch.isfinite(value).all()
+                assert max_error(value, ref) <= dtype_bound(ref, dtype), (channels, ntiles)
+    for tiling, result in got.items():
+        for one, other in zip(got["128", "3"], result):
+            assert torch.equal(one, other), (tiling, max_error(one, other))
 
 
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_swapped_backward_takes_the_calls_it_is_built_for(monkeypatch, case):
-    """Under the knob both gradient kernels are the swapped ones wherever R <= 20 (the band or FFMA kernels past
-    it), for 16-bit inputs only: float32 keeps the band kernel."""
-    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", raising=False)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "swapped")
+    """By default both gradient kernels are the swapped ones wherever R <= 20 (the band or FFMA kernels past it),
+    for 16-bit inputs only: float32 keeps the band kernel, and so does DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS=band
+    or the 64-channel tile (DISTANCENET_OPS_CUDA_BACKWARD_CB=64), which only the band kernel has."""
+    for name in ("DISTANCENET_OPS_CUDA_BACKWARD_CB", "DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS"):
+        monkeypatch.delenv(name, raising=False)
     input1, input2, config = tensor_core_case(case, torch.bfloat16)
     names = [name for name in backward_kernel_names(input1, input2, config) if SWAPPED_BACKWARD in name]
     assert len(names) == (2 if swapped_backward_applies(config) else 0), names
     wide1, wide2 = (t.float() for t in (input1, input2))
     assert not any(SWAPPED_BACKWARD in name for name in backward_kernel_names(wide1, wide2, config))
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band")
-    assert not any(SWAPPED_BACKWARD in name for name in backward_kernel_names(input1, input2, config))
+    for name, value in (("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band"), ("DISTANCENET_OPS_CUDA_BACKWARD_CB", "64")):
+        monkeypatch.setenv(name, value)
+        assert not any(SWAPPED_BACKWARD in kernel for kernel in backward_kernel_names(input1, input2, config))
+        monkeypatch.delenv(name)
 
 
-def test_backward_operands_knob_rejects_unknown_values(monkeypatch):
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
+def test_swapped_backward_tiling_follows_its_rules(monkeypatch, dtype):
+    """128 channels a block unless DISTANCENET_OPS_CUDA_BACKWARD_CB=256 asks for 256; 3 n-tiles a warp where a
+    class row's units are a whole number of 24 (FlowNetC: 48), 2 where 16s pad it less (FlowNet's 48 x 64 at
+    stride2 = 2: 32 units), unless DISTANCENET_OPS_CUDA_BACKWARD_NTILES forces it. The kernel names end in (CB,
+    NNT)."""
+    for name in ("DISTANCENET_OPS_CUDA_BACKWARD_CB", "DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS",
+                 "DISTANCENET_OPS_CUDA_BACKWARD_NTILES"):
+        monkeypatch.delenv(name, raising=False)
+    cases = {(32, 96): "128, 3>", (48, 64): "128, 2>"}
+    for (height, width), tiling in cases.items():
+        input1, input2 = make_inputs((2, 256, height, width), dtype, "cuda", "channels_last")
+        for knobs, expected in (({}, tiling), ({"DISTANCENET_OPS_CUDA_BACKWARD_CB": "256"}, "256, " + tiling[5:]),
+                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "2"}, "128, 2>"),
+                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "3"}, "128, 3>")):
+            for name, value in knobs.items():
+                monkeypatch.setenv(name, value)
+            names = [name for name in backward_kernel_names(input1, input2, FLOWNETC) if SWAPPED_BACKWARD in name]
+            assert len(names) == 2 and all(expected in name for name in names), (knobs, names)
+            for name in knobs:
+                monkeypatch.delenv(name)
+
+
+@pytest.mark.parametrize("name,value,expected", [
+    ("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "rows", "must be swapped or band, got 'rows'"),
+    ("DISTANCENET_OPS_CUDA_BACKWARD_NTILES", "4", "must be auto, 2 or 3, got '4'"),
+])
+def test_swapped_backward_knobs_reject_unknown_values(monkeypatch, name, value, expected):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")
     grad = torch.randn(corr(input1, input2, FLOWNETC).shape, device="cuda").to(torch.bfloat16)
-    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "rows")
-    with pytest.raises(RuntimeError, match="DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS must be band or swapped, got 'rows'"):
+    monkeypatch.setenv(name, value)
+    with pytest.raises(RuntimeError, match=f"{name} {expected}"):
         grads(input1, input2, FLOWNETC, grad)
 
 

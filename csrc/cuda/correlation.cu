@@ -8,8 +8,8 @@
 //    correlation_layout.cuh's tiled one, or ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the
 //    forward's by the tensor copy engine on sm_90 unless DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async), mma.sync
 //    m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller
-//    allowed TF32 matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc, correlation_backward_mma_nhwc),
-//    whose comments state the tiling.
+//    allowed TF32 matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc; correlation_backward_mma_nhwc,
+//    and for 16-bit at R <= 20 correlation_backward_swapped_nhwc), whose comments state the tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
@@ -633,7 +633,8 @@ bool forward_copy_tma(const at::Tensor& input1) {
   return tma && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
 }
 
-// DISTANCENET_OPS_CUDA_BACKWARD_CB: the gradient channels of a channels-last backward block. Unset (or auto): 256
+// DISTANCENET_OPS_CUDA_BACKWARD_CB: the gradient channels of a channels-last backward block. Unset (or auto), in the
+// swapped backward (the 16-bit default) 128 (plan_backward_swapped); in the band kernel 256
 // in two channel groups where C > 128 and its stages fit a block (16-bit at FlowNetC: each row's bands are filled
 // once for all 256 channels instead of twice; the H100, v50, at batch 36: bfloat16 1.638 against 1.876 ms), unless
 // its blocks would leave more than half the SMs idle (plan_backward_nhwc), else 128. 128, 256 (falling back to 128
@@ -803,35 +804,37 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   return true;
 }
 
-// DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS: which 16-bit channels-last backward runs: "band" (the default,
-// correlation_backward_mma_nhwc: the band of grad_out the A operand, filled in shared memory) or "swapped"
-// (correlation_backward_swapped_nhwc: the other input the A operand, the band loaded into B fragments from
-// grad_out). float32 always runs the band kernel. Read on every call.
-bool backward_swapped_operands() {
-  return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band", "swapped");
+// DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS: which 16-bit channels-last backward runs: "swapped" (the default,
+// correlation_backward_swapped_nhwc: the other input the A operand, the band loaded from grad_out into B
+// fragments; R <= 20) or "band" (correlation_backward_mma_nhwc: the band of grad_out the A operand, filled in
+// shared memory; what float32 always runs). The H200 at FlowNetC, batch 36, as CUDA graphs (v89): bfloat16
+// 0.964 ms against 1.547, float16 the same. Read on every call.
+bool backward_band_operands() { return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "swapped", "band"); }
+
+// DISTANCENET_OPS_CUDA_BACKWARD_NTILES: the swapped backward's n-tiles of 8 output units a warp, 2 or 3; unset (or
+// auto), whichever pads a class row less (3 on a tie). 0 for auto.
+int swapped_backward_ntiles() {
+  const char* value = std::getenv("DISTANCENET_OPS_CUDA_BACKWARD_NTILES");
+  if (value == nullptr || std::strcmp(value, "auto") == 0) return 0;
+  if (std::strcmp(value, "2") == 0) return 2;
+  TORCH_CHECK(std::strcmp(value, "3") == 0, "DISTANCENET_OPS_CUDA_BACKWARD_NTILES must be auto, 2 or 3, got '",
+              value, "'");
+  return 3;
 }
 
-// The swapped backward's tiling: 128 or 256 channels a block from DISTANCENET_OPS_CUDA_BACKWARD_CB (256 falling
-// back to 128 where its block does not fit, as in the band kernel; 64 is the band kernel's only), else by the band
-// kernel's rules: 256 where C > 128 unless its blocks would leave more than half the SMs idle.
+// The swapped backward's tiling: 128 channels a block by default (two blocks of 78 KB an SM at FlowNetC; v89 on the
+// H200, bfloat16, batch 36: 0.964 ms against 1.077 for 256 channels, one block an SM), or as
+// DISTANCENET_OPS_CUDA_BACKWARD_CB forces it: 256, falling back to 128 where that block does not fit (as in the
+// band kernel), 128, or 64, which only the band kernel has (false: it takes the call).
 bool plan_backward_swapped(const Geometry& g, const at::Tensor& input1, NhwcSwappedTiling& t) {
-  const int forced_channels = backward_channels_per_block();
+  const int forced_channels = backward_channels_per_block(), ntiles = swapped_backward_ntiles();
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
   if (forced_channels == kNhwcBwdCBNarrow) return false;
-  if (forced_channels == kNhwcBwdCBWide) {
-    return plan_backward_swapped_nhwc(g, kNhwcBwdCBWide, element_size, smem_limit, t) ||
-           plan_backward_swapped_nhwc(g, kNhwcBwdCB, element_size, smem_limit, t);
-  }
-  if (forced_channels != 0) return plan_backward_swapped_nhwc(g, forced_channels, element_size, smem_limit, t);
-  if (g.C > kNhwcBwdCB && plan_backward_swapped_nhwc(g, kNhwcBwdCBWide, element_size, smem_limit, t)) {
-    const int sms = at::cuda::getDeviceProperties(input1.device().index())->multiProcessorCount;
-    NhwcSwappedTiling narrower;
-    if (2 * t.blocks <= sms && plan_backward_swapped_nhwc(g, kNhwcBwdCB, element_size, smem_limit, narrower)) {
-      t = narrower;
-    }
+  if (forced_channels == kNhwcBwdCBWide &&
+      plan_backward_swapped_nhwc(g, kNhwcBwdCBWide, ntiles, element_size, smem_limit, t)) {
     return true;
   }
-  return plan_backward_swapped_nhwc(g, kNhwcBwdCB, element_size, smem_limit, t);
+  return plan_backward_swapped_nhwc(g, kNhwcBwdCB, ntiles, element_size, smem_limit, t);
 }
 
 // The channels-last tensor-core backward, if it takes this call.
@@ -839,7 +842,7 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
                    at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, cudaStream_t stream) {
   if (!nhwc_applies(input1, g)) return false;
   NhwcSwappedTiling swapped;
-  const bool swap = input1.element_size() == 2 && backward_swapped_operands() &&
+  const bool swap = input1.element_size() == 2 && !backward_band_operands() &&
                     plan_backward_swapped(g, input1, swapped);
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;

@@ -1250,16 +1250,17 @@ void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& 
 //    registers (grad1: one output pixel a lane group, its D displacements o of one p contiguous, so the 4 * KS
 //    elements sit at fixed offsets of one address; grad2: one element a pixel). Which of them exist is a mask
 //    fixed per block, and the loads for the next walked row are in flight during this row's products.
-//  * warp (class q, channel group of kSwappedMT m-tiles, n group of kSwappedNT n-tiles): 4 x 3 tiles, 48
-//    accumulators; each A fragment serves the n-tiles whose window it covers, each B fragment 4 m-tiles.
+//  * warp (class q, channel group of kSwappedMT m-tiles, n group of NNT n-tiles): 4 x 3 tiles (48 accumulators)
+//    or 4 x 2, whichever pads a class row less (FlowNetC's 48 units: 3; FlowNet's 48 x 64 at s2 = 2, 32 units: 2);
+//    each A fragment serves the n-tiles whose window it covers, each B fragment 4 m-tiles.
 // At FlowNetC (s2 = 2, R = 10, 48 units a class row, 256 channels) a (row, p) pair takes 192 m16n8k16 mmas here
-// against 288 (notes v3.30). Every gradient element is summed by one thread in a fixed order: deterministic.
+// against 288 (notes v3.30). Every gradient element is summed by one thread in a fixed order, the same for either
+// NNT and channel tile: deterministic.
 constexpr int kSwappedMT = 4;            // channel m-tiles of 16 a warp
-constexpr int kSwappedNT = 3;            // n-tiles of 8 output units a warp
 constexpr int kSwappedMaxThreads = 512;  // at most 128 registers a thread: 4 x 3 x 4 accumulators fit
 
 struct NhwcSwappedTiling {
-  int cb, ks;                          // CB and KS of the instantiation to launch
+  int cb, ks, nnt;                     // CB, KS and NNT of the instantiation to launch
   int n_groups, nt, u2, window, cols, threads, pitch;  // nt = n-tiles a class row; pitch: bytes a staged pixel
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
   size_t b_bytes, table_offset, smem;  // two stage buffers, then the window table
@@ -1269,7 +1270,7 @@ struct NhwcSwappedTiling {
 // b0's two k (2tq, 2tq + 1) and b1's (2tq + 8, 2tq + 9); this is kl - 2tq.
 __device__ __forceinline__ constexpr int swapped_b_k(int i) { return 16 * (i / 4) + (i & 1) + 8 * ((i >> 1) & 1); }
 
-template <typename scalar_t, int KS, bool kGrad2, int CB>
+template <typename scalar_t, int KS, bool kGrad2, int CB, int NNT>
 __global__ void __launch_bounds__(kSwappedMaxThreads, 1)
 correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
                                   scalar_t* __restrict__ out, Geometry g, NhwcSwappedTiling t) {
@@ -1277,7 +1278,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   static_assert(sizeof(scalar_t) == 2, "the swapped backward multiplies 16-bit types");
   constexpr int EPC = 8;                          // elements a 16-byte chunk
   constexpr int NE = 4 * KS;                      // B elements a thread loads an n-tile
-  constexpr int NMT = kSwappedMT, NNT = kSwappedNT;
+  constexpr int NMT = kSwappedMT;
   constexpr int NCH = NNT + 2 * (KS - 1);         // A chunks of 16 window units, 8 apart, a warp's n-tiles meet
   constexpr int kGroups = CB / (16 * NMT);        // channel groups of warps
   extern __shared__ __align__(16) unsigned char smem_bytes[];
@@ -1471,7 +1472,8 @@ int swapped_backward_ks(const Geometry& g) {
   return need <= 3 ? static_cast<int>(need) : 0;
 }
 
-bool plan_backward_swapped_nhwc(const Geometry& g, int CB, size_t element_size, size_t smem_limit,
+// nnt: n-tiles a warp (2 or 3), 0 for the one that pads a class row less (3 on a tie).
+bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t element_size, size_t smem_limit,
                                 NhwcSwappedTiling& t) {
   const int KS = swapped_backward_ks(g);
   if (KS == 0 || element_size != 2 || g.s2 > 8 || (CB != 128 && CB != 256)) return false;
@@ -1481,8 +1483,18 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, size_t element_size, 
   const int max_n_groups = kSwappedMaxThreads / (32 * g.s2 * groups);
   if (max_n_groups < 1) return false;  // s2 = 8 at 256 channels
   const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
-  t.n_groups = static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 8 * kSwappedNT), 1, max_n_groups));
-  t.nt = kSwappedNT * t.n_groups;
+  // units of a class row an x tile of NNT-tile warps covers, and the units those tiles pad the row to
+  auto n_groups_for = [&](int n) {
+    return static_cast<int>(std::clamp<int64_t>(ceil_div(class_w, 8 * n), 1, max_n_groups));
+  };
+  auto padded = [&](int n) {
+    const int64_t units = 8 * int64_t(n) * n_groups_for(n);
+    return ceil_div(class_w, units) * units;
+  };
+  t.nnt = nnt != 0 ? nnt : padded(2) < padded(3) ? 2 : 3;
+  if (t.nnt != 2 && t.nnt != 3) return false;
+  t.n_groups = n_groups_for(t.nnt);
+  t.nt = t.nnt * t.n_groups;
   t.u2 = 8 * (t.nt - 1) + 16 * KS;
   t.window = g.s2 * t.u2;
   t.cols = g.s2 * 8 * t.nt;
@@ -1505,12 +1517,12 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, size_t element_size, 
   return true;
 }
 
-template <int KS, int CB, typename scalar_t>
+template <int KS, int CB, int NNT, typename scalar_t>
 void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                                   at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
                                   const NhwcSwappedTiling& t, cudaStream_t stream) {
-  auto kernel1 = correlation_backward_swapped_nhwc<scalar_t, KS, false, CB>;
-  auto kernel2 = correlation_backward_swapped_nhwc<scalar_t, KS, true, CB>;
+  auto kernel1 = correlation_backward_swapped_nhwc<scalar_t, KS, false, CB, NNT>;
+  auto kernel2 = correlation_backward_swapped_nhwc<scalar_t, KS, true, CB, NNT>;
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
@@ -1528,15 +1540,19 @@ template <typename scalar_t>
 void launch_backward_swapped_nhwc_planned(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                                           at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
                                           const NhwcSwappedTiling& t, cudaStream_t stream) {
-#define DISTANCENET_LAUNCH_SWAPPED(KS, CB)                                                    \
-  if (t.ks == KS && t.cb == CB)                                                                \
-    return launch_backward_swapped_nhwc<KS, CB, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream)
-  DISTANCENET_LAUNCH_SWAPPED(1, 128);
-  DISTANCENET_LAUNCH_SWAPPED(2, 128);
-  DISTANCENET_LAUNCH_SWAPPED(3, 128);
-  DISTANCENET_LAUNCH_SWAPPED(1, 256);
-  DISTANCENET_LAUNCH_SWAPPED(2, 256);
-  DISTANCENET_LAUNCH_SWAPPED(3, 256);
+#define DISTANCENET_LAUNCH_SWAPPED(KS, CB, NNT)                                                 \
+  if (t.ks == KS && t.cb == CB && t.nnt == NNT)                                                  \
+    return launch_backward_swapped_nhwc<KS, CB, NNT, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream)
+#define DISTANCENET_LAUNCH_SWAPPED_KS(CB, NNT) \
+  DISTANCENET_LAUNCH_SWAPPED(1, CB, NNT);      \
+  DISTANCENET_LAUNCH_SWAPPED(2, CB, NNT);      \
+  DISTANCENET_LAUNCH_SWAPPED(3, CB, NNT)
+  DISTANCENET_LAUNCH_SWAPPED_KS(128, 3);
+  DISTANCENET_LAUNCH_SWAPPED_KS(128, 2);
+  DISTANCENET_LAUNCH_SWAPPED_KS(256, 3);
+  DISTANCENET_LAUNCH_SWAPPED_KS(256, 2);
+#undef DISTANCENET_LAUNCH_SWAPPED_KS
 #undef DISTANCENET_LAUNCH_SWAPPED
-  TORCH_INTERNAL_ASSERT(false, "swapped backward tiling of KS = ", t.ks, ", ", t.cb, " channels has no instantiation");
+  TORCH_INTERNAL_ASSERT(false, "swapped backward tiling of KS = ", t.ks, ", ", t.cb, " channels, ", t.nnt,
+                        " n-tiles a warp has no instantiation");
 }

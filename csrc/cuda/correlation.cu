@@ -827,6 +827,7 @@ int swapped_backward_ntiles() {
 // DISTANCENET_OPS_CUDA_BACKWARD_CB forces it: 256, falling back to 128 where that block does not fit (as in the
 // band kernel), 128, or 64, which only the band kernel has (false: it takes the call).
 bool plan_backward_swapped(const Geometry& g, const at::Tensor& input1, NhwcSwappedTiling& t) {
+  (void)backward_groups_knob();  // the band kernel's knob, checked even where this kernel takes the call
   const int forced_channels = backward_channels_per_block(), ntiles = swapped_backward_ntiles();
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
   if (forced_channels == kNhwcBwdCBNarrow) return false;

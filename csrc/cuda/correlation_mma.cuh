@@ -1312,9 +1312,11 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     while (m_lo <= m_hi && Y + int64_t(s2) * (m_lo - R) < 0) ++m_lo;
     while (m_hi >= m_lo && Y + int64_t(s2) * (m_hi - R) >= g.H) --m_hi;
 
+    // The window's pixels in shared-memory order (class, unit): their element offsets within a row of the other
+    // input (x * C; plan_backward_swapped_nhwc bounds W * C), -1 outside the image.
     for (int w = threadIdx.x; w < t.window; w += blockDim.x) {
       const int64_t xw = int64_t(X0) - int64_t(s2) * R + w / t.u2 + int64_t(s2) * (w % t.u2);
-      window_table[w] = (xw >= 0 && xw < g.W) ? int(xw) : -1;
+      window_table[w] = (xw >= 0 && xw < g.W) ? int(xw * g.C) : -1;
     }
 
     // Where this thread's B elements come from, per n-tile: offsets (elements, 32-bit: plan_backward_swapped_nhwc
@@ -1375,17 +1377,32 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     };
     __syncthreads();  // the window table is in place; the previous block's epilogue has left the stage buffers
 
+    // A thread copies one 16-byte part of every kParts-th window pixel (as in the band kernel), each a table
+    // lookup, a 32-bit offset from the row and the copy, four pixels at a time: their four lookups first, then the
+    // copies. One at a time, each copy waited on its shared-memory load (v91's ncu of this loop's first version,
+    // H100: short_scoreboard 2.5 stalls an issue in grad1).
     constexpr int kParts = CB / EPC;  // 16-byte chunks a staged pixel
+    constexpr int kBatch = 4;
+    const int part = threadIdx.x % kParts, w_step = blockDim.x / kParts;
+    const bool part_ok = c0 + int64_t(part) * EPC < g.C;
+    const uint32_t stage_base = smem_address(smem_bytes) + part * 16;
     auto issue = [&](int m, int buffer) {
-      const int part = threadIdx.x % kParts, w_step = blockDim.x / kParts;
-      const int64_t c_part = c0 + int64_t(part) * EPC;
-      const bool part_ok = c_part < g.C;
-      unsigned char* dst = smem_bytes + size_t(buffer) * t.b_bytes + part * 16;
-      const scalar_t* row_other = other + (b * g.H + Y + int64_t(s2) * (m - R)) * g.W * g.C + c_part;
-      for (int w = threadIdx.x / kParts; w < t.window; w += w_step) {
-        const int xw = window_table[w];
-        const bool valid = part_ok && xw >= 0;
-        cp_async_16(dst + size_t(w) * t.pitch, valid ? row_other + int64_t(xw) * g.C : other, valid);
+      const scalar_t* row_other = other + (b * g.H + Y + int64_t(s2) * (m - R)) * g.W * g.C + c0 + part * EPC;
+      const uint32_t dst = stage_base + uint32_t(buffer * t.b_bytes);
+      for (int w0 = threadIdx.x / kParts; w0 < t.window; w0 += kBatch * w_step) {
+        int offset[kBatch];
+#pragma unroll
+        for (int k = 0; k < kBatch; ++k) {
+          const int w = w0 + k * w_step;
+          offset[k] = w < t.window ? window_table[w] : -1;
+        }
+#pragma unroll
+        for (int k = 0; k < kBatch; ++k) {
+          const int w = w0 + k * w_step;
+          if (w >= t.window) break;
+          const bool valid = part_ok && offset[k] >= 0;
+          cp_async_16(dst + uint32_t(w * t.pitch), valid ? row_other + offset[k] : other, valid);
+        }
       }
       cp_async_commit();
     };
@@ -1510,6 +1527,7 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   const int64_t reach =
       (int64_t(g.W) + int64_t(g.s2) * (g.R + 16 * KS + 32) + 2 * int64_t(g.d) + g.P + 1) * g.D * g.D + g.D;
   if (reach > INT_MAX) return false;
+  if (g.W * g.C > INT_MAX) return false;  // the window table's element offsets within a row
   t.n_xtiles = ceil_div(g.W, t.cols);
   t.n_ctiles = ceil_div(g.C, CB);
   t.n_ytiles = class_h;

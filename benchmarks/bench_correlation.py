@@ -95,7 +95,7 @@ def parse_args(argv=None):
                         "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named), "
                         "cuda[bwdg1] / cuda[bwdg2] (the backward with one or two channel groups of warps), "
                         "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a backward block; the default: 128 "
-                        "in the swapped 16-bit backward, 256 in the band kernel where C > 128 and its stages fit), cuda[bwdswap] / cuda[bwdband] (the 16-bit "
+                        "in the swapped 16-bit backward, 256 in the band kernel where C > 128 and its stages fit), cuda[bwdswap] / cuda[bwdband] (the "
                         "backward with the other input as the mma's A operand and the band in B fragments, the "
                         "default, or the band kernel), cuda[bwdn2] / cuda[bwdn3] (the swapped backward's n-tiles a "
                         "warp), cuda[direct] / cuda[pool] (at kernel_size > 1 or "
@@ -306,7 +306,7 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_CB"] = part[3:]
             elif part in ("bwdg1", "bwdg2"):  # the backward's channel groups (unset: the planner's rule)
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_GROUPS"] = part[4:]
-            elif part in ("bwdband", "bwdswap"):  # the 16-bit backward's operands: band as A, or the other input
+            elif part in ("bwdband", "bwdswap"):  # the backward's operands: the band as A, or the other input
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS"] = "band" if part == "bwdband" else "swapped"
             elif part in ("bwdn2", "bwdn3"):  # the swapped backward's n-tiles a warp (unset: the planner's rule)
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_NTILES"] = part[4:]

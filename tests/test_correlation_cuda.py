@@ -467,14 +467,14 @@ def swapped_backward_applies(config):
     return 8 + 2 * (d // s2) <= 48
 
 
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_swapped_backward_matches_float64_in_every_tiling(monkeypatch, dtype, layout, case):
-    """The swapped 16-bit backward (the other input as the A operand, the band loaded from grad_out into B
-    fragments; the default): both gradients within the float64 bounds in every input layout, and the same bit for
-    bit with 128 or 256 channels a block and 2 or 3 n-tiles a warp, since each element is summed by one thread in
-    the same order in all four."""
+    """The swapped backward (the other input as the A operand, the band loaded from grad_out into B fragments; the
+    default): both gradients within the float64 bounds in every input layout (float32: float32-accurate, 3xTF32),
+    and the same bit for bit with 128 or 256 channels a block (16-bit; float32 always takes 64) and 2 or 3 n-tiles a
+    warp, since each element is summed by one thread in the same order in all of them."""
     shape, config = NHWC_CASES[case]
     input1, input2 = make_inputs(shape, dtype, "cuda", layout)
     grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
@@ -495,37 +495,44 @@ def test_swapped_backward_matches_float64_in_every_tiling(monkeypatch, dtype, la
 
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_swapped_backward_takes_the_calls_it_is_built_for(monkeypatch, case):
-    """By default both gradient kernels are the swapped ones wherever R <= 20 (the band or FFMA kernels past it),
-    for 16-bit inputs only: float32 keeps the band kernel, and so does DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS=band
-    or the 64-channel tile (DISTANCENET_OPS_CUDA_BACKWARD_CB=64), which only the band kernel has."""
+    """By default both gradient kernels are the swapped ones wherever R <= 20 (the band or FFMA kernels past it), in
+    float32 and 16-bit; DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS=band asks for the band kernel, and so, in 16-bit, does
+    the 64-channel tile (DISTANCENET_OPS_CUDA_BACKWARD_CB=64), which only the band kernel has there."""
     for name in ("DISTANCENET_OPS_CUDA_BACKWARD_CB", "DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS"):
         monkeypatch.delenv(name, raising=False)
     input1, input2, config = tensor_core_case(case, torch.bfloat16)
-    names = [name for name in backward_kernel_names(input1, input2, config) if SWAPPED_BACKWARD in name]
-    assert len(names) == (2 if swapped_backward_applies(config) else 0), names
     wide1, wide2 = (t.float() for t in (input1, input2))
-    assert not any(SWAPPED_BACKWARD in name for name in backward_kernel_names(wide1, wide2, config))
-    for name, value in (("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band"), ("DISTANCENET_OPS_CUDA_BACKWARD_CB", "64")):
-        monkeypatch.setenv(name, value)
-        assert not any(SWAPPED_BACKWARD in kernel for kernel in backward_kernel_names(input1, input2, config))
-        monkeypatch.delenv(name)
+    expected = 2 if swapped_backward_applies(config) else 0
+    for inputs in ((input1, input2), (wide1, wide2)):
+        names = [name for name in backward_kernel_names(*inputs, config) if SWAPPED_BACKWARD in name]
+        assert len(names) == expected, names
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "band")
+    for inputs in ((input1, input2), (wide1, wide2)):
+        assert not any(SWAPPED_BACKWARD in kernel for kernel in backward_kernel_names(*inputs, config))
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS")
+    monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "64")
+    assert not any(SWAPPED_BACKWARD in kernel for kernel in backward_kernel_names(input1, input2, config))
+    names = [name for name in backward_kernel_names(wide1, wide2, config) if SWAPPED_BACKWARD in name]
+    assert len(names) == expected, names
 
 
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 def test_swapped_backward_tiling_follows_its_rules(monkeypatch, dtype):
-    """128 channels a block unless DISTANCENET_OPS_CUDA_BACKWARD_CB=256 asks for 256; 3 n-tiles a warp where a
-    class row's units are a whole number of 24 (FlowNetC: 48), 2 where 16s pad it less (FlowNet's 48 x 64 at
-    stride2 = 2: 32 units), unless DISTANCENET_OPS_CUDA_BACKWARD_NTILES forces it. The kernel names end in (CB,
-    NNT)."""
+    """16-bit: 128 channels a block unless DISTANCENET_OPS_CUDA_BACKWARD_CB=256 asks for 256; float32: 64 always.
+    3 n-tiles a warp where a class row's units are a whole number of 24 (FlowNetC: 48), 2 where 16s pad it less
+    (FlowNet's 48 x 64 at stride2 = 2: 32 units), unless DISTANCENET_OPS_CUDA_BACKWARD_NTILES forces it. The kernel
+    names end in (CB, NNT)."""
     for name in ("DISTANCENET_OPS_CUDA_BACKWARD_CB", "DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS",
                  "DISTANCENET_OPS_CUDA_BACKWARD_NTILES"):
         monkeypatch.delenv(name, raising=False)
-    cases = {(32, 96): "128, 3>", (48, 64): "128, 2>"}
-    for (height, width), tiling in cases.items():
+    block, wide_block = ("64", "64") if dtype == torch.float32 else ("128", "256")
+    cases = {(32, 96): "3>", (48, 64): "2>"}
+    for (height, width), ntiles in cases.items():
         input1, input2 = make_inputs((2, 256, height, width), dtype, "cuda", "channels_last")
-        for knobs, expected in (({}, tiling), ({"DISTANCENET_OPS_CUDA_BACKWARD_CB": "256"}, "256, " + tiling[5:]),
-                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "2"}, "128, 2>"),
-                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "3"}, "128, 3>")):
+        for knobs, expected in (({}, f"{block}, {ntiles}"),
+                                ({"DISTANCENET_OPS_CUDA_BACKWARD_CB": "256"}, f"{wide_block}, {ntiles}"),
+                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "2"}, f"{block}, 2>"),
+                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "3"}, f"{block}, 3>")):
             for name, value in knobs.items():
                 monkeypatch.setenv(name, value)
             names = [name for name in backward_kernel_names(input1, input2, FLOWNETC) if SWAPPED_BACKWARD in name]

@@ -8,8 +8,8 @@
 //    correlation_layout.cuh's tiled one, or ATen's under DISTANCENET_OPS_CUDA_TRANSPOSE=aten), cp.async staging (the
 //    forward's by the tensor copy engine on sm_90 unless DISTANCENET_OPS_CUDA_FORWARD_COPY=cp.async), mma.sync
 //    m16n8k16 for 16-bit, 3xTF32 m16n8k8 for float32 (float32-accurate; one TF32 product only where the caller
-//    allowed TF32 matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc; correlation_backward_mma_nhwc,
-//    and for 16-bit at R <= 20 correlation_backward_swapped_nhwc), whose comments state the tiling.
+//    allowed TF32 matmuls), in correlation_mma.cuh (correlation_forward_mma_nhwc; correlation_backward_swapped_nhwc
+//    at R <= 20, else correlation_backward_mma_nhwc), whose comments state the tiling.
 //  * k = 1, s1 = 1, float32 / float16 / bfloat16 where those do not run (sm_75, wider bands, odd channel counts,
 //    or DISTANCENET_OPS_CUDA_LAYOUT=nchw): shared-memory tiled band kernels on plain FFMA with float32
 //    accumulation (float32-accurate, no TF32).
@@ -804,11 +804,11 @@ bool forward_nhwc(const at::Tensor& input1, const at::Tensor& input2, at::Tensor
   return true;
 }
 
-// DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS: which 16-bit channels-last backward runs: "swapped" (the default,
+// DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS: which channels-last backward runs: "swapped" (the default,
 // correlation_backward_swapped_nhwc: the other input the A operand, the band loaded from grad_out into B
 // fragments; R <= 20) or "band" (correlation_backward_mma_nhwc: the band of grad_out the A operand, filled in
-// shared memory; what float32 always runs). The H200 at FlowNetC, batch 36, as CUDA graphs (v89): bfloat16
-// 0.964 ms against 1.547, float16 the same. Read on every call.
+// shared memory). The H200 at FlowNetC, batch 36, as CUDA graphs (v89): bfloat16 0.964 ms against 1.547, float16
+// the same. Read on every call.
 bool backward_band_operands() { return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "swapped", "band"); }
 
 // DISTANCENET_OPS_CUDA_BACKWARD_NTILES: the swapped backward's n-tiles of 8 output units a warp, 2 or 3; unset (or
@@ -822,14 +822,16 @@ int swapped_backward_ntiles() {
   return 3;
 }
 
-// The swapped backward's tiling: 128 channels a block by default (two blocks of 78 KB an SM at FlowNetC; v89 on the
-// H200, bfloat16, batch 36: 0.964 ms against 1.077 for 256 channels, one block an SM), or as
+// The swapped backward's tiling. 16-bit: 128 channels a block by default (two blocks of 78 KB an SM at FlowNetC;
+// v89 on the H200, bfloat16, batch 36: 0.964 ms against 1.077 for 256 channels, one block an SM), or as
 // DISTANCENET_OPS_CUDA_BACKWARD_CB forces it: 256, falling back to 128 where that block does not fit (as in the
-// band kernel), 128, or 64, which only the band kernel has (false: it takes the call).
+// band kernel), 128, or 64, which only the band kernel has (false: it takes the call). float32: 64 channels a block
+// always (kSwappedCBFloat; the knob is the band kernel's there).
 bool plan_backward_swapped(const Geometry& g, const at::Tensor& input1, NhwcSwappedTiling& t) {
   (void)backward_groups_knob();  // the band kernel's knob, checked even where this kernel takes the call
   const int forced_channels = backward_channels_per_block(), ntiles = swapped_backward_ntiles();
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
+  if (element_size == 4) return plan_backward_swapped_nhwc(g, kSwappedCBFloat, ntiles, element_size, smem_limit, t);
   if (forced_channels == kNhwcBwdCBNarrow) return false;
   if (forced_channels == kNhwcBwdCBWide &&
       plan_backward_swapped_nhwc(g, kNhwcBwdCBWide, ntiles, element_size, smem_limit, t)) {
@@ -843,8 +845,7 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
                    at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, cudaStream_t stream) {
   if (!nhwc_applies(input1, g)) return false;
   NhwcSwappedTiling swapped;
-  const bool swap = input1.element_size() == 2 && !backward_band_operands() &&
-                    plan_backward_swapped(g, input1, swapped);
+  const bool swap = !backward_band_operands() && plan_backward_swapped(g, input1, swapped);
   const int KS = mma_backward_ks(g);
   NhwcBackwardTiling t;
   if (!swap && !plan_backward_nhwc(g, KS, input1, t)) return false;
@@ -855,10 +856,7 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   const auto grad = channels_last(grad_output, stream);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
-      if constexpr (sizeof(scalar_t) == 2) {
-        if (swap) return launch_backward_swapped_nhwc_planned<scalar_t>(grad, f1, f2, grad1, grad2, g, swapped,
-                                                                         stream);
-      }
+      if (swap) return launch_backward_swapped_nhwc_planned<scalar_t>(grad, f1, f2, grad1, grad2, g, swapped, stream);
       if (KS == 2) launch_backward_mma_nhwc_planned<2, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
       else if (KS == 3) launch_backward_mma_nhwc_planned<3, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);
       else launch_backward_mma_nhwc_planned<4, scalar_t>(grad, f1, f2, grad1, grad2, g, t, stream);

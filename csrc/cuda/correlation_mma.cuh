@@ -1238,7 +1238,7 @@ void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& 
   }
 }
 
-// ---- backward on channels-last tensors with the mma roles swapped (16-bit) ------------------------------------
+// ---- backward on channels-last tensors with the mma roles swapped ----------------------------------------------
 // The products of correlation_backward_mma_nhwc, transposed: grad^T[c, u] = sum_w other^T[c, w] * G^T[w, u], so
 //  * A is the other input's staged row, 16 channels x 16 window units, read by ldmatrix.trans from the same
 //    [class][window unit][CB channels] stages (and the same staging: one 16-byte part of every kParts-th pixel a
@@ -1256,7 +1256,14 @@ void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& 
 // At FlowNetC (s2 = 2, R = 10, 48 units a class row, 256 channels) a (row, p) pair takes 192 m16n8k16 mmas here
 // against 288 (notes v3.30). Every gradient element is summed by one thread in a fixed order, the same for either
 // NNT and channel tile: deterministic.
-constexpr int kSwappedMT = 4;            // channel m-tiles of 16 a warp
+// float32 runs the same tiling as 3xTF32 m16n8k8 (TF32 alone on opt-in, Tf32Split): k-steps of 8 window units, A
+// fragments by four 32-bit shared loads (ldmatrix.trans moves 16-bit elements only; a pitch of 8 words mod 32 puts
+// the 32 lanes' words on distinct banks), split into TF32 hi and lo once per load, B split once per walked row.
+// Two m-tiles a warp (32 channels) and blocks of 64 channels: the split B fragments take 48 registers at NNT = 3,
+// and 64 channels keep two blocks' stages (2 x 83 KB at FlowNetC) on one SM.
+constexpr int kSwappedMT = 4;            // channel m-tiles of 16 a warp, 16-bit
+constexpr int kSwappedMTFloat = 2;       // float32
+constexpr int kSwappedCBFloat = 64;      // float32's channels a block
 constexpr int kSwappedMaxThreads = 512;  // at most 128 registers a thread: 4 x 3 x 4 accumulators fit
 
 struct NhwcSwappedTiling {
@@ -1266,39 +1273,48 @@ struct NhwcSwappedTiling {
   size_t b_bytes, table_offset, smem;  // two stage buffers, then the window table
 };
 
-// Element i of a thread's B elements of one n-tile, as a window unit of the n-tile's window: k-step i / 4, then
-// b0's two k (2tq, 2tq + 1) and b1's (2tq + 8, 2tq + 9); this is kl - 2tq.
-__device__ __forceinline__ constexpr int swapped_b_k(int i) { return 16 * (i / 4) + (i & 1) + 8 * ((i >> 1) & 1); }
+// Element i of a thread's B elements of one n-tile, as a window unit of the n-tile's window less the thread's first
+// k (2tq in 16-bit, tq in float32). 16-bit: k-step i / 4 of 16 units, then b0's two k (2tq, 2tq + 1) and b1's (2tq
+// + 8, 2tq + 9). float32: k-step i / 2 of 8 units, then b0's k (tq) and b1's (tq + 4).
+template <bool kFloat>
+__device__ __forceinline__ constexpr int swapped_b_k(int i) {
+  return kFloat ? 8 * (i / 2) + 4 * (i & 1) : 16 * (i / 4) + (i & 1) + 8 * ((i >> 1) & 1);
+}
 
-template <typename scalar_t, int KS, bool kGrad2, int CB, int NNT>
+template <typename scalar_t, int KS, bool kGrad2, Tf32Split kSplit, int CB, int NNT>
 __global__ void __launch_bounds__(kSwappedMaxThreads, 1)
 correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
                                   scalar_t* __restrict__ out, Geometry g, NhwcSwappedTiling t) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  static_assert(sizeof(scalar_t) == 2, "the swapped backward multiplies 16-bit types");
-  constexpr int EPC = 8;                          // elements a 16-byte chunk
+  constexpr bool kFloat = std::is_same_v<scalar_t, float>;
+  using Mma = NhwcMma<scalar_t, kSplit>;
+  using Bits = std::conditional_t<kFloat, uint32_t, uint16_t>;  // one element's bits as loaded
+  constexpr int EPC = 16 / sizeof(scalar_t);      // elements a 16-byte chunk
   constexpr int NE = 4 * KS;                      // B elements a thread loads an n-tile
-  constexpr int NMT = kSwappedMT;
-  constexpr int NCH = NNT + 2 * (KS - 1);         // A chunks of 16 window units, 8 apart, a warp's n-tiles meet
+  constexpr int NMT = kFloat ? kSwappedMTFloat : kSwappedMT;
+  // A chunks, 8 window units apart, a warp's n-tiles meet: 16 units each in 16-bit (an m16n8k16 k-step), 8 in
+  // float32 (m16n8k8)
+  constexpr int NCH = kFloat ? NNT + 2 * KS - 1 : NNT + 2 * (KS - 1);
   constexpr int kGroups = CB / (16 * NMT);        // channel groups of warps
   extern __shared__ __align__(16) unsigned char smem_bytes[];
   int* window_table = reinterpret_cast<int*>(smem_bytes + t.table_offset);  // [window]
   scalar_t* os = reinterpret_cast<scalar_t*>(smem_bytes);  // epilogue [CB][cols], over the stage buffers
-  const uint16_t* grad_bits = reinterpret_cast<const uint16_t*>(grad);
+  const Bits* grad_bits = reinterpret_cast<const Bits*>(grad);
   const int s2 = g.s2, e = g.d - g.P, R = g.R;
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, nwarps = blockDim.x / 32;
   const int q = warp % s2, cgroup = warp / s2 % kGroups, nt0 = NNT * (warp / (s2 * kGroups));
   const int gq = lane >> 2, tq = lane & 3;
+  const int k0 = kFloat ? tq : 2 * tq;  // the thread's first k of a k-step (B: b0's row)
   const int64_t DD = int64_t(g.D) * g.D, plane = g.H * g.W;
   const float scale = g.inv_C;
-  // A by ldmatrix.trans: lanes 0-7 / 8-15 / 16-23 / 24-31 address window units 0-7 / 0-7 / 8-15 / 8-15 of a chunk
+  // 16-bit A by ldmatrix.trans: lanes 0-7 / 8-15 / 16-23 / 24-31 address window units 0-7 / 0-7 / 8-15 / 8-15 of a chunk
   // at channels +0 / +8 / +0 / +8, which become a0 / a1 / a2 / a3 (m = channels, k = units)
   const int a_unit = (lane & 7) + 8 * (lane >> 4), a_channel = 8 * ((lane >> 3) & 1);
-  // The thread's B elements B[k = 2tq + swapped_b_k(i)][n = gq] lie in the band where 0 <= k - gq <= 2R.
+  // The thread's B elements B[k = k0 + swapped_b_k(i)][n = gq] lie in the band where 0 <= k - gq <= 2R.
   uint32_t band_mask = 0;
 #pragma unroll
   for (int i = 0; i < NE; ++i) {
-    const int d = 2 * tq + swapped_b_k(i) - gq;
+    const int d = k0 + swapped_b_k<kFloat>(i) - gq;
     if (d >= 0 && d <= 2 * R) band_mask |= 1u << i;
   }
   // grad2 steps one window unit (s2 columns) and one displacement back per element: s2*DD - 1 elements
@@ -1331,25 +1347,25 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     for (int n = 0; n < NNT; ++n) {
       const int u0 = 8 * (nt0 + n);
       if constexpr (kGrad2) {
-        const int64_t x_first = int64_t(X0) + q - e + int64_t(s2) * (u0 + 2 * tq - R);  // column of element 0
+        const int64_t x_first = int64_t(X0) + q - e + int64_t(s2) * (u0 + k0 - R);  // column of element 0
         uint32_t m_n = 0;
 #pragma unroll
         for (int i = 0; i < NE; ++i) {
-          const int64_t x = x_first + int64_t(s2) * swapped_b_k(i);
+          const int64_t x = x_first + int64_t(s2) * swapped_b_k<kFloat>(i);
           if (x >= 0 && x < g.Wo) m_n |= 1u << i;
         }
         mask[n] = y_ok ? (band_mask & m_n) : 0u;
-        offset[n] = int(x_first * DD + 2 * R + gq - 2 * tq);
+        offset[n] = int(x_first * DD + 2 * R + gq - k0);
       } else {
         const int64_t x = int64_t(X0) + q + int64_t(s2) * (u0 + gq) - e;
         const int64_t y = int64_t(Y) - e;
         const bool ok = y_ok && y >= 0 && y < g.Ho && x >= 0 && x < g.Wo;
         mask[n] = ok ? band_mask : 0u;
-        offset[n] = int(x * DD + 2 * tq - gq);
+        offset[n] = int(x * DD + k0 - gq);
       }
     }
     // grad_out row of walked row m (its p-run first), -1 row where that output row does not exist (grad2)
-    auto grad_row = [&](int m, bool& ok) -> const uint16_t* {
+    auto grad_row = [&](int m, bool& ok) -> const Bits* {
       if constexpr (kGrad2) {
         const int p = R - m;
         const int64_t y = int64_t(Y) - e - int64_t(p) * s2;
@@ -1360,18 +1376,18 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         return grad_bits + ((b * g.Ho + std::max<int64_t>(int64_t(Y) - e, 0)) * g.Wo) * DD + int64_t(m) * g.D;
       }
     };
-    uint16_t raw[NNT][NE];
+    Bits raw[NNT][NE];
     auto load_band = [&](int m) {
       bool row_ok;
-      const uint16_t* row = grad_row(m, row_ok);
+      const Bits* row = grad_row(m, row_ok);
 #pragma unroll
       for (int n = 0; n < NNT; ++n) {
         const uint32_t mk = row_ok ? mask[n] : 0u;
-        const uint16_t* src = row + offset[n];
+        const Bits* src = row + offset[n];
 #pragma unroll
         for (int i = 0; i < NE; ++i) {
-          const int step = kGrad2 ? swapped_b_k(i) * unit_step : swapped_b_k(i);
-          raw[n][i] = (mk >> i) & 1u ? src[step] : uint16_t(0);
+          const int step = kGrad2 ? swapped_b_k<kFloat>(i) * unit_step : swapped_b_k<kFloat>(i);
+          raw[n][i] = (mk >> i) & 1u ? src[step] : Bits(0);
         }
       }
     };
@@ -1424,30 +1440,66 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
       if (m < m_hi) issue(m + 1, (it + 1) % 2);
       if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
       __syncthreads();  // this row's window is in place
-      uint32_t bfrag[NNT][KS][2];
+      if constexpr (kFloat) {
+        // B split into TF32 hi and lo once for the row: b0 = element 2j (k tq + 8j), b1 = 2j + 1 (k tq + 8j + 4)
+        typename Mma::B bfrag[NNT][2 * KS];
 #pragma unroll
-      for (int n = 0; n < NNT; ++n)
+        for (int n = 0; n < NNT; ++n)
 #pragma unroll
-        for (int ks = 0; ks < KS; ++ks)
+          for (int j = 0; j < 2 * KS; ++j) {
+            const uint32_t pair[2] = {raw[n][2 * j], raw[n][2 * j + 1]};
+            bfrag[n][j] = Mma::template split<2>(pair);
+          }
+        if (m < m_hi) load_band(m + 1);  // in flight during this row's products
+        // a0 / a1 / a2 / a3 = (channel gq / gq + 8 / gq / gq + 8, unit tq / tq / tq + 4 / tq + 4) of a chunk
+        const unsigned char* as = smem_bytes + size_t(it % 2) * t.b_bytes +
+                                  (size_t(q) * t.u2 + 8 * nt0 + tq) * t.pitch +
+                                  (size_t(16 * NMT * cgroup) + gq) * sizeof(float);
 #pragma unroll
-          for (int h = 0; h < 2; ++h)
-            bfrag[n][ks][h] = uint32_t(raw[n][4 * ks + 2 * h]) | (uint32_t(raw[n][4 * ks + 2 * h + 1]) << 16);
-      if (m < m_hi) load_band(m + 1);  // in flight during this row's products
-      const unsigned char* as = smem_bytes + size_t(it % 2) * t.b_bytes +
-                                (size_t(q) * t.u2 + 8 * nt0 + a_unit) * t.pitch +
-                                (size_t(16 * NMT * cgroup) + a_channel) * sizeof(scalar_t);
+        for (int i = 0; i < NMT; ++i) {
 #pragma unroll
-      for (int i = 0; i < NMT; ++i) {
+          for (int j = 0; j < NCH; ++j) {
+            const unsigned char* p = as + size_t(8 * j) * t.pitch + 16 * i * sizeof(float);
+            uint32_t a_raw[4];
+            a_raw[0] = *reinterpret_cast<const uint32_t*>(p);
+            a_raw[1] = *reinterpret_cast<const uint32_t*>(p + 8 * sizeof(float));
+            a_raw[2] = *reinterpret_cast<const uint32_t*>(p + 4 * t.pitch);
+            a_raw[3] = *reinterpret_cast<const uint32_t*>(p + 4 * t.pitch + 8 * sizeof(float));
+            const typename Mma::A a = Mma::template split<4>(a_raw);
 #pragma unroll
-        for (int j = 0; j < NCH; ++j) {
-          uint32_t a[4];
-          ldmatrix_x4_trans_bytes(a, as + size_t(8 * j) * t.pitch + 16 * i * sizeof(scalar_t));
+            for (int n = 0; n < NNT; ++n) {
+              // chunk j is k-step j - n of n-tile n where that is below 2 * KS
+              if (j < n || j - n >= 2 * KS) continue;
+              Mma::mma(acc[i][n], a, bfrag[n][j - n]);
+            }
+          }
+        }
+      } else {
+        uint32_t bfrag[NNT][KS][2];
 #pragma unroll
-          for (int n = 0; n < NNT; ++n) {
-            // chunk j is k-step (j - n) / 2 of n-tile n where that is whole and below KS
-            if ((j - n) % 2 != 0 || j < n || (j - n) / 2 >= KS) continue;
-            const int ks = (j - n) / 2;
-            mma_16816<scalar_t>(acc[i][n], a, bfrag[n][ks][0], bfrag[n][ks][1]);
+        for (int n = 0; n < NNT; ++n)
+#pragma unroll
+          for (int ks = 0; ks < KS; ++ks)
+#pragma unroll
+            for (int h = 0; h < 2; ++h)
+              bfrag[n][ks][h] = uint32_t(raw[n][4 * ks + 2 * h]) | (uint32_t(raw[n][4 * ks + 2 * h + 1]) << 16);
+        if (m < m_hi) load_band(m + 1);  // in flight during this row's products
+        const unsigned char* as = smem_bytes + size_t(it % 2) * t.b_bytes +
+                                  (size_t(q) * t.u2 + 8 * nt0 + a_unit) * t.pitch +
+                                  (size_t(16 * NMT * cgroup) + a_channel) * sizeof(scalar_t);
+#pragma unroll
+        for (int i = 0; i < NMT; ++i) {
+#pragma unroll
+          for (int j = 0; j < NCH; ++j) {
+            uint32_t a[4];
+            ldmatrix_x4_trans_bytes(a, as + size_t(8 * j) * t.pitch + 16 * i * sizeof(scalar_t));
+#pragma unroll
+            for (int n = 0; n < NNT; ++n) {
+              // chunk j is k-step (j - n) / 2 of n-tile n where that is whole and below KS
+              if ((j - n) % 2 != 0 || j < n || (j - n) / 2 >= KS) continue;
+              const int ks = (j - n) / 2;
+              mma_16816<scalar_t>(acc[i][n], a, bfrag[n][ks][0], bfrag[n][ks][1]);
+            }
           }
         }
       }
@@ -1489,14 +1541,17 @@ int swapped_backward_ks(const Geometry& g) {
   return need <= 3 ? static_cast<int>(need) : 0;
 }
 
-// nnt: n-tiles a warp (2 or 3), 0 for the one that pads a class row less (3 on a tie).
+// CB: 128 or 256 for 16-bit, kSwappedCBFloat for float32; nnt: n-tiles a warp (2 or 3), 0 for the one that pads a
+// class row less (3 on a tie).
 bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t element_size, size_t smem_limit,
                                 NhwcSwappedTiling& t) {
   const int KS = swapped_backward_ks(g);
-  if (KS == 0 || element_size != 2 || g.s2 > 8 || (CB != 128 && CB != 256)) return false;
+  const bool is_float = element_size == 4;
+  if (KS == 0 || g.s2 > 8) return false;
+  if (is_float ? CB != kSwappedCBFloat : (element_size != 2 || (CB != 128 && CB != 256))) return false;
   t.cb = CB;
   t.ks = KS;
-  const int groups = CB / (16 * kSwappedMT);
+  const int groups = CB / (16 * (is_float ? kSwappedMTFloat : kSwappedMT));
   const int max_n_groups = kSwappedMaxThreads / (32 * g.s2 * groups);
   if (max_n_groups < 1) return false;  // s2 = 8 at 256 channels
   const int64_t class_w = ceil_div(g.W, g.s2), class_h = ceil_div(g.H, g.s2);
@@ -1516,8 +1571,9 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   t.window = g.s2 * t.u2;
   t.cols = g.s2 * 8 * t.nt;
   t.threads = 32 * g.s2 * groups * t.n_groups;
-  // 16 bytes past the channels: the 8 rows one ldmatrix phase reads fall on distinct bank groups
-  t.pitch = int(CB * element_size + 16);
+  // 16 bytes past the channels: the 8 rows one ldmatrix phase reads fall on distinct bank groups; float32, 32: a
+  // pitch of 8 words mod 32, so that the 32 lanes' A words fall on distinct banks
+  t.pitch = int(CB * element_size + (is_float ? 32 : 16));
   t.b_bytes = size_t(g.s2) * t.u2 * t.pitch;
   t.table_offset = 2 * t.b_bytes;  // (the epilogue's CB x cols tile fits one buffer)
   t.smem = t.table_offset + sizeof(int) * size_t(t.window);
@@ -1539,18 +1595,21 @@ template <int KS, int CB, int NNT, typename scalar_t>
 void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                                   at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
                                   const NhwcSwappedTiling& t, cudaStream_t stream) {
-  auto kernel1 = correlation_backward_swapped_nhwc<scalar_t, KS, false, CB, NNT>;
-  auto kernel2 = correlation_backward_swapped_nhwc<scalar_t, KS, true, CB, NNT>;
-  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-  kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
-                                                            f2.const_data_ptr<scalar_t>(),
-                                                            grad1.mutable_data_ptr<scalar_t>(), g, t);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-  kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
-                                                            f1.const_data_ptr<scalar_t>(),
-                                                            grad2.mutable_data_ptr<scalar_t>(), g, t);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  with_float32_split<scalar_t>([&](auto split) {
+    constexpr Tf32Split kSplit = decltype(split)::value;
+    auto kernel1 = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT>;
+    auto kernel2 = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT>;
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+    kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
+                                                              f2.const_data_ptr<scalar_t>(),
+                                                              grad1.mutable_data_ptr<scalar_t>(), g, t);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
+                                                              f1.const_data_ptr<scalar_t>(),
+                                                              grad2.mutable_data_ptr<scalar_t>(), g, t);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
 }
 
 // The instantiation a swapped tiling names.
@@ -1565,10 +1624,15 @@ void launch_backward_swapped_nhwc_planned(const at::Tensor& grad, const at::Tens
   DISTANCENET_LAUNCH_SWAPPED(1, CB, NNT);      \
   DISTANCENET_LAUNCH_SWAPPED(2, CB, NNT);      \
   DISTANCENET_LAUNCH_SWAPPED(3, CB, NNT)
-  DISTANCENET_LAUNCH_SWAPPED_KS(128, 3);
-  DISTANCENET_LAUNCH_SWAPPED_KS(128, 2);
-  DISTANCENET_LAUNCH_SWAPPED_KS(256, 3);
-  DISTANCENET_LAUNCH_SWAPPED_KS(256, 2);
+  if constexpr (std::is_same_v<scalar_t, float>) {
+    DISTANCENET_LAUNCH_SWAPPED_KS(kSwappedCBFloat, 3);
+    DISTANCENET_LAUNCH_SWAPPED_KS(kSwappedCBFloat, 2);
+  } else {
+    DISTANCENET_LAUNCH_SWAPPED_KS(128, 3);
+    DISTANCENET_LAUNCH_SWAPPED_KS(128, 2);
+    DISTANCENET_LAUNCH_SWAPPED_KS(256, 3);
+    DISTANCENET_LAUNCH_SWAPPED_KS(256, 2);
+  }
 #undef DISTANCENET_LAUNCH_SWAPPED_KS
 #undef DISTANCENET_LAUNCH_SWAPPED
   TORCH_INTERNAL_ASSERT(false, "swapped backward tiling of KS = ", t.ks, ", ", t.cb, " channels, ", t.nnt,

@@ -634,7 +634,8 @@ bool forward_copy_tma(const at::Tensor& input1) {
 }
 
 // DISTANCENET_OPS_CUDA_BACKWARD_CB: the gradient channels of a channels-last backward block. Unset (or auto), in the
-// swapped backward (the 16-bit default) 128 (plan_backward_swapped); in the band kernel 256
+// swapped backward (the default) 128 in 16-bit, 64 in float32, which the knob does not change (plan_backward_swapped);
+// in the band kernel 256
 // in two channel groups where C > 128 and its stages fit a block (16-bit at FlowNetC: each row's bands are filled
 // once for all 256 channels instead of twice; the H100, v50, at batch 36: bfloat16 1.638 against 1.876 ms), unless
 // its blocks would leave more than half the SMs idle (plan_backward_nhwc), else 128. 128, 256 (falling back to 128

@@ -43,6 +43,14 @@ def grads(input1, input2, config, grad, backend="cuda"):
     return torch.autograd.grad(corr(a, b, config, backend), (a, b), grad)
 
 
+def set_knob(monkeypatch, name, value):
+    """Environment variable `name` set to `value`, or unset for None (the extension reads its knobs on every call)."""
+    if value is None:
+        monkeypatch.delenv(name, raising=False)
+    else:
+        monkeypatch.setenv(name, value)
+
+
 def max_error(got, want):
     return (got.double() - want.double()).abs().max().item()
 
@@ -246,10 +254,7 @@ def test_bands_past_seven_tiles_run_in_parts(monkeypatch, dtype, case, band_tile
     whatever tile the knob asks for."""
     input1, input2, config = tensor_core_case(case, dtype)
     for tile in (None, "2x3r168w"):
-        if tile:
-            monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", tile)
-        else:
-            monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
+        set_knob(monkeypatch, "DISTANCENET_OPS_CUDA_FORWARD_TILE", tile)
         names = [n for n in forward_kernel_names(input1, input2, config) if "correlation_forward_mma_nhwc" in n]
         assert [int(re.search(r"mma_nhwc<[^,]+, (\d+),", name).group(1)) for name in names] == band_tiles, names
         assert all("1, 3, 168, 2, 80, false, false, true>" in name for name in names), names
@@ -286,10 +291,7 @@ def test_copy_engine_stages_give_cp_async_results_bit_for_bit(monkeypatch, tile,
     if torch.cuda.get_device_capability()[0] < 9:
         pytest.skip("the tensor copy engine is sm_90's")
     shape, config = NHWC_CASES[case]
-    if tile is None:
-        monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", raising=False)
-    else:
-        monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_TILE", tile)
+    set_knob(monkeypatch, "DISTANCENET_OPS_CUDA_FORWARD_TILE", tile)
     for layout in ("contiguous", "channels_last"):
         input1, input2 = make_inputs(shape, dtype, "cuda", layout)
         outputs = {}
@@ -306,10 +308,8 @@ def test_forward_copy_knob_picks_the_kernel(monkeypatch):
     sm90 = torch.cuda.get_device_capability()[0] == 9
     tile = "2, 3, 168, 2, 64, true" if sm90 else "1, 3, 0, 2, 80, false"  # the default tile (see above)
     for copy, tma in (("tma", sm90), ("cp.async", False), (None, sm90)):
-        if copy is None:  # unset: tma where the GPU has the copy engine
-            monkeypatch.delenv("DISTANCENET_OPS_CUDA_FORWARD_COPY", raising=False)
-        else:
-            monkeypatch.setenv("DISTANCENET_OPS_CUDA_FORWARD_COPY", copy)
+        # unset: tma where the GPU has the copy engine
+        set_knob(monkeypatch, "DISTANCENET_OPS_CUDA_FORWARD_COPY", copy)
         names = [name for name in forward_kernel_names(input1, input2, FLOWNETC)
                  if "correlation_forward_mma_nhwc" in name]
         assert len(names) == 1 and f"{tile}, {'true' if tma else 'false'}, false>" in names[0], (copy, names)
@@ -407,10 +407,7 @@ def test_default_backward_tiling_follows_the_shared_memory_rules(monkeypatch, dt
     monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", "128")
     auto = "1" if sixteen_bit else "2"
     for knob, groups in ((None, auto), ("1", "1"), ("2", "2"), ("auto", auto)):
-        if knob is None:
-            monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", raising=False)
-        else:
-            monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", knob)
+        set_knob(monkeypatch, "DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", knob)
         names = nhwc_backward_kernels(input1, input2)
         assert len(names) == 2 and all(f"128, 1, {groups}>" in name for name in names), (knob, names)
     default = "256, 1, 2>" if sixteen_bit else "128, 1, 2>"
@@ -418,10 +415,7 @@ def test_default_backward_tiling_follows_the_shared_memory_rules(monkeypatch, dt
                                      (None, "1", "128, 1, 1>")):
         for name, value in (("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels),
                             ("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", groups)):
-            if value is None:
-                monkeypatch.delenv(name, raising=False)
-            else:
-                monkeypatch.setenv(name, value)
+            set_knob(monkeypatch, name, value)
         names = nhwc_backward_kernels(input1, input2)
         assert len(names) == 2 and all(tiling in name for name in names), (channels, groups, names)
     # C = 128: one channel tile of 128 already covers it
@@ -441,10 +435,7 @@ def test_default_backward_takes_more_blocks_where_few_fill_the_gpu(monkeypatch, 
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_GROUPS", raising=False)
     input1, input2 = make_inputs((1, 256, 32, 96), dtype, "cuda", "channels_last")
     for channels, tiling in ((None, "128, 1, 2>"), ("auto", "128, 1, 2>"), ("256", "256, 1, 2>")):
-        if channels is None:
-            monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", raising=False)
-        else:
-            monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
+        set_knob(monkeypatch, "DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
         names = nhwc_backward_kernels(input1, input2)
         assert len(names) == 2 and all(tiling in name for name in names), (channels, names)
 
@@ -631,10 +622,7 @@ def test_nchw_inputs_take_the_tiled_copy_by_default(monkeypatch):
     =aten (ATen's copy) launches none."""
     input1, input2 = make_inputs((1, 64, 32, 96), torch.float32, "cuda", "contiguous")
     for knob in (None, "tiled"):
-        if knob is None:
-            monkeypatch.delenv("DISTANCENET_OPS_CUDA_TRANSPOSE", raising=False)
-        else:
-            monkeypatch.setenv("DISTANCENET_OPS_CUDA_TRANSPOSE", knob)
+        set_knob(monkeypatch, "DISTANCENET_OPS_CUDA_TRANSPOSE", knob)
         names = forward_kernel_names(input1, input2, FLOWNETC)
         assert sum("correlation_channels_last_copy" in name for name in names) == 2, (knob, names)
         assert len(names) == 3, (knob, names)  # the two copies and the correlation kernel, nothing else

@@ -94,8 +94,9 @@ def parse_args(argv=None):
                         "cuda[f32mask] (the default split, named), cuda[cpasync] (the forward's stages copied by "
                         "cp.async, not the sm_90 tensor copy engine), cuda[tma] (the default copies on sm_90, named), "
                         "cuda[bwdg1] / cuda[bwdg2] (the backward with one or two channel groups of warps), "
-                        "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a backward block; the default: 128 "
-                        "in the swapped 16-bit backward, 256 in the band kernel where C > 128 and its stages fit), cuda[bwdswap] / cuda[bwdband] (the "
+                        "cuda[bwd128] / cuda[bwd256] (128 or 256 gradient channels a 16-bit backward block; the "
+                        "default: 128 in the swapped backward, 256 in the band kernel where C > 128 and its stages "
+                        "fit; float32's swapped backward always takes 64), cuda[bwdswap] / cuda[bwdband] (the "
                         "backward with the other input as the mma's A operand and the band in B fragments, the "
                         "default, or the band kernel), cuda[bwdn2] / cuda[bwdn3] (the swapped backward's n-tiles a "
                         "warp), cuda[direct] / cuda[pool] (at kernel_size > 1 or "
@@ -321,7 +322,8 @@ def use_variant(backend):
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
                          f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, bwd128, bwd256, bwdg1, "
-                         f"bwdg2, bwdband, bwdswap, bwdn2, bwdn3, f32mask, f32cvt, tiled, aten, tma, cpasync, pool, direct, joined by +)")
+                         f"bwdg2, bwdband, bwdswap, bwdn2, bwdn3, f32mask, f32cvt, tiled, aten, tma, cpasync, pool, "
+                         f"direct, joined by +)")
 
 
 def report_autotune():

@@ -1307,8 +1307,8 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   const int k0 = kFloat ? tq : 2 * tq;  // the thread's first k of a k-step (B: b0's row)
   const int64_t DD = int64_t(g.D) * g.D, plane = g.H * g.W;
   const float scale = g.inv_C;
-  // 16-bit A by ldmatrix.trans: lanes 0-7 / 8-15 / 16-23 / 24-31 address window units 0-7 / 0-7 / 8-15 / 8-15 of a chunk
-  // at channels +0 / +8 / +0 / +8, which become a0 / a1 / a2 / a3 (m = channels, k = units)
+  // 16-bit A by ldmatrix.trans: lanes 0-7 / 8-15 / 16-23 / 24-31 address window units 0-7 / 0-7 / 8-15 / 8-15 of a
+  // chunk at channels +0 / +8 / +0 / +8, which become a0 / a1 / a2 / a3 (m = channels, k = units)
   const int a_unit = (lane & 7) + 8 * (lane >> 4), a_channel = 8 * ((lane >> 3) & 1);
   // The thread's B elements B[k = k0 + swapped_b_k(i)][n = gq] lie in the band where 0 <= k - gq <= 2R.
   uint32_t band_mask = 0;
@@ -1364,7 +1364,8 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         offset[n] = int(x * DD + k0 - gq);
       }
     }
-    // grad_out row of walked row m (its p-run first), -1 row where that output row does not exist (grad2)
+    // grad_out row of walked row m, at its p's run; ok false (and row 0 read instead) where that output row does not
+    // exist (grad2; grad1's row is the block's own, in the masks)
     auto grad_row = [&](int m, bool& ok) -> const Bits* {
       if constexpr (kGrad2) {
         const int p = R - m;

@@ -174,13 +174,18 @@ fi
 if has ncusrc; then
   # where the warps of one kernel wait, by SASS instruction (ncu's source counters; ncu_source_summary.py sums
   # them): NCU_SOURCE_KERNEL (a regex) for each dtype of NCU_SOURCE_DTYPES, in the block shapes the tuner keeps
+  # Triton's first call tunes, so only launches inside the NVTX range profile_correlation.py opens after it count.
+  # The CUDA backends have no tuner, and their backward launches from the autograd engine's own thread, outside
+  # that range (v95 profiled nothing of it): they count from the first launch that matches.
+  source_backend=${NCU_SOURCE_BACKEND:-triton}
+  case $source_backend in triton*) range="--nvtx --nvtx-include profiled/" ;; *) range="" ;; esac
   for dtype in ${NCU_SOURCE_DTYPES:-bfloat16 float32}; do
     log "ncu source counters: ${NCU_SOURCE_KERNEL:-_correlation_forward_flat}, $dtype"
     report="$OUT/ncu_source_$dtype"
-    timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none --nvtx --nvtx-include profiled/ --launch-count 1 \
+    timeout "${NCU_TIMEOUT:-300}" ncu --clock-control none $range --launch-count 1 \
       --kernel-name regex:"${NCU_SOURCE_KERNEL:-_correlation_forward_flat}" --section SourceCounters \
       --section WarpStateStats --import-source no -f -o "$report" python3 benchmarks/profile_correlation.py \
-      --backend "${NCU_SOURCE_BACKEND:-triton}" --tuned --dtypes "$dtype" > "$report.log" 2>&1 || tail -5 "$report.log"
+      --backend "$source_backend" --tuned --dtypes "$dtype" > "$report.log" 2>&1 || tail -5 "$report.log"
     ncu -i "$report.ncu-rep" --page source --print-source sass --csv > "$report.csv" 2>&1 \
       && python3 benchmarks/ncu_source_summary.py "$report.csv" --top 40 | tee "$report.txt"
     rm -f "$report.ncu-rep"

@@ -133,6 +133,13 @@ NHWC_CASES = {
     "r25_ffma": ((1, 16, 8, 60), (1, 25, 1, 1, 25)),
     "r45_parts": ((1, 16, 6, 100), (1, 45, 1, 1, 45)),
     "r100_parts": ((1, 16, 2, 40), (1, 100, 1, 1, 100)),
+    # The epilogues' 16-byte stores (RunStores): rows whole chunks in every dtype, over two x tiles whose last is 8
+    # columns wide (the forward's 128-column tile at s2 = 1); and rows of 24 columns, a few chunks each, so that a
+    # warp stores four (float32) or eight (16-bit) rows at once. Of the other cases' widths, W = 40, 80 and 96 are
+    # whole chunks in every dtype, W = 20, 60 and 100 in float32 only, W = 50, 61, 70 and 150 in none (single
+    # elements).
+    "chunked_xtiles": ((1, 32, 6, 136), (1, 4, 1, 1, 4)),
+    "chunked_short_rows": ((2, 16, 7, 24), (1, 3, 1, 1, 3)),
 }
 
 

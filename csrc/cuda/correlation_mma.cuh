@@ -75,6 +75,62 @@ __device__ __forceinline__ uint32_t smem_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
 }
 
+// The epilogues' stores: rows of a tile staged in shared memory, each to a contiguous run along x of an NCHW
+// tensor. One element a lane took 8 (16-bit) or 4 (float32) loads and stores for every 16 bytes, in three rounds
+// of a warp for a 96-column row; in v95's source counters of the bfloat16 forward the stores and their loop were the
+// largest share of the stalls after the stage waits. Here a lane moves 16-byte chunks where the runs allow it (for
+// a whole launch or not at all: `aligned` says whether the tensor, its row pitch and the tile's columns are whole
+// chunks), and a warp takes as many rows at once as whole rows fit its lanes (two of bfloat16's 96 columns, twelve
+// chunks each), so that fewer of them idle. Every element is still written once, by one lane.
+template <typename scalar_t>
+struct RunStores {
+  static constexpr int kChunk = 16 / int(sizeof(scalar_t));  // elements a 16-byte chunk
+  bool chunks;      // 16-byte chunks, else single elements
+  int lanes;        // lanes a row: a power of two
+  int rows;         // rows a warp takes at once, 32 / lanes
+  int row_in_warp;  // which of them this lane's
+  int lane_in_row;
+
+  __device__ __forceinline__ RunStores(bool aligned, int n_cols, int lane) : chunks(aligned), lanes(32) {
+    const int units = aligned ? (n_cols + kChunk - 1) / kChunk : n_cols;
+    while (lanes > 1 && lanes / 2 >= units) lanes /= 2;
+    rows = 32 / lanes;
+    row_in_warp = lane / lanes;
+    lane_in_row = lane % lanes;
+  }
+
+  // This lane's part of the row of n elements at src (shared memory) to dst.
+  __device__ __forceinline__ void copy(scalar_t* dst, const scalar_t* src, int n) const {
+    int col = lane_in_row;
+    if (chunks) {
+      const int whole = n / kChunk;
+      for (int c = lane_in_row; c < whole; c += lanes) {
+        reinterpret_cast<uint4*>(dst)[c] = reinterpret_cast<const uint4*>(src)[c];
+      }
+      col += whole * kChunk;
+    }
+    for (; col < n; col += lanes) dst[col] = src[col];
+  }
+};
+
+// Whether a tile's rows of `cols` elements, stored at `pitch` elements a row of `out`, are whole 16-byte chunks
+// (RunStores). The first column of a tile is a multiple of cols.
+template <typename scalar_t>
+__device__ __forceinline__ bool runs_in_chunks(const scalar_t* out, int64_t pitch, int cols) {
+  constexpr int64_t kChunk = 16 / int64_t(sizeof(scalar_t));
+  return reinterpret_cast<uintptr_t>(out) % 16 == 0 && pitch % kChunk == 0 && cols % kChunk == 0;
+}
+
+// x through a volatile move: a value the compiler neither moves nor merges with its other copies. The epilogues
+// work out their lanes' shared-memory addresses from pinned copies of the lane and warp, so that those addresses
+// are computed where they are used, per block. Hoisted out of the block loop, ptxas kept them in local memory
+// across the main loop (sm_90a, the forward's 2 x 3 TMA tile: 60 spilled registers once RunStores came in).
+__device__ __forceinline__ int pinned(int x) {
+  int y;
+  asm volatile("mov.b32 %0, %1;" : "=r"(y) : "r"(x));
+  return y;
+}
+
 __device__ __forceinline__ void ldmatrix_x4_trans(uint32_t (&r)[4], const uint16_t* p) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
   asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
@@ -631,7 +687,8 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     // Fragment element r of lane (gq, tq) holds row gq + 8*(r/2), column 2*tq + r%2 of its tile: unit row
     // 16*mt + gq + 8*(r/2) and window unit 16*mt + 8*n + 2*tq + r%2, or, swapped, window unit
     // 16*mt + 8*nt + 16*mi + gq + 8*(r/2) and unit 16*mt + 8*nt + 2*tq + r%2; oi = window unit - unit.
-    const int gq = lane >> 2, tq = lane & 3;
+    const int e_lane = pinned(lane), e_warp = pinned(warp);  // (pinned: see there)
+    const int gq = e_lane >> 2, tq = e_lane & 3, e_q = e_warp % s2, e_mt = e_warp / s2;
 #pragma unroll
     for (int j = 0; j < NY; ++j)
 #pragma unroll
@@ -644,20 +701,20 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
             const int oi = SWAP ? 16 * mi + gq + 8 * (r >> 1) - 2 * tq - (r & 1)
                                 : 8 * n + 2 * tq + (r & 1) - gq - 8 * (r >> 1);
             if (oi < 0 || oi >= band) continue;
-            const int col = q + s2 * (16 * mt + (SWAP ? 8 * nt + 2 * tq + (r & 1) : gq + 8 * (r >> 1)));
+            const int col = e_q + s2 * (16 * e_mt + (SWAP ? 8 * nt + 2 * tq + (r & 1) : gq + 8 * (r >> 1)));
             os[((j * NP + pl) * band + oi) * t.cols + col] = static_cast<scalar_t>(acc[j][pl][n][r] * scale);
           }
     __syncthreads();
     // (nested loops: the (j, p, o) of a row without divisions)
     const int n_cols = int(std::min<int64_t>(t.cols, g.Wo - x0));
+    const RunStores<scalar_t> stores(runs_in_chunks(out, g.Wo, t.cols), n_cols, e_lane);
     for (int j = 0; j < NY; ++j) {
       const int64_t y = yb + int64_t(s2) * j;
       if (y >= g.Ho) break;
       for (int pl = 0; pl < NP && p0 + pl <= g.R; ++pl) {
-        for (int oi = warp; oi < band; oi += nwarps) {
+        for (int oi = e_warp * stores.rows + stores.row_in_warp; oi < band; oi += nwarps * stores.rows) {
           scalar_t* dst = out + ((b * DD + int64_t(p0 + pl + g.R) * g.D + o_first + oi) * g.Ho + y) * g.Wo + x0;
-          const scalar_t* src = os + int64_t((j * NP + pl) * band + oi) * t.cols;
-          for (int col = lane; col < n_cols; col += 32) dst[col] = src[col];
+          stores.copy(dst, os + int64_t((j * NP + pl) * band + oi) * t.cols, n_cols);
         }
       }
     }
@@ -1521,13 +1578,13 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         }
     __syncthreads();
     if (Y < g.H) {
+      const int e_lane = pinned(lane), e_warp = pinned(warp);  // (pinned: see there)
       const int n_cols = int(std::min<int64_t>(t.cols, g.W - X0));
-      for (int row = warp; row < CB; row += nwarps) {
+      const RunStores<scalar_t> stores(runs_in_chunks(out, g.W, t.cols), n_cols, e_lane);
+      for (int row = e_warp * stores.rows + stores.row_in_warp; row < CB; row += nwarps * stores.rows) {
         const int64_t c = c0 + row;
         if (c >= g.C) break;
-        scalar_t* dst = out + (b * g.C + c) * plane + int64_t(Y) * g.W + X0;
-        const scalar_t* src = os + int64_t(row) * t.cols;
-        for (int col = lane; col < n_cols; col += 32) dst[col] = src[col];
+        stores.copy(out + (b * g.C + c) * plane + int64_t(Y) * g.W + X0, os + int64_t(row) * t.cols, n_cols);
       }
     }
   }

@@ -124,7 +124,8 @@ __device__ __forceinline__ bool runs_in_chunks(const scalar_t* out, int64_t pitc
 // x through a volatile move: a value the compiler neither moves nor merges with its other copies. The epilogues
 // work out their lanes' shared-memory addresses from pinned copies of the lane and warp, so that those addresses
 // are computed where they are used, per block. Hoisted out of the block loop, ptxas kept them in local memory
-// across the main loop (sm_90a, the forward's 2 x 3 TMA tile: 60 spilled registers once RunStores came in).
+// across the main loop once RunStores came in (sm_90a, bfloat16, the 2x3r168w tile: 240 bytes of spills, 12 before,
+// 4 pinned; the default swapped 2 x 3 tile: 28, 20 before, 0 pinned).
 __device__ __forceinline__ int pinned(int x) {
   int y;
   asm volatile("mov.b32 %0, %1;" : "=r"(y) : "r"(x));

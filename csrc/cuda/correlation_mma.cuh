@@ -77,11 +77,11 @@ __device__ __forceinline__ uint32_t smem_address(const void* p) {
 
 // The epilogues' stores: rows of a tile staged in shared memory, each to a contiguous run along x of an NCHW
 // tensor. One element a lane took 8 (16-bit) or 4 (float32) loads and stores for every 16 bytes, in three rounds
-// of a warp for a 96-column row; in v95's source counters of the bfloat16 forward the stores and their loop were the
-// largest share of the stalls after the stage waits. Here a lane moves 16-byte chunks where the runs allow it (for
-// a whole launch or not at all: `aligned` says whether the tensor, its row pitch and the tile's columns are whole
-// chunks), and a warp takes as many rows at once as whole rows fit its lanes (two of bfloat16's 96 columns, twelve
-// chunks each), so that fewer of them idle. Every element is still written once, by one lane.
+// of a warp for a 96-column row; in v95's source counters of the bfloat16 forward the stores and their loop held
+// ~8 % of the stall samples in the 40 most-sampled instructions alone. Here a lane moves 16-byte chunks where the
+// runs allow it (for a whole launch or not at all: `aligned` says whether the tensor, its row pitch and the tile's
+// columns are whole chunks), and a warp takes as many rows at once as whole rows fit its lanes (two of bfloat16's
+// 96 columns, twelve chunks each), so that fewer of them idle. Every element is still written once, by one lane.
 template <typename scalar_t>
 struct RunStores {
   static constexpr int kChunk = 16 / int(sizeof(scalar_t));  // elements a 16-byte chunk
@@ -121,11 +121,11 @@ __device__ __forceinline__ bool runs_in_chunks(const scalar_t* out, int64_t pitc
   return reinterpret_cast<uintptr_t>(out) % 16 == 0 && pitch % kChunk == 0 && cols % kChunk == 0;
 }
 
-// x through a volatile move: a value the compiler neither moves nor merges with its other copies. The epilogues
-// work out their lanes' shared-memory addresses from pinned copies of the lane and warp, so that those addresses
-// are computed where they are used, per block. Hoisted out of the block loop, ptxas kept them in local memory
-// across the main loop once RunStores came in (sm_90a, bfloat16, the 2x3r168w tile: 240 bytes of spills, 12 before,
-// 4 pinned; the default swapped 2 x 3 tile: 28, 20 before, 0 pinned).
+// x through a volatile move: a value the compiler neither moves nor merges with its other copies. The forward's
+// epilogue works out its band's shared-memory addresses from pinned copies of the lane and warp (and both epilogues
+// their rows), so that those addresses are computed where they are used, per block. Hoisted out of the block loop,
+// ptxas kept them in local memory across the main loop once RunStores came in (sm_90a, bfloat16, the 2x3r168w
+// tile: 240 bytes of spills, 12 before, 4 pinned; the default swapped 2 x 3 tile: 28, 20 before, 0 pinned).
 __device__ __forceinline__ int pinned(int x) {
   int y;
   asm volatile("mov.b32 %0, %1;" : "=r"(y) : "r"(x));
@@ -688,7 +688,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
     // Fragment element r of lane (gq, tq) holds row gq + 8*(r/2), column 2*tq + r%2 of its tile: unit row
     // 16*mt + gq + 8*(r/2) and window unit 16*mt + 8*n + 2*tq + r%2, or, swapped, window unit
     // 16*mt + 8*nt + 16*mi + gq + 8*(r/2) and unit 16*mt + 8*nt + 2*tq + r%2; oi = window unit - unit.
-    const int e_lane = pinned(lane), e_warp = pinned(warp);  // (pinned: see there)
+    const int e_lane = pinned(lane), e_warp = pinned(warp);  // (see pinned)
     const int gq = e_lane >> 2, tq = e_lane & 3, e_q = e_warp % s2, e_mt = e_warp / s2;
 #pragma unroll
     for (int j = 0; j < NY; ++j)
@@ -1579,7 +1579,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         }
     __syncthreads();
     if (Y < g.H) {
-      const int e_lane = pinned(lane), e_warp = pinned(warp);  // (pinned: see there)
+      const int e_lane = pinned(lane), e_warp = pinned(warp);  // (see pinned)
       const int n_cols = int(std::min<int64_t>(t.cols, g.W - X0));
       const RunStores<scalar_t> stores(runs_in_chunks(out, g.W, t.cols), n_cols, e_lane);
       for (int row = e_warp * stores.rows + stores.row_in_warp; row < CB; row += nwarps * stores.rows) {

@@ -1250,24 +1250,33 @@ bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, int groups, size_
   return true;
 }
 
+// Both gradients of a channels-last backward: kernel1 (grad1, from f2) then kernel2 (grad2, from f1), each with the
+// tiling's shared memory, blocks and threads. The band and the swapped kernels launch through it.
+template <typename scalar_t, typename Kernel, typename Tiling>
+void launch_gradient_kernels(Kernel kernel1, Kernel kernel2, const at::Tensor& grad, const at::Tensor& f1,
+                             const at::Tensor& f2, at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
+                             const Tiling& t, cudaStream_t stream) {
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
+  kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
+                                                            f2.const_data_ptr<scalar_t>(),
+                                                            grad1.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
+                                                            f1.const_data_ptr<scalar_t>(),
+                                                            grad2.mutable_data_ptr<scalar_t>(), g, t);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
 template <int KS, int CB, int NY, int NG, typename scalar_t>
 void launch_backward_mma_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                               at::Tensor& grad1, at::Tensor& grad2, const Geometry& g, const NhwcBackwardTiling& t,
                               cudaStream_t stream) {
   with_float32_split<scalar_t>([&](auto split) {
     constexpr Tf32Split kSplit = decltype(split)::value;
-    auto kernel1 = correlation_backward_mma_nhwc<scalar_t, KS, false, kSplit, CB, NY, NG>;
-    auto kernel2 = correlation_backward_mma_nhwc<scalar_t, KS, true, kSplit, CB, NY, NG>;
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-    kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
-                                                              f2.const_data_ptr<scalar_t>(),
-                                                              grad1.mutable_data_ptr<scalar_t>(), g, t);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-    kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
-                                                              f1.const_data_ptr<scalar_t>(),
-                                                              grad2.mutable_data_ptr<scalar_t>(), g, t);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    launch_gradient_kernels<scalar_t>(correlation_backward_mma_nhwc<scalar_t, KS, false, kSplit, CB, NY, NG>,
+                                      correlation_backward_mma_nhwc<scalar_t, KS, true, kSplit, CB, NY, NG>, grad,
+                                      f1, f2, grad1, grad2, g, t, stream);
   });
 }
 
@@ -1656,18 +1665,9 @@ void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, 
                                   const NhwcSwappedTiling& t, cudaStream_t stream) {
   with_float32_split<scalar_t>([&](auto split) {
     constexpr Tf32Split kSplit = decltype(split)::value;
-    auto kernel1 = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT>;
-    auto kernel2 = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT>;
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
-    kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
-                                                              f2.const_data_ptr<scalar_t>(),
-                                                              grad1.mutable_data_ptr<scalar_t>(), g, t);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-    kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
-                                                              f1.const_data_ptr<scalar_t>(),
-                                                              grad2.mutable_data_ptr<scalar_t>(), g, t);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    launch_gradient_kernels<scalar_t>(correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT>,
+                                      correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT>, grad,
+                                      f1, f2, grad1, grad2, g, t, stream);
   });
 }
 

@@ -823,6 +823,15 @@ int swapped_backward_ntiles() {
   return 3;
 }
 
+// DISTANCENET_OPS_CUDA_BACKWARD_COPY: how the swapped 16-bit backward stages the other input's rows on sm_90+:
+// "cp.async" (the default; what float32, sm_80-89 and the band kernel always run), 16-byte copies from every thread
+// through the window table, or "tma", the tensor copy engine, s2 x CB / 64 boxes a walked row from one thread
+// (correlation_backward_swapped_nhwc). Read on every call, so one process can time both.
+bool backward_copy_tma(const at::Tensor& input1) {
+  const bool tma = knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_COPY", "cp.async", "tma");
+  return tma && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
+}
+
 // The swapped backward's tiling. 16-bit: 128 channels a block by default (two blocks of 78 KB an SM at FlowNetC;
 // v89 on the H200, bfloat16, batch 36: 0.964 ms against 1.077 for 256 channels, one block an SM), or as
 // DISTANCENET_OPS_CUDA_BACKWARD_CB forces it: 256, falling back to 128 where that block does not fit (as in the
@@ -831,14 +840,17 @@ int swapped_backward_ntiles() {
 bool plan_backward_swapped(const Geometry& g, const at::Tensor& input1, NhwcSwappedTiling& t) {
   (void)backward_groups_knob();  // the band kernel's knob, checked even where this kernel takes the call
   const int forced_channels = backward_channels_per_block(), ntiles = swapped_backward_ntiles();
+  const bool tma = backward_copy_tma(input1);  // (its knob checked for float32 too, which has no such kernel)
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
-  if (element_size == 4) return plan_backward_swapped_nhwc(g, kSwappedCBFloat, ntiles, element_size, smem_limit, t);
+  if (element_size == 4) {
+    return plan_backward_swapped_nhwc(g, kSwappedCBFloat, ntiles, element_size, smem_limit, false, t);
+  }
   if (forced_channels == kNhwcBwdCBNarrow) return false;
   if (forced_channels == kNhwcBwdCBWide &&
-      plan_backward_swapped_nhwc(g, kNhwcBwdCBWide, ntiles, element_size, smem_limit, t)) {
+      plan_backward_swapped_nhwc(g, kNhwcBwdCBWide, ntiles, element_size, smem_limit, tma, t)) {
     return true;
   }
-  return plan_backward_swapped_nhwc(g, kNhwcBwdCB, ntiles, element_size, smem_limit, t);
+  return plan_backward_swapped_nhwc(g, kNhwcBwdCB, ntiles, element_size, smem_limit, tma, t);
 }
 
 // The channels-last tensor-core backward, if it takes this call.

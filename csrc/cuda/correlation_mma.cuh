@@ -722,7 +722,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
   }
 #elif defined(__CUDA_ARCH__)
   // built only for pre-sm_80 code yet run on an sm_80+ GPU (JIT from old PTX), or the TMA kernel built below sm_90
-  // (the host launches it only where its PTX is sm_90's: forward_tma_compiled): fail loudly, not silently
+  // (the host launches it only where its PTX is sm_90's: tma_compiled): fail loudly, not silently
   __trap();
 #endif
 }
@@ -813,10 +813,11 @@ bool tensor_maps_available() {
 }
 
 // The map of NHWC tensor x (dense, 16-byte aligned, C a whole number of 16-byte chunks: nhwc_applies and
-// nhwc_chunks_aligned) whose box is one stage's 64 bytes of channels of `units` pixels s2 apart in one row of one
-// image; false where the driver refuses it (the cp.async stages then take the call).
-bool encode_stage_map(const at::Tensor& x, const Geometry& g, int units, TensorMapBytes& map) {
+// nhwc_chunks_aligned) whose box is `box_bytes` of channels of `units` pixels s2 apart in one row of one image,
+// written with `swizzle`; false where the driver refuses it (the cp.async stages then take the call).
 #if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
+bool encode_row_map(const at::Tensor& x, const Geometry& g, int box_bytes, int units, CUtensorMapSwizzle swizzle,
+                    TensorMapBytes& map) {
   static_assert(sizeof(CUtensorMap) == sizeof(TensorMapBytes), "CUtensorMap is 128 opaque bytes");
   const EncodeTiledFn encode = encode_tiled_fn();
   if (encode == nullptr) return false;
@@ -824,27 +825,35 @@ bool encode_stage_map(const at::Tensor& x, const Geometry& g, int units, TensorM
   // (C, W, H, B), innermost first; byte strides of W, H and B
   const cuuint64_t dims[4] = {cuuint64_t(g.C), cuuint64_t(g.W), cuuint64_t(g.H), cuuint64_t(g.B)};
   const cuuint64_t strides[3] = {g.C * es, g.W * g.C * es, g.H * g.W * g.C * es};
-  const cuuint32_t box[4] = {cuuint32_t(kNhwcStageBytes / es), cuuint32_t(units * g.s2), 1, 1};
+  const cuuint32_t box[4] = {cuuint32_t(box_bytes / es), cuuint32_t(units * g.s2), 1, 1};
   const cuuint32_t element_strides[4] = {1, cuuint32_t(g.s2), 1, 1};
   CUtensorMap encoded;
   // element types only for their size: the copy moves bits, out-of-bounds elements are zero bits
   const CUresult status = encode(&encoded, es == 4 ? CU_TENSOR_MAP_DATA_TYPE_UINT32 : CU_TENSOR_MAP_DATA_TYPE_UINT16,
                                  4, const_cast<void*>(x.const_data_ptr()), dims, strides, box, element_strides,
-                                 CU_TENSOR_MAP_INTERLEAVE_NONE, CU_TENSOR_MAP_SWIZZLE_64B,
-                                 CU_TENSOR_MAP_L2_PROMOTION_L2_128B, CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE);
+                                 CU_TENSOR_MAP_INTERLEAVE_NONE, swizzle, CU_TENSOR_MAP_L2_PROMOTION_L2_128B,
+                                 CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE);
   if (status != CUDA_SUCCESS) return false;
   std::memcpy(&map, &encoded, sizeof(map));
   return true;
+}
+#endif
+
+// The forward's map: one stage's 64 bytes of channels, in the kSwizzledPitch layout (the copy engine's 64-byte
+// swizzle).
+bool encode_stage_map(const at::Tensor& x, const Geometry& g, int units, TensorMapBytes& map) {
+#if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
+  return encode_row_map(x, g, kNhwcStageBytes, units, CU_TENSOR_MAP_SWIZZLE_64B, map);
 #else
   (void)x, (void)g, (void)units, (void)map;
   return false;
 #endif
 }
 
-// Whether this instantiation of the TMA kernel carries sm_90 code: built from sm_90 PTX (not JIT-compiled from an
+// Whether this instantiation of a TMA kernel carries sm_90 code: built from sm_90 PTX (not JIT-compiled from an
 // older PTX, in which the copy-engine body is compiled out and the kernel traps).
 template <typename Kernel>
-bool forward_tma_compiled(Kernel kernel) {
+bool tma_compiled(Kernel kernel) {
   static const bool compiled = [&] {
     cudaFuncAttributes attributes;
     if (cudaFuncGetAttributes(&attributes, kernel) != cudaSuccess) {
@@ -902,7 +911,7 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
     if constexpr (PITCH == kSwizzledPitch && !PART) {
       auto tma_kernel =
           correlation_forward_mma_nhwc<scalar_t, NT, kSplit, NY, NP, MAXNREG, STAGES, PITCH, SWAP, true, false>;
-      if (t.tma && forward_tma_compiled(tma_kernel) && encode_stage_map(f1, g, t.u1, maps.f1) &&
+      if (t.tma && tma_compiled(tma_kernel) && encode_stage_map(f1, g, t.u1, maps.f1) &&
           encode_stage_map(f2, g, t.u2, maps.f2)) {
         return launch_forward_kernel<decltype(tma_kernel), scalar_t>(tma_kernel, f1, f2, out, g, t, maps, stream);
       }
@@ -1251,20 +1260,21 @@ bool plan_backward_mma_nhwc(const Geometry& g, int KS, int CB, int groups, size_
 }
 
 // Both gradients of a channels-last backward: kernel1 (grad1, from f2) then kernel2 (grad2, from f1), each with the
-// tiling's shared memory, blocks and threads. The band and the swapped kernels launch through it.
-template <typename scalar_t, typename Kernel, typename Tiling>
+// tiling's shared memory, blocks and threads, and `extra` after the tiling (the swapped kernels' tensor maps). The
+// band and the swapped kernels launch through it.
+template <typename scalar_t, typename Kernel, typename Tiling, typename... Extra>
 void launch_gradient_kernels(Kernel kernel1, Kernel kernel2, const at::Tensor& grad, const at::Tensor& f1,
                              const at::Tensor& f2, at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
-                             const Tiling& t, cudaStream_t stream) {
+                             const Tiling& t, cudaStream_t stream, const Extra&... extra) {
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel1, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel2, cudaFuncAttributeMaxDynamicSharedMemorySize, int(t.smem)));
   kernel1<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
                                                             f2.const_data_ptr<scalar_t>(),
-                                                            grad1.mutable_data_ptr<scalar_t>(), g, t);
+                                                            grad1.mutable_data_ptr<scalar_t>(), g, t, extra...);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   kernel2<<<grid_for(t.blocks), t.threads, t.smem, stream>>>(grad.const_data_ptr<scalar_t>(),
                                                             f1.const_data_ptr<scalar_t>(),
-                                                            grad2.mutable_data_ptr<scalar_t>(), g, t);
+                                                            grad2.mutable_data_ptr<scalar_t>(), g, t, extra...);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
@@ -1328,16 +1338,28 @@ void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& 
 // the 32 lanes' words on distinct banks), split into TF32 hi and lo once per load, B split once per walked row.
 // Two m-tiles a warp (32 channels) and blocks of 64 channels: the split B fragments take 48 registers at NNT = 3,
 // and 64 channels keep two blocks' stages (2 x 83 KB at FlowNetC) on one SM.
+// Copy engine (TMA, 16-bit on sm_90; DISTANCENET_OPS_CUDA_BACKWARD_COPY=tma): each walked row's window is s2 x
+// CB / 64 boxes of 64 channels (128 bytes) x u2 units s2 apart, issued by one thread and completed on an mbarrier,
+// instead of ~9 16-byte cp.async chunks a thread, each ~25 instructions with its table lookup and 64-bit address
+// (in the sm_90a SASS of the FlowNetC grad1 kernel, ~225 of a walked row's ~420 instructions a thread, against 24
+// HMMA). The boxes land in the copy engine's 128-byte swizzle, [buffer][channel group][class][unit][128 bytes] with
+// 16-byte chunk k of row r at 16 * (k ^ (r & 7)): a warp's 64 channels are one group, and every ldmatrix row it
+// addresses is its lane's (lane & 7) modulo 8, so a lane's swizzle is fixed and the 8 rows of a phase still meet 8
+// bank groups.
 constexpr int kSwappedMT = 4;            // channel m-tiles of 16 a warp, 16-bit
 constexpr int kSwappedMTFloat = 2;       // float32
 constexpr int kSwappedCBFloat = 64;      // float32's channels a block
 constexpr int kSwappedMaxThreads = 512;  // at most 128 registers a thread: 4 x 3 x 4 accumulators fit
+constexpr int kSwappedBoxBytes = 128;    // TMA: the channels of one box row, a warp's 4 m-tiles of 16-bit
 
 struct NhwcSwappedTiling {
   int cb, ks, nnt;                     // CB, KS and NNT of the instantiation to launch
+  bool tma;                            // the window copied by the tensor copy engine, in its 128-byte swizzle
   int n_groups, nt, u2, window, cols, threads, pitch;  // nt = n-tiles a class row; pitch: bytes a staged pixel
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
-  size_t b_bytes, table_offset, smem;  // two stage buffers, then the window table
+  // two stage buffers, then the window table (cp.async) or the two buffers' barriers (tma)
+  size_t b_bytes, table_offset, barrier_offset, smem;
+  size_t smem_limit;  // the limit it was planned for (a tma plan the driver refuses is planned again without)
 };
 
 // Element i of a thread's B elements of one n-tile, as a window unit of the n-tile's window less the thread's first
@@ -1348,11 +1370,12 @@ __device__ __forceinline__ constexpr int swapped_b_k(int i) {
   return kFloat ? 8 * (i / 2) + 4 * (i & 1) : 16 * (i / 4) + (i & 1) + 8 * ((i >> 1) & 1);
 }
 
-template <typename scalar_t, int KS, bool kGrad2, Tf32Split kSplit, int CB, int NNT>
+template <typename scalar_t, int KS, bool kGrad2, Tf32Split kSplit, int CB, int NNT, bool TMA>
 __global__ void __launch_bounds__(kSwappedMaxThreads, 1)
 correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
-                                  scalar_t* __restrict__ out, Geometry g, NhwcSwappedTiling t) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+                                  scalar_t* __restrict__ out, Geometry g, NhwcSwappedTiling t,
+                                  const __grid_constant__ StageMaps maps) {
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900 || (__CUDA_ARCH__ >= 800 && !TMA))
   constexpr bool kFloat = std::is_same_v<scalar_t, float>;
   using Mma = NhwcMma<scalar_t, kSplit>;
   using Bits = std::conditional_t<kFloat, uint32_t, uint16_t>;  // one element's bits as loaded
@@ -1363,7 +1386,11 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   // float32 (m16n8k8)
   constexpr int NCH = kFloat ? NNT + 2 * KS - 1 : NNT + 2 * (KS - 1);
   constexpr int kGroups = CB / (16 * NMT);        // channel groups of warps
-  extern __shared__ __align__(16) unsigned char smem_bytes[];
+  static_assert(!TMA || (!kFloat && 16 * NMT * sizeof(scalar_t) == kSwappedBoxBytes),
+                "the copy engine's boxes are one warp's 64 channels of a 16-bit type");
+  // (1024: the copy engine's 128-byte swizzle is a function of the shared-memory address; see forward_smem)
+  extern __shared__ __align__(1024) unsigned char swapped_smem[];
+  unsigned char* const smem_bytes = swapped_smem;
   int* window_table = reinterpret_cast<int*>(smem_bytes + t.table_offset);  // [window]
   scalar_t* os = reinterpret_cast<scalar_t*>(smem_bytes);  // epilogue [CB][cols], over the stage buffers
   const Bits* grad_bits = reinterpret_cast<const Bits*>(grad);
@@ -1386,6 +1413,17 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   }
   // grad2 steps one window unit (s2 columns) and one displacement back per element: s2*DD - 1 elements
   const int unit_step = int(int64_t(s2) * DD - 1);
+  // TMA: one barrier a stage buffer; bit i of `phases` is the parity buffer i's next completion will have (as in
+  // the forward: every thread waits on every row)
+  const uint32_t barriers = smem_address(smem_bytes + t.barrier_offset);
+  uint32_t phases = 0;
+  if constexpr (TMA) {
+    if (smem_address(smem_bytes) % 1024 != 0) __trap();  // the layout the copy engine writes would not be the mma's
+    if (threadIdx.x == 0) {
+      for (int i = 0; i < 2; ++i) mbarrier_init(barriers + 8 * i, 1);
+    }
+    // (the __syncthreads before a block's first row publishes them)
+  }
 
   for (int64_t bid = blockIdx.x; bid < t.blocks; bid += gridDim.x) {
     const auto [b, qy, yt, ct, xt] = class_tile(bid, s2, t.n_ytiles, t.n_ctiles, t.n_xtiles);
@@ -1396,10 +1434,12 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     while (m_hi >= m_lo && Y + int64_t(s2) * (m_hi - R) >= g.H) --m_hi;
 
     // The window's pixels in shared-memory order (class, unit): their element offsets within a row of the other
-    // input (x * C; plan_backward_swapped_nhwc bounds W * C), -1 outside the image.
-    for (int w = threadIdx.x; w < t.window; w += blockDim.x) {
-      const int64_t xw = int64_t(X0) - int64_t(s2) * R + w / t.u2 + int64_t(s2) * (w % t.u2);
-      window_table[w] = (xw >= 0 && xw < g.W) ? int(xw * g.C) : -1;
+    // input (x * C; plan_backward_swapped_nhwc bounds W * C), -1 outside the image. (TMA: the boxes' own.)
+    if constexpr (!TMA) {
+      for (int w = threadIdx.x; w < t.window; w += blockDim.x) {
+        const int64_t xw = int64_t(X0) - int64_t(s2) * R + w / t.u2 + int64_t(s2) * (w % t.u2);
+        window_table[w] = (xw >= 0 && xw < g.W) ? int(xw * g.C) : -1;
+      }
     }
 
     // Where this thread's B elements come from, per n-tile: offsets (elements, 32-bit: plan_backward_swapped_nhwc
@@ -1459,6 +1499,8 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         }
       }
     };
+    // the previous block's epilogue wrote and read the stage buffers, where the copy engine writes next
+    if constexpr (TMA) fence_proxy_async_shared();
     __syncthreads();  // the window table is in place; the previous block's epilogue has left the stage buffers
 
     // A thread copies one 16-byte part of every kParts-th window pixel (as in the band kernel), each a table
@@ -1471,6 +1513,25 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     const bool part_ok = c0 + int64_t(part) * EPC < g.C;
     const uint32_t stage_base = smem_address(smem_bytes) + part * 16;
     auto issue = [&](int m, int buffer) {
+      if constexpr (TMA) {
+        // One thread arms the buffer's barrier with the row's bytes and issues its boxes (group, class). A box's
+        // columns off the image and channels past C are zero-filled (their bytes still count); groups wholly past
+        // C are not copied: their channels' sums are never stored, and a channel's products meet no other's.
+        if (threadIdx.x != 0) return;
+        const uint32_t bar = barriers + 8 * buffer;
+        const uint32_t stage = smem_address(smem_bytes) + uint32_t(buffer * t.b_bytes);
+        const TensorMapBytes& map = kGrad2 ? maps.f1 : maps.f2;
+        const int y = Y + s2 * (m - R);  // inside the image: m_lo .. m_hi
+        const int groups = int(std::min<int64_t>(kGroups, (g.C - c0 + 16 * NMT - 1) / (16 * NMT)));
+        mbarrier_expect_bytes(bar, uint32_t(groups * s2 * t.u2 * kSwappedBoxBytes));
+#pragma unroll 1
+        for (int group = 0; group < groups; ++group)
+#pragma unroll 1
+          for (int cls = 0; cls < s2; ++cls)
+            tma_load_4d(stage + uint32_t((group * s2 + cls) * t.u2 * kSwappedBoxBytes), map,
+                        c0 + group * 16 * NMT, X0 - s2 * R + cls, y, int(b), bar);
+        return;
+      }
       const scalar_t* row_other = other + (b * g.H + Y + int64_t(s2) * (m - R)) * g.W * g.C + c0 + part * EPC;
       const uint32_t dst = stage_base + uint32_t(buffer * t.b_bytes);
       for (int w0 = threadIdx.x / kParts; w0 < t.window; w0 += kBatch * w_step) {
@@ -1506,8 +1567,14 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     for (int m = m_lo; m <= m_hi; ++m) {
       const int it = m - m_lo;
       if (m < m_hi) issue(m + 1, (it + 1) % 2);
-      if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
-      __syncthreads();  // this row's window is in place
+      if constexpr (TMA) {
+        const int buffer = it % 2;
+        mbarrier_wait(barriers + 8 * buffer, (phases >> buffer) & 1u);  // this row's window landed, visible here
+        phases ^= 1u << buffer;
+      } else {
+        if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
+        __syncthreads();  // this row's window is in place
+      }
       if constexpr (kFloat) {
         // B split into TF32 hi and lo once for the row: b0 = element 2j (k tq + 8j), b1 = 2j + 1 (k tq + 8j + 4)
         typename Mma::B bfrag[NNT][2 * KS];
@@ -1552,15 +1619,21 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
             for (int h = 0; h < 2; ++h)
               bfrag[n][ks][h] = uint32_t(raw[n][4 * ks + 2 * h]) | (uint32_t(raw[n][4 * ks + 2 * h + 1]) << 16);
         if (m < m_hi) load_band(m + 1);  // in flight during this row's products
-        const unsigned char* as = smem_bytes + size_t(it % 2) * t.b_bytes +
-                                  (size_t(q) * t.u2 + 8 * nt0 + a_unit) * t.pitch +
-                                  (size_t(16 * NMT * cgroup) + a_channel) * sizeof(scalar_t);
+        // TMA: the warp's rows of its channel group; chunk 2i + a_channel / 8 of row r at its swizzled place,
+        // r & 7 = lane & 7 (rows start at multiples of 8: u2 and the chunks' 8 units are)
+        const unsigned char* as =
+            TMA ? smem_bytes + size_t(it % 2) * t.b_bytes +
+                      (size_t(cgroup * s2 + q) * t.u2 + 8 * nt0 + a_unit) * kSwappedBoxBytes
+                : smem_bytes + size_t(it % 2) * t.b_bytes + (size_t(q) * t.u2 + 8 * nt0 + a_unit) * t.pitch +
+                      (size_t(16 * NMT * cgroup) + a_channel) * sizeof(scalar_t);
+        const size_t row_bytes = TMA ? kSwappedBoxBytes : t.pitch;
 #pragma unroll
         for (int i = 0; i < NMT; ++i) {
+          const int column = TMA ? 16 * ((2 * i + a_channel / 8) ^ (lane & 7)) : 16 * i * int(sizeof(scalar_t));
 #pragma unroll
           for (int j = 0; j < NCH; ++j) {
             uint32_t a[4];
-            ldmatrix_x4_trans_bytes(a, as + size_t(8 * j) * t.pitch + 16 * i * sizeof(scalar_t));
+            ldmatrix_x4_trans_bytes(a, as + size_t(8 * j) * row_bytes + column);
 #pragma unroll
             for (int n = 0; n < NNT; ++n) {
               // chunk j is k-step (j - n) / 2 of n-tile n where that is whole and below KS
@@ -1610,8 +1683,9 @@ int swapped_backward_ks(const Geometry& g) {
 }
 
 // CB: 128 or 256 for 16-bit, kSwappedCBFloat for float32; nnt: n-tiles a warp (2 or 3), 0 for the one that pads a
-// class row less (3 on a tie).
-bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t element_size, size_t smem_limit,
+// class row less (3 on a tie); tma: stage by the copy engine where this tiling allows it (t.tma says whether it
+// does; only where the cp.async layout fits too, so that the cp.async kernels can always take the call).
+bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t element_size, size_t smem_limit, bool tma,
                                 NhwcSwappedTiling& t) {
   const int KS = swapped_backward_ks(g);
   const bool is_float = element_size == 4;
@@ -1644,8 +1718,21 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   t.pitch = int(CB * element_size + (is_float ? 32 : 16));
   t.b_bytes = size_t(g.s2) * t.u2 * t.pitch;
   t.table_offset = 2 * t.b_bytes;  // (the epilogue's CB x cols tile fits one buffer)
+  t.barrier_offset = t.table_offset;
   t.smem = t.table_offset + sizeof(int) * size_t(t.window);
+  t.smem_limit = smem_limit;
   if (t.smem > smem_limit) return false;
+  // The copy engine: 16-bit, whole 64-channel groups a warp (kSwappedMT m-tiles), a box of at most 256 columns
+  // (units s2 apart), every coordinate an int (H, W and the displacements are at most kMaxParam). Its stages are
+  // unpadded rows of 128 bytes, [channel group][class][unit], each buffer a multiple of 1024 bytes (u2 is a
+  // multiple of 8), then the two barriers.
+  t.tma = tma && !is_float && CB % (16 * kSwappedMT) == 0 && int64_t(g.s2) * t.u2 <= 256 &&
+          g.C + CB <= INT_MAX && g.B <= INT_MAX;
+  if (t.tma) {
+    t.b_bytes = size_t(g.s2) * t.u2 * CB * element_size;
+    t.table_offset = t.barrier_offset = 2 * t.b_bytes;
+    t.smem = t.barrier_offset + 2 * 8;
+  }
   // A thread's band offsets are ints within one grad_out row: columns from -(s2*R + |e|) to past the last x tile's
   // units (fewer than 24 past W) and grad2's elements 16 * KS window units on
   const int64_t reach =
@@ -1659,15 +1746,44 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   return true;
 }
 
+// The swapped kernels' map of NHWC tensor x: boxes of 128 bytes of channels x `units` pixels s2 apart, in the copy
+// engine's 128-byte swizzle; false where the driver refuses it.
+bool encode_swapped_map(const at::Tensor& x, const Geometry& g, int units, TensorMapBytes& map) {
+#if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
+  return encode_row_map(x, g, kSwappedBoxBytes, units, CU_TENSOR_MAP_SWIZZLE_128B, map);
+#else
+  (void)x, (void)g, (void)units, (void)map;
+  return false;
+#endif
+}
+
 template <int KS, int CB, int NNT, typename scalar_t>
 void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                                   at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
                                   const NhwcSwappedTiling& t, cudaStream_t stream) {
   with_float32_split<scalar_t>([&](auto split) {
     constexpr Tf32Split kSplit = decltype(split)::value;
-    launch_gradient_kernels<scalar_t>(correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT>,
-                                      correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT>, grad,
-                                      f1, f2, grad1, grad2, g, t, stream);
+    StageMaps maps{};
+    auto grad1_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, false>;
+    auto grad2_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, false>;
+    if constexpr (!std::is_same_v<scalar_t, float>) {
+      if (t.tma) {
+        auto grad1_tma = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, true>;
+        auto grad2_tma = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, true>;
+        if (tma_compiled(grad1_tma) && encode_swapped_map(f1, g, t.u2, maps.f1) &&
+            encode_swapped_map(f2, g, t.u2, maps.f2)) {
+          return launch_gradient_kernels<scalar_t>(grad1_tma, grad2_tma, grad, f1, f2, grad1, grad2, g, t, stream,
+                                                   maps);
+        }
+        // refused: the cp.async kernels, in their own layout (which the plan checked fits)
+        NhwcSwappedTiling plain;
+        TORCH_INTERNAL_ASSERT(plan_backward_swapped_nhwc(g, CB, NNT, f1.element_size(), t.smem_limit, false, plain),
+                              "the swapped backward's cp.async tiling was planned, yet does not fit");
+        return launch_gradient_kernels<scalar_t>(grad1_kernel, grad2_kernel, grad, f1, f2, grad1, grad2, g, plain,
+                                                 stream, maps);
+      }
+    }
+    launch_gradient_kernels<scalar_t>(grad1_kernel, grad2_kernel, grad, f1, f2, grad1, grad2, g, t, stream, maps);
   });
 }
 

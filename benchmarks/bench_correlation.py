@@ -317,7 +317,7 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_TRANSPOSE"] = part
             elif part in ("tma", "cpasync"):  # the forward's stage copies (tma: the default on sm_90)
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_COPY"] = "cp.async" if part == "cpasync" else part
-            elif part in ("bwdtma", "bwdcpasync"):  # the swapped 16-bit backward's row copies (cp.async: the default)
+            elif part in ("bwdtma", "bwdcpasync"):  # the 16-bit backward's row copies (tma: the default on sm_90)
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_COPY"] = "tma" if part == "bwdtma" else "cp.async"
             elif part in ("pool", "direct"):  # k > 1 or stride1 > 1: pooled band kernels or the generic ones
                 os.environ["DISTANCENET_OPS_CUDA_PATCH"] = part

@@ -519,18 +519,20 @@ def test_swapped_backward_tiling_follows_its_rules(monkeypatch, dtype):
     """16-bit: 128 channels a block unless DISTANCENET_OPS_CUDA_BACKWARD_CB=256 asks for 256; float32: 64 always.
     3 n-tiles a warp where a class row's units are a whole number of 24 (FlowNetC: 48), 2 where 16s pad it less
     (FlowNet's 48 x 64 at stride2 = 2: 32 units), unless DISTANCENET_OPS_CUDA_BACKWARD_NTILES forces it. The kernel
-    names end in (CB, NNT, TMA), TMA false by default (DISTANCENET_OPS_CUDA_BACKWARD_COPY)."""
+    names end in (CB, NNT, TMA), TMA true in 16-bit on sm_90 (DISTANCENET_OPS_CUDA_BACKWARD_COPY unset: the copy
+    engine), false elsewhere."""
     for name in ("DISTANCENET_OPS_CUDA_BACKWARD_CB", "DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS",
                  "DISTANCENET_OPS_CUDA_BACKWARD_NTILES", "DISTANCENET_OPS_CUDA_BACKWARD_COPY"):
         monkeypatch.delenv(name, raising=False)
     block, wide_block = ("64", "64") if dtype == torch.float32 else ("128", "256")
-    cases = {(32, 96): "3, false>", (48, 64): "2, false>"}
+    tma = "true" if torch.cuda.get_device_capability()[0] == 9 and dtype != torch.float32 else "false"
+    cases = {(32, 96): f"3, {tma}>", (48, 64): f"2, {tma}>"}
     for (height, width), ntiles in cases.items():
         input1, input2 = make_inputs((2, 256, height, width), dtype, "cuda", "channels_last")
         for knobs, expected in (({}, f"{block}, {ntiles}"),
                                 ({"DISTANCENET_OPS_CUDA_BACKWARD_CB": "256"}, f"{wide_block}, {ntiles}"),
-                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "2"}, f"{block}, 2, false>"),
-                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "3"}, f"{block}, 3, false>")):
+                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "2"}, f"{block}, 2, {tma}>"),
+                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "3"}, f"{block}, 3, {tma}>")):
             for name, value in knobs.items():
                 monkeypatch.setenv(name, value)
             names = [name for name in backward_kernel_names(input1, input2, FLOWNETC) if SWAPPED_BACKWARD in name]
@@ -542,12 +544,14 @@ def test_swapped_backward_tiling_follows_its_rules(monkeypatch, dtype):
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_swapped_backward_copy_engine_gives_cp_async_gradients_bit_for_bit(monkeypatch, dtype, case):
-    """On sm_90 the 16-bit swapped backward can stage the other input's rows by the tensor copy engine
-    (DISTANCENET_OPS_CUDA_BACKWARD_COPY=tma: boxes of 64 channels in its 128-byte swizzle, zero-filled off the image
-    and past the channels, groups wholly past C not copied) instead of cp.async chunks (the default). Both feed the
-    same mma the same operands, so both gradients must be identical, for every case's borders, classes and channel
-    tails, 128 or 256 channels a block, 2 or 3 n-tiles a warp, NCHW (copied channels-last first) and channels-last
-    inputs; and the copy-engine kernels (the last template argument true) must be the ones that ran."""
+    """On sm_90 the 16-bit swapped backward stages the other input's rows by the tensor copy engine
+    (DISTANCENET_OPS_CUDA_BACKWARD_COPY=tma, the default there: boxes of 64 channels in its 128-byte swizzle,
+    zero-filled off the image and past the channels, groups wholly past C not copied) or by cp.async chunks
+    (DISTANCENET_OPS_CUDA_BACKWARD_COPY=cp.async). Both feed the same mma the same operands, so both gradients must
+    be identical, for every case's borders, classes and channel tails, 128 or 256 channels a block, 2 or 3 n-tiles
+    a warp, NCHW (copied channels-last first) and channels-last inputs; and the copy-engine kernels (the last
+    template argument true) must be the ones that ran, but at stride2 = 8: there a class row's window is at least
+    40 units (two n-tiles and two k-steps), 320 columns, past the 256 of a box, and the planner keeps cp.async."""
     if torch.cuda.get_device_capability()[0] < 9:
         pytest.skip("the tensor copy engine is sm_90's")
     shape, config = NHWC_CASES[case]
@@ -568,17 +572,18 @@ def test_swapped_backward_copy_engine_gives_cp_async_gradients_bit_for_bit(monke
         if swapped_backward_applies(config):
             monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_COPY", "tma")
             names = [name for name in backward_kernel_names(input1, input2, config) if SWAPPED_BACKWARD in name]
-            assert len(names) == 2 and all(re.search(r"swapped_nhwc<[^>]*, true>", name) for name in names), names
+            expected = rf"swapped_nhwc<[^>]*, {'true' if config[3] < 8 else 'false'}>"
+            assert len(names) == 2 and all(re.search(expected, name) for name in names), names
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 def test_backward_copy_knob_picks_the_kernel(monkeypatch, dtype):
-    """tma launches the copy-engine instantiations of the swapped backward (the last template argument true) on
-    sm_90 in 16-bit; cp.async and the knob unset the cp.async ones, as float32 and sm_80-89 always do."""
+    """tma and the knob unset launch the copy-engine instantiations of the swapped backward (the last template
+    argument true) on sm_90 in 16-bit; cp.async the cp.async ones, which float32 and sm_80-89 always run."""
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", raising=False)
     input1, input2, config = tensor_core_case("flownetc", dtype)
     copy_engine = torch.cuda.get_device_capability()[0] == 9 and dtype != torch.float32
-    for copy, tma in (("tma", copy_engine), ("cp.async", False), (None, False)):
+    for copy, tma in (("tma", copy_engine), ("cp.async", False), (None, copy_engine)):
         set_knob(monkeypatch, "DISTANCENET_OPS_CUDA_BACKWARD_COPY", copy)
         names = [name for name in backward_kernel_names(input1, input2, config) if SWAPPED_BACKWARD in name]
         expected = rf"swapped_nhwc<[^>]*, {'true' if tma else 'false'}>"
@@ -588,7 +593,7 @@ def test_backward_copy_knob_picks_the_kernel(monkeypatch, dtype):
 @pytest.mark.parametrize("name,value,expected", [
     ("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "rows", "must be swapped or band, got 'rows'"),
     ("DISTANCENET_OPS_CUDA_BACKWARD_NTILES", "4", "must be auto, 2 or 3, got '4'"),
-    ("DISTANCENET_OPS_CUDA_BACKWARD_COPY", "bulk", "must be cp.async or tma, got 'bulk'"),
+    ("DISTANCENET_OPS_CUDA_BACKWARD_COPY", "bulk", "must be tma or cp.async, got 'bulk'"),
 ])
 def test_swapped_backward_knobs_reject_unknown_values(monkeypatch, name, value, expected):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")

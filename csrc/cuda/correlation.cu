@@ -824,11 +824,13 @@ int swapped_backward_ntiles() {
 }
 
 // DISTANCENET_OPS_CUDA_BACKWARD_COPY: how the swapped 16-bit backward stages the other input's rows on sm_90+:
-// "cp.async" (the default; what float32, sm_80-89 and the band kernel always run), 16-byte copies from every thread
-// through the window table, or "tma", the tensor copy engine, s2 x CB / 64 boxes a walked row from one thread
-// (correlation_backward_swapped_nhwc). Read on every call, so one process can time both.
+// "tma" (the default there), the tensor copy engine, s2 x CB / 64 boxes a walked row from one thread
+// (correlation_backward_swapped_nhwc), or "cp.async", 16-byte copies from every thread through the window table
+// (what float32, sm_80-89 and the band kernel always run). The H200 at FlowNetC, bfloat16, as CUDA graphs (v97):
+// 0.671 against 0.919 ms at batch 36, 0.204 against 0.278 at batch 9, gradients identical bit for bit. Read on
+// every call, so one process can time both.
 bool backward_copy_tma(const at::Tensor& input1) {
-  const bool tma = knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_COPY", "cp.async", "tma");
+  const bool tma = !knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_COPY", "tma", "cp.async");
   return tma && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
 }
 

@@ -1338,7 +1338,8 @@ void launch_backward_mma_nhwc_planned(const at::Tensor& grad, const at::Tensor& 
 // the 32 lanes' words on distinct banks), split into TF32 hi and lo once per load, B split once per walked row.
 // Two m-tiles a warp (32 channels) and blocks of 64 channels: the split B fragments take 48 registers at NNT = 3,
 // and 64 channels keep two blocks' stages (2 x 83 KB at FlowNetC) on one SM.
-// Copy engine (TMA, 16-bit on sm_90; DISTANCENET_OPS_CUDA_BACKWARD_COPY=tma): each walked row's window is s2 x
+// Copy engine (TMA, 16-bit on sm_90, the default there; DISTANCENET_OPS_CUDA_BACKWARD_COPY=cp.async turns it off:
+// on the H200 at FlowNetC, batch 36, bfloat16 0.671 against 0.919 ms, v97): each walked row's window is s2 x
 // CB / 64 boxes of 64 channels (128 bytes) x u2 units s2 apart, issued by one thread and completed on an mbarrier,
 // instead of ~9 16-byte cp.async chunks a thread, each ~25 instructions with its table lookup and 64-bit address
 // (in the sm_90a SASS of the FlowNetC grad1 kernel, ~225 of a walked row's ~420 instructions a thread, against 24

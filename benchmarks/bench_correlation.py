@@ -319,15 +319,13 @@ def use_variant(backend):
                 os.environ["DISTANCENET_OPS_CUDA_FORWARD_COPY"] = "cp.async" if part == "cpasync" else part
             elif part in ("bwdtma", "bwdcpasync"):  # the 16-bit backward's row copies (tma: the default on sm_90)
                 os.environ["DISTANCENET_OPS_CUDA_BACKWARD_COPY"] = "tma" if part == "bwdtma" else "cp.async"
-            elif part in ("bwdrows1", "bwdrows2"):  # input rows a copy-engine backward block (1: the default)
-                os.environ["DISTANCENET_OPS_CUDA_BACKWARD_ROWS"] = part[7:]
             elif part in ("pool", "direct"):  # k > 1 or stride1 > 1: pooled band kernels or the generic ones
                 os.environ["DISTANCENET_OPS_CUDA_PATCH"] = part
             else:
                 sys.exit(f"--variants: unknown cuda variant {part!r} (nchw, nhwc, fwd1x3, fwd2x3, fwd2x2, "
                          f"fwd1x3r168, fwd2x3r168, fwd1x3s3, fwd1x3w, fwd2x3r168w, bwd64, bwd128, bwd256, bwdg1, "
                          f"bwdg2, bwdband, bwdswap, bwdn2, bwdn3, f32mask, f32cvt, tiled, aten, tma, cpasync, bwdtma, "
-                         f"bwdcpasync, bwdrows1, bwdrows2, pool, direct, joined by +)")
+                         f"bwdcpasync, pool, direct, joined by +)")
 
 
 def report_autotune():

@@ -25,7 +25,6 @@ CUDA_KNOBS = bench_correlation.CUDA_KNOBS
                               "DISTANCENET_OPS_CUDA_BACKWARD_CB": "128"}),
     ("cuda[bwdband]", {"DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS": "band"}),
     ("cuda[bwdtma]", {"DISTANCENET_OPS_CUDA_BACKWARD_COPY": "tma"}),
-    ("cuda[bwdrows2]", {"DISTANCENET_OPS_CUDA_BACKWARD_ROWS": "2"}),
     ("cuda[bwdcpasync+bwdn2]", {"DISTANCENET_OPS_CUDA_BACKWARD_COPY": "cp.async",
                                 "DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "2"}),
     ("cuda[fwd2x2]", {"DISTANCENET_OPS_CUDA_FORWARD_TILE": "2x2"}),

@@ -519,21 +519,20 @@ def test_swapped_backward_tiling_follows_its_rules(monkeypatch, dtype):
     """16-bit: 128 channels a block unless DISTANCENET_OPS_CUDA_BACKWARD_CB=256 asks for 256; float32: 64 always.
     3 n-tiles a warp where a class row's units are a whole number of 24 (FlowNetC: 48), 2 where 16s pad it less
     (FlowNet's 48 x 64 at stride2 = 2: 32 units), unless DISTANCENET_OPS_CUDA_BACKWARD_NTILES forces it. The kernel
-    names end in (CB, NNT, TMA, NYB), TMA true in 16-bit on sm_90 (DISTANCENET_OPS_CUDA_BACKWARD_COPY unset: the copy
-    engine), false elsewhere, and NYB 1 (one row a block: DISTANCENET_OPS_CUDA_BACKWARD_ROWS unset)."""
+    names end in (CB, NNT, TMA), TMA true in 16-bit on sm_90 (DISTANCENET_OPS_CUDA_BACKWARD_COPY unset: the copy
+    engine), false elsewhere."""
     for name in ("DISTANCENET_OPS_CUDA_BACKWARD_CB", "DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS",
-                 "DISTANCENET_OPS_CUDA_BACKWARD_NTILES", "DISTANCENET_OPS_CUDA_BACKWARD_COPY",
-                 "DISTANCENET_OPS_CUDA_BACKWARD_ROWS"):
+                 "DISTANCENET_OPS_CUDA_BACKWARD_NTILES", "DISTANCENET_OPS_CUDA_BACKWARD_COPY"):
         monkeypatch.delenv(name, raising=False)
     block, wide_block = ("64", "64") if dtype == torch.float32 else ("128", "256")
     tma = "true" if torch.cuda.get_device_capability()[0] == 9 and dtype != torch.float32 else "false"
-    cases = {(32, 96): f"3, {tma}, 1>", (48, 64): f"2, {tma}, 1>"}
+    cases = {(32, 96): f"3, {tma}>", (48, 64): f"2, {tma}>"}
     for (height, width), ntiles in cases.items():
         input1, input2 = make_inputs((2, 256, height, width), dtype, "cuda", "channels_last")
         for knobs, expected in (({}, f"{block}, {ntiles}"),
                                 ({"DISTANCENET_OPS_CUDA_BACKWARD_CB": "256"}, f"{wide_block}, {ntiles}"),
-                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "2"}, f"{block}, 2, {tma}, 1>"),
-                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "3"}, f"{block}, 3, {tma}, 1>")):
+                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "2"}, f"{block}, 2, {tma}>"),
+                                ({"DISTANCENET_OPS_CUDA_BACKWARD_NTILES": "3"}, f"{block}, 3, {tma}>")):
             for name, value in knobs.items():
                 monkeypatch.setenv(name, value)
             names = [name for name in backward_kernel_names(input1, input2, FLOWNETC) if SWAPPED_BACKWARD in name]
@@ -557,7 +556,6 @@ def test_swapped_backward_copy_engine_gives_cp_async_gradients_bit_for_bit(monke
         pytest.skip("the tensor copy engine is sm_90's")
     shape, config = NHWC_CASES[case]
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", raising=False)
-    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_ROWS", raising=False)
     for layout in ("contiguous", "channels_last"):
         input1, input2 = make_inputs(shape, dtype, "cuda", layout)
         grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
@@ -574,41 +572,8 @@ def test_swapped_backward_copy_engine_gives_cp_async_gradients_bit_for_bit(monke
         if swapped_backward_applies(config):
             monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_COPY", "tma")
             names = [name for name in backward_kernel_names(input1, input2, config) if SWAPPED_BACKWARD in name]
-            expected = rf"swapped_nhwc<[^>]*, {'true' if config[3] < 8 else 'false'}, 1>"
+            expected = rf"swapped_nhwc<[^>]*, {'true' if config[3] < 8 else 'false'}>"
             assert len(names) == 2 and all(re.search(expected, name) for name in names), names
-
-
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
-@pytest.mark.parametrize("case", list(NHWC_CASES))
-def test_swapped_backward_two_rows_a_block_give_one_row_gradients_bit_for_bit(monkeypatch, dtype, case):
-    """DISTANCENET_OPS_CUDA_BACKWARD_ROWS=2: on sm_90, where the copy engine stages a 128-channel tile, one block
-    computes rows Y and Y + s2 (each row group of warps its own), staging the walked rows they share once, with
-    three stage buffers. Each gradient element is summed in the same order as with one row a block, so both
-    gradients must be identical, for every case (image borders above and below, odd row counts per class, channel
-    tails), 2 or 3 n-tiles a warp, NCHW and channels-last inputs; at FlowNetC's size the two-row kernels (NYB, the
-    last template argument, 2) must be the ones that ran."""
-    if torch.cuda.get_device_capability()[0] < 9:
-        pytest.skip("the tensor copy engine is sm_90's")
-    shape, config = NHWC_CASES[case]
-    for name in ("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "DISTANCENET_OPS_CUDA_BACKWARD_COPY",
-                 "DISTANCENET_OPS_CUDA_BACKWARD_CB"):
-        monkeypatch.delenv(name, raising=False)
-    for layout in ("contiguous", "channels_last"):
-        input1, input2 = make_inputs(shape, dtype, "cuda", layout)
-        grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
-        for ntiles in ("2", "3"):
-            monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_NTILES", ntiles)
-            results = {}
-            for rows in ("1", "2"):
-                monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_ROWS", rows)
-                results[rows] = grads(input1, input2, config, grad)
-            for two, one in zip(results["2"], results["1"]):
-                assert torch.equal(two, one), (layout, ntiles, max_error(two, one))
-    if case == "flownetc":
-        monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_NTILES")
-        monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_ROWS", "2")
-        names = [name for name in backward_kernel_names(input1, input2, config) if SWAPPED_BACKWARD in name]
-        assert len(names) == 2 and all(re.search(r"swapped_nhwc<[^>]*, 128, 3, true, 2>", n) for n in names), names
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
@@ -621,7 +586,7 @@ def test_backward_copy_knob_picks_the_kernel(monkeypatch, dtype):
     for copy, tma in (("tma", copy_engine), ("cp.async", False), (None, copy_engine)):
         set_knob(monkeypatch, "DISTANCENET_OPS_CUDA_BACKWARD_COPY", copy)
         names = [name for name in backward_kernel_names(input1, input2, config) if SWAPPED_BACKWARD in name]
-        expected = rf"swapped_nhwc<[^>]*, {'true' if tma else 'false'}, 1>"
+        expected = rf"swapped_nhwc<[^>]*, {'true' if tma else 'false'}>"
         assert len(names) == 2 and all(re.search(expected, name) for name in names), (copy, names)
 
 
@@ -629,7 +594,6 @@ def test_backward_copy_knob_picks_the_kernel(monkeypatch, dtype):
     ("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", "rows", "must be swapped or band, got 'rows'"),
     ("DISTANCENET_OPS_CUDA_BACKWARD_NTILES", "4", "must be auto, 2 or 3, got '4'"),
     ("DISTANCENET_OPS_CUDA_BACKWARD_COPY", "bulk", "must be tma or cp.async, got 'bulk'"),
-    ("DISTANCENET_OPS_CUDA_BACKWARD_ROWS", "3", "must be 1 or 2, got '3'"),
 ])
 def test_swapped_backward_knobs_reject_unknown_values(monkeypatch, name, value, expected):
     input1, input2 = make_inputs((1, 16, 8, 12), torch.bfloat16, "cuda")

@@ -834,11 +834,6 @@ bool backward_copy_tma(const at::Tensor& input1) {
   return tma && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
 }
 
-// DISTANCENET_OPS_CUDA_BACKWARD_ROWS: the input rows a swapped 16-bit backward block computes where it stages by the
-// copy engine: 1 (the default) or 2 (both row groups in one block, the walked rows they share staged once:
-// correlation_backward_swapped_nhwc; 128 channels a block, else one row). Read on every call.
-int backward_rows_knob() { return knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_ROWS", "1", "2") ? 2 : 1; }
-
 // The swapped backward's tiling. 16-bit: 128 channels a block by default (two blocks of 78 KB an SM at FlowNetC;
 // v89 on the H200, bfloat16, batch 36: 0.964 ms against 1.077 for 256 channels, one block an SM), or as
 // DISTANCENET_OPS_CUDA_BACKWARD_CB forces it: 256, falling back to 128 where that block does not fit (as in the
@@ -848,7 +843,6 @@ bool plan_backward_swapped(const Geometry& g, const at::Tensor& input1, NhwcSwap
   (void)backward_groups_knob();  // the band kernel's knob, checked even where this kernel takes the call
   const int forced_channels = backward_channels_per_block(), ntiles = swapped_backward_ntiles();
   const bool tma = backward_copy_tma(input1);  // (its knob checked for float32 too, which has no such kernel)
-  const int rows = backward_rows_knob();       // (and this one)
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
   if (element_size == 4) {
     return plan_backward_swapped_nhwc(g, kSwappedCBFloat, ntiles, element_size, smem_limit, false, t);
@@ -858,7 +852,7 @@ bool plan_backward_swapped(const Geometry& g, const at::Tensor& input1, NhwcSwap
       plan_backward_swapped_nhwc(g, kNhwcBwdCBWide, ntiles, element_size, smem_limit, tma, t)) {
     return true;
   }
-  return plan_backward_swapped_nhwc(g, kNhwcBwdCB, ntiles, element_size, smem_limit, tma, t, rows);
+  return plan_backward_swapped_nhwc(g, kNhwcBwdCB, ntiles, element_size, smem_limit, tma, t);
 }
 
 // The channels-last tensor-core backward, if it takes this call.

@@ -1352,19 +1352,10 @@ constexpr int kSwappedMTFloat = 2;       // float32
 constexpr int kSwappedCBFloat = 64;      // float32's channels a block
 constexpr int kSwappedMaxThreads = 512;  // at most 128 registers a thread: 4 x 3 x 4 accumulators fit
 constexpr int kSwappedBoxBytes = 128;    // TMA: the channels of one box row, a warp's 4 m-tiles of 16-bit
-// Two rows a block (NYB = 2, TMA, 128 channels; DISTANCENET_OPS_CUDA_BACKWARD_ROWS=2): the rows Y and Y + s2 of one
-// class meet the same walked rows of the other input but one, so a block of both row groups' warps (2 x 8 at
-// FlowNetC: 512 threads of 128 registers, one block an SM where 128 x 1 runs two) stages 2R + 2 rows for two output
-// rows instead of 2 x (2R + 1), 48 % fewer staged bytes; each group skips the one walked row that is only the
-// other's. The sums run in the same order: gradients bit for bit those of one row a block. Three stage buffers
-// (2 x 37 KB each at FlowNetC), so that the copies of two rows are in flight while a block has no second block
-// beside it to cover them.
-constexpr int kSwappedMaxStages = 3;
 
 struct NhwcSwappedTiling {
   int cb, ks, nnt;                     // CB, KS and NNT of the instantiation to launch
   bool tma;                            // the window copied by the tensor copy engine, in its 128-byte swizzle
-  int rows, stages;                    // NYB (tma only: 1 or 2) and the stage buffers (tma: 2 or 3, else 2)
   int n_groups, nt, u2, window, cols, threads, pitch;  // nt = n-tiles a class row; pitch: bytes a staged pixel
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
   // two stage buffers, then the window table (cp.async) or the two buffers' barriers (tma)
@@ -1380,7 +1371,7 @@ __device__ __forceinline__ constexpr int swapped_b_k(int i) {
   return kFloat ? 8 * (i / 2) + 4 * (i & 1) : 16 * (i / 4) + (i & 1) + 8 * ((i >> 1) & 1);
 }
 
-template <typename scalar_t, int KS, bool kGrad2, Tf32Split kSplit, int CB, int NNT, bool TMA, int NYB>
+template <typename scalar_t, int KS, bool kGrad2, Tf32Split kSplit, int CB, int NNT, bool TMA>
 __global__ void __launch_bounds__(kSwappedMaxThreads, 1)
 correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
                                   scalar_t* __restrict__ out, Geometry g, NhwcSwappedTiling t,
@@ -1398,7 +1389,6 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   constexpr int kGroups = CB / (16 * NMT);        // channel groups of warps
   static_assert(!TMA || (!kFloat && 16 * NMT * sizeof(scalar_t) == kSwappedBoxBytes),
                 "the copy engine's boxes are one warp's 64 channels of a 16-bit type");
-  static_assert(NYB == 1 || (NYB == 2 && TMA), "two rows a block are built with the copy engine's stages only");
   // (1024: the copy engine's 128-byte swizzle is a function of the shared-memory address; see forward_smem)
   extern __shared__ __align__(1024) unsigned char swapped_smem[];
   unsigned char* const smem_bytes = swapped_smem;
@@ -1407,9 +1397,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   const Bits* grad_bits = reinterpret_cast<const Bits*>(grad);
   const int s2 = g.s2, e = g.d - g.P, R = g.R;
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, nwarps = blockDim.x / 32;
-  // NYB rows a block (t.rows): row group rg of the warps takes row Y0 + s2 * rg, its own warps as one row's
-  const int rg = NYB == 1 ? 0 : warp / (nwarps / NYB), row_warp = NYB == 1 ? warp : warp % (nwarps / NYB);
-  const int q = row_warp % s2, cgroup = row_warp / s2 % kGroups, nt0 = NNT * (row_warp / (s2 * kGroups));
+  const int q = warp % s2, cgroup = warp / s2 % kGroups, nt0 = NNT * (warp / (s2 * kGroups));
   const int gq = lane >> 2, tq = lane & 3;
   const int k0 = kFloat ? tq : 2 * tq;  // the thread's first k of a k-step (B: b0's row)
   const int64_t DD = int64_t(g.D) * g.D, plane = g.H * g.W;
@@ -1426,29 +1414,25 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   }
   // grad2 steps one window unit (s2 columns) and one displacement back per element: s2*DD - 1 elements
   const int unit_step = int(int64_t(s2) * DD - 1);
-  // TMA: one barrier a stage buffer (t.stages of them, at most kSwappedMaxStages); bit i of `phases` is the
-  // parity buffer i's next completion will have (as in the forward: every thread waits on every row)
-  const int stages = TMA ? t.stages : 2;
+  // TMA: one barrier a stage buffer; bit i of `phases` is the parity buffer i's next completion will have (as in
+  // the forward: every thread waits on every row)
   const uint32_t barriers = smem_address(smem_bytes + t.barrier_offset);
   uint32_t phases = 0;
   if constexpr (TMA) {
     if (smem_address(smem_bytes) % 1024 != 0) __trap();  // the layout the copy engine writes would not be the mma's
     if (threadIdx.x == 0) {
-      for (int i = 0; i < stages; ++i) mbarrier_init(barriers + 8 * i, 1);
+      for (int i = 0; i < 2; ++i) mbarrier_init(barriers + 8 * i, 1);
     }
     // (the __syncthreads before a block's first row publishes them)
   }
 
   for (int64_t bid = blockIdx.x; bid < t.blocks; bid += gridDim.x) {
     const auto [b, qy, yt, ct, xt] = class_tile(bid, s2, t.n_ytiles, t.n_ctiles, t.n_xtiles);
-    const int X0 = xt * t.cols, c0 = ct * CB, Y0 = qy + s2 * NYB * yt, Y = Y0 + s2 * rg;
-    // The walked rows k of the other input, row Y0 + s2*(k - R), k = 0 .. 2R + NYB - 1: those inside the image, one
-    // contiguous range. Row group rg's displacement row is m = k - rg (its own m_lo .. m_hi of 0 .. 2R): with two
-    // rows a block, the 2R rows both meet are staged once for both.
-    int k_lo = 0, k_hi = 2 * R + NYB - 1;
-    while (k_lo <= k_hi && Y0 + int64_t(s2) * (k_lo - R) < 0) ++k_lo;
-    while (k_hi >= k_lo && Y0 + int64_t(s2) * (k_hi - R) >= g.H) --k_hi;
-    const int m_lo = std::max(k_lo - rg, 0), m_hi = std::min(k_hi - rg, 2 * R);
+    const int X0 = xt * t.cols, c0 = ct * CB, Y = qy + s2 * yt;
+    // the other input's rows Y + s2*(m - R) inside the image: one contiguous range of m
+    int m_lo = 0, m_hi = 2 * R;
+    while (m_lo <= m_hi && Y + int64_t(s2) * (m_lo - R) < 0) ++m_lo;
+    while (m_hi >= m_lo && Y + int64_t(s2) * (m_hi - R) >= g.H) --m_hi;
 
     // The window's pixels in shared-memory order (class, unit): their element offsets within a row of the other
     // input (x * C; plan_backward_swapped_nhwc bounds W * C), -1 outside the image. (TMA: the boxes' own.)
@@ -1529,7 +1513,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     const int part = threadIdx.x % kParts, w_step = blockDim.x / kParts;
     const bool part_ok = c0 + int64_t(part) * EPC < g.C;
     const uint32_t stage_base = smem_address(smem_bytes) + part * 16;
-    auto issue = [&](int k, int buffer) {
+    auto issue = [&](int m, int buffer) {
       if constexpr (TMA) {
         // One thread arms the buffer's barrier with the row's bytes and issues its boxes (group, class). A box's
         // columns off the image and channels past C are zero-filled (their bytes still count); groups wholly past
@@ -1538,7 +1522,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         const uint32_t bar = barriers + 8 * buffer;
         const uint32_t stage = smem_address(smem_bytes) + uint32_t(buffer * t.b_bytes);
         const TensorMapBytes& map = kGrad2 ? maps.f1 : maps.f2;
-        const int y = Y0 + s2 * (k - R);  // inside the image: k_lo .. k_hi
+        const int y = Y + s2 * (m - R);  // inside the image: m_lo .. m_hi
         const int groups = int(std::min<int64_t>(kGroups, (g.C - c0 + 16 * NMT - 1) / (16 * NMT)));
         mbarrier_expect_bytes(bar, uint32_t(groups * s2 * t.u2 * kSwappedBoxBytes));
 #pragma unroll 1
@@ -1549,7 +1533,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
                         c0 + group * 16 * NMT, X0 - s2 * R + cls, y, int(b), bar);
         return;
       }
-      const scalar_t* row_other = other + (b * g.H + Y0 + int64_t(s2) * (k - R)) * g.W * g.C + c0 + part * EPC;
+      const scalar_t* row_other = other + (b * g.H + Y + int64_t(s2) * (m - R)) * g.W * g.C + c0 + part * EPC;
       const uint32_t dst = stage_base + uint32_t(buffer * t.b_bytes);
       for (int w0 = threadIdx.x / kParts; w0 < t.window; w0 += kBatch * w_step) {
         int offset[kBatch];
@@ -1577,99 +1561,95 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
 #pragma unroll
         for (int r = 0; r < 4; ++r) acc[i][n][r] = 0.f;
 
-    // stages - 1 rows in flight (cp.async: one), each into the buffer the row stages earlier used
-    for (int i = 0; i < stages - 1; ++i) {
-      if (k_lo + i <= k_hi) issue(k_lo + i, i);
+    if (m_lo <= m_hi) {
+      issue(m_lo, 0);
+      load_band(m_lo);
     }
-    if (m_lo <= m_hi) load_band(m_lo);
-    for (int k = k_lo; k <= k_hi; ++k) {
-      const int it = k - k_lo, buffer = it % stages;
-      if (k + stages - 1 <= k_hi) issue(k + stages - 1, (it + stages - 1) % stages);
+    for (int m = m_lo; m <= m_hi; ++m) {
+      const int it = m - m_lo;
+      if (m < m_hi) issue(m + 1, (it + 1) % 2);
       if constexpr (TMA) {
+        const int buffer = it % 2;
         mbarrier_wait(barriers + 8 * buffer, (phases >> buffer) & 1u);  // this row's window landed, visible here
         phases ^= 1u << buffer;
       } else {
-        if (k < k_hi) cp_async_wait<1>(); else cp_async_wait<0>();
+        if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
         __syncthreads();  // this row's window is in place
       }
-      const int m = k - rg;
-      // (uniform in a warp: the row groups are whole warps; the other group's first or last row is not this one's)
-      if (m >= m_lo && m <= m_hi) {
-        if constexpr (kFloat) {
-          // B split into TF32 hi and lo once for the row: b0 = element 2j (k tq + 8j), b1 = 2j + 1 (k tq + 8j + 4)
-          typename Mma::B bfrag[NNT][2 * KS];
+      if constexpr (kFloat) {
+        // B split into TF32 hi and lo once for the row: b0 = element 2j (k tq + 8j), b1 = 2j + 1 (k tq + 8j + 4)
+        typename Mma::B bfrag[NNT][2 * KS];
 #pragma unroll
-          for (int n = 0; n < NNT; ++n)
+        for (int n = 0; n < NNT; ++n)
 #pragma unroll
-            for (int j = 0; j < 2 * KS; ++j) {
-              const uint32_t pair[2] = {raw[n][2 * j], raw[n][2 * j + 1]};
-              bfrag[n][j] = Mma::template split<2>(pair);
-            }
-          if (m < m_hi) load_band(m + 1);  // in flight during this row's products
-          // a0 / a1 / a2 / a3 = (channel gq / gq + 8 / gq / gq + 8, unit tq / tq / tq + 4 / tq + 4) of a chunk
-          const unsigned char* as = smem_bytes + size_t(buffer) * t.b_bytes +
-                                    (size_t(q) * t.u2 + 8 * nt0 + tq) * t.pitch +
-                                    (size_t(16 * NMT * cgroup) + gq) * sizeof(float);
+          for (int j = 0; j < 2 * KS; ++j) {
+            const uint32_t pair[2] = {raw[n][2 * j], raw[n][2 * j + 1]};
+            bfrag[n][j] = Mma::template split<2>(pair);
+          }
+        if (m < m_hi) load_band(m + 1);  // in flight during this row's products
+        // a0 / a1 / a2 / a3 = (channel gq / gq + 8 / gq / gq + 8, unit tq / tq / tq + 4 / tq + 4) of a chunk
+        const unsigned char* as = smem_bytes + size_t(it % 2) * t.b_bytes +
+                                  (size_t(q) * t.u2 + 8 * nt0 + tq) * t.pitch +
+                                  (size_t(16 * NMT * cgroup) + gq) * sizeof(float);
 #pragma unroll
-          for (int i = 0; i < NMT; ++i) {
+        for (int i = 0; i < NMT; ++i) {
 #pragma unroll
-            for (int j = 0; j < NCH; ++j) {
-              const unsigned char* p = as + size_t(8 * j) * t.pitch + 16 * i * sizeof(float);
-              uint32_t a_raw[4];
-              a_raw[0] = *reinterpret_cast<const uint32_t*>(p);
-              a_raw[1] = *reinterpret_cast<const uint32_t*>(p + 8 * sizeof(float));
-              a_raw[2] = *reinterpret_cast<const uint32_t*>(p + 4 * t.pitch);
-              a_raw[3] = *reinterpret_cast<const uint32_t*>(p + 4 * t.pitch + 8 * sizeof(float));
-              const typename Mma::A a = Mma::template split<4>(a_raw);
+          for (int j = 0; j < NCH; ++j) {
+            const unsigned char* p = as + size_t(8 * j) * t.pitch + 16 * i * sizeof(float);
+            uint32_t a_raw[4];
+            a_raw[0] = *reinterpret_cast<const uint32_t*>(p);
+            a_raw[1] = *reinterpret_cast<const uint32_t*>(p + 8 * sizeof(float));
+            a_raw[2] = *reinterpret_cast<const uint32_t*>(p + 4 * t.pitch);
+            a_raw[3] = *reinterpret_cast<const uint32_t*>(p + 4 * t.pitch + 8 * sizeof(float));
+            const typename Mma::A a = Mma::template split<4>(a_raw);
 #pragma unroll
-              for (int n = 0; n < NNT; ++n) {
-                // chunk j is k-step j - n of n-tile n where that is below 2 * KS
-                if (j < n || j - n >= 2 * KS) continue;
-                Mma::mma(acc[i][n], a, bfrag[n][j - n]);
-              }
+            for (int n = 0; n < NNT; ++n) {
+              // chunk j is k-step j - n of n-tile n where that is below 2 * KS
+              if (j < n || j - n >= 2 * KS) continue;
+              Mma::mma(acc[i][n], a, bfrag[n][j - n]);
             }
           }
-        } else {
-          uint32_t bfrag[NNT][KS][2];
+        }
+      } else {
+        uint32_t bfrag[NNT][KS][2];
 #pragma unroll
-          for (int n = 0; n < NNT; ++n)
+        for (int n = 0; n < NNT; ++n)
 #pragma unroll
-            for (int ks = 0; ks < KS; ++ks)
+          for (int ks = 0; ks < KS; ++ks)
 #pragma unroll
-              for (int h = 0; h < 2; ++h)
-                bfrag[n][ks][h] = uint32_t(raw[n][4 * ks + 2 * h]) | (uint32_t(raw[n][4 * ks + 2 * h + 1]) << 16);
-          if (m < m_hi) load_band(m + 1);  // in flight during this row's products
-          // TMA: the warp's rows of its channel group; chunk 2i + a_channel / 8 of row r at its swizzled place,
-          // r & 7 = lane & 7 (rows start at multiples of 8: u2 and the chunks' 8 units are)
-          const unsigned char* as =
-              TMA ? smem_bytes + size_t(buffer) * t.b_bytes +
-                        (size_t(cgroup * s2 + q) * t.u2 + 8 * nt0 + a_unit) * kSwappedBoxBytes
-                  : smem_bytes + size_t(buffer) * t.b_bytes + (size_t(q) * t.u2 + 8 * nt0 + a_unit) * t.pitch +
-                        (size_t(16 * NMT * cgroup) + a_channel) * sizeof(scalar_t);
-          const size_t row_bytes = TMA ? kSwappedBoxBytes : t.pitch;
+            for (int h = 0; h < 2; ++h)
+              bfrag[n][ks][h] = uint32_t(raw[n][4 * ks + 2 * h]) | (uint32_t(raw[n][4 * ks + 2 * h + 1]) << 16);
+        if (m < m_hi) load_band(m + 1);  // in flight during this row's products
+        // TMA: the warp's rows of its channel group; chunk 2i + a_channel / 8 of row r at its swizzled place,
+        // r & 7 = lane & 7 (rows start at multiples of 8: u2 and the chunks' 8 units are)
+        const unsigned char* as =
+            TMA ? smem_bytes + size_t(it % 2) * t.b_bytes +
+                      (size_t(cgroup * s2 + q) * t.u2 + 8 * nt0 + a_unit) * kSwappedBoxBytes
+                : smem_bytes + size_t(it % 2) * t.b_bytes + (size_t(q) * t.u2 + 8 * nt0 + a_unit) * t.pitch +
+                      (size_t(16 * NMT * cgroup) + a_channel) * sizeof(scalar_t);
+        const size_t row_bytes = TMA ? kSwappedBoxBytes : t.pitch;
 #pragma unroll
-          for (int i = 0; i < NMT; ++i) {
-            const int column = TMA ? 16 * ((2 * i + a_channel / 8) ^ (lane & 7)) : 16 * i * int(sizeof(scalar_t));
+        for (int i = 0; i < NMT; ++i) {
+          const int column = TMA ? 16 * ((2 * i + a_channel / 8) ^ (lane & 7)) : 16 * i * int(sizeof(scalar_t));
 #pragma unroll
-            for (int j = 0; j < NCH; ++j) {
-              uint32_t a[4];
-              ldmatrix_x4_trans_bytes(a, as + size_t(8 * j) * row_bytes + column);
+          for (int j = 0; j < NCH; ++j) {
+            uint32_t a[4];
+            ldmatrix_x4_trans_bytes(a, as + size_t(8 * j) * row_bytes + column);
 #pragma unroll
-              for (int n = 0; n < NNT; ++n) {
-                // chunk j is k-step (j - n) / 2 of n-tile n where that is whole and below KS
-                if ((j - n) % 2 != 0 || j < n || (j - n) / 2 >= KS) continue;
-                const int ks = (j - n) / 2;
-                mma_16816<scalar_t>(acc[i][n], a, bfrag[n][ks][0], bfrag[n][ks][1]);
-              }
+            for (int n = 0; n < NNT; ++n) {
+              // chunk j is k-step (j - n) / 2 of n-tile n where that is whole and below KS
+              if ((j - n) % 2 != 0 || j < n || (j - n) / 2 >= KS) continue;
+              const int ks = (j - n) / 2;
+              mma_16816<scalar_t>(acc[i][n], a, bfrag[n][ks][0], bfrag[n][ks][1]);
             }
           }
         }
       }
-      __syncthreads();  // buffer `buffer` is consumed
+      __syncthreads();  // buffer it % 2 is consumed
     }
 
-    // Tiles to shared memory (rounded once; [row group][CB][cols]), then contiguous runs along x of one channel row
-    // of the NCHW gradient. Fragment element r of lane (gq, tq): channel 16*i + gq + 8*(r/2), unit 8*n + 2*tq + r%2.
+    // Tiles to shared memory (rounded once), then contiguous runs along x of one channel row of the NCHW gradient.
+    // Fragment element r of lane (gq, tq): channel 16*i + gq + 8*(r/2), unit 8*n + 2*tq + r%2.
 #pragma unroll
     for (int i = 0; i < NMT; ++i)
 #pragma unroll
@@ -1678,19 +1658,17 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         for (int r = 0; r < 4; ++r) {
           const int channel = 16 * (NMT * cgroup + i) + gq + 8 * (r >> 1);
           const int col = q + s2 * (8 * (nt0 + n) + 2 * tq + (r & 1));
-          os[(rg * CB + channel) * t.cols + col] = static_cast<scalar_t>(acc[i][n][r] * scale);
+          os[channel * t.cols + col] = static_cast<scalar_t>(acc[i][n][r] * scale);
         }
     __syncthreads();
-    const int e_lane = pinned(lane), e_warp = pinned(warp);  // (see pinned)
-    const int n_cols = int(std::min<int64_t>(t.cols, g.W - X0));
-    const RunStores<scalar_t> stores(runs_in_chunks(out, g.W, t.cols), n_cols, e_lane);
-    for (int group = 0; group < NYB; ++group) {
-      const int64_t y = Y0 + int64_t(s2) * group;
-      if (y >= g.H) break;
+    if (Y < g.H) {
+      const int e_lane = pinned(lane), e_warp = pinned(warp);  // (see pinned)
+      const int n_cols = int(std::min<int64_t>(t.cols, g.W - X0));
+      const RunStores<scalar_t> stores(runs_in_chunks(out, g.W, t.cols), n_cols, e_lane);
       for (int row = e_warp * stores.rows + stores.row_in_warp; row < CB; row += nwarps * stores.rows) {
         const int64_t c = c0 + row;
         if (c >= g.C) break;
-        stores.copy(out + (b * g.C + c) * plane + y * g.W + X0, os + int64_t(group * CB + row) * t.cols, n_cols);
+        stores.copy(out + (b * g.C + c) * plane + int64_t(Y) * g.W + X0, os + int64_t(row) * t.cols, n_cols);
       }
     }
   }
@@ -1709,7 +1687,7 @@ int swapped_backward_ks(const Geometry& g) {
 // class row less (3 on a tie); tma: stage by the copy engine where this tiling allows it (t.tma says whether it
 // does; only where the cp.async layout fits too, so that the cp.async kernels can always take the call).
 bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t element_size, size_t smem_limit, bool tma,
-                                NhwcSwappedTiling& t, int rows = 1) {
+                                NhwcSwappedTiling& t) {
   const int KS = swapped_backward_ks(g);
   const bool is_float = element_size == 4;
   if (KS == 0 || g.s2 > 8) return false;
@@ -1742,8 +1720,6 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   t.b_bytes = size_t(g.s2) * t.u2 * t.pitch;
   t.table_offset = 2 * t.b_bytes;  // (the epilogue's CB x cols tile fits one buffer)
   t.barrier_offset = t.table_offset;
-  t.rows = 1;
-  t.stages = 2;
   t.smem = t.table_offset + sizeof(int) * size_t(t.window);
   t.smem_limit = smem_limit;
   if (t.smem > smem_limit) return false;
@@ -1755,15 +1731,8 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
           g.C + CB <= INT_MAX && g.B <= INT_MAX;
   if (t.tma) {
     t.b_bytes = size_t(g.s2) * t.u2 * CB * element_size;
-    // two rows: both row groups' warps in one block, three buffers where they fit (the epilogue's 2 x CB x cols
-    // tile fits two: a buffer holds at least CB x cols)
-    if (rows == 2 && CB == kNhwcBwdCB && 2 * t.threads <= kSwappedMaxThreads) {
-      t.rows = 2;
-      t.threads *= 2;
-      t.stages = kSwappedMaxStages * t.b_bytes + 8 * kSwappedMaxStages <= smem_limit ? kSwappedMaxStages : 2;
-    }
-    t.table_offset = t.barrier_offset = t.stages * t.b_bytes;
-    t.smem = t.barrier_offset + 8 * t.stages;
+    t.table_offset = t.barrier_offset = 2 * t.b_bytes;
+    t.smem = t.barrier_offset + 2 * 8;
   }
   // A thread's band offsets are ints within one grad_out row: columns from -(s2*R + |e|) to past the last x tile's
   // units (fewer than 24 past W) and grad2's elements 16 * KS window units on
@@ -1773,7 +1742,7 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   if (g.W * g.C > INT_MAX) return false;  // the window table's element offsets within a row
   t.n_xtiles = ceil_div(g.W, t.cols);
   t.n_ctiles = ceil_div(g.C, CB);
-  t.n_ytiles = ceil_div(class_h, t.rows);
+  t.n_ytiles = class_h;
   t.blocks = g.B * g.s2 * t.n_ytiles * t.n_ctiles * t.n_xtiles;
   return true;
 }
@@ -1796,27 +1765,18 @@ void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, 
   with_float32_split<scalar_t>([&](auto split) {
     constexpr Tf32Split kSplit = decltype(split)::value;
     StageMaps maps{};
-    auto grad1_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, false, 1>;
-    auto grad2_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, false, 1>;
+    auto grad1_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, false>;
+    auto grad2_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, false>;
     if constexpr (!std::is_same_v<scalar_t, float>) {
       if (t.tma) {
-        auto grad1_tma = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, true, 1>;
-        auto grad2_tma = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, true, 1>;
+        auto grad1_tma = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, true>;
+        auto grad2_tma = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, true>;
         if (tma_compiled(grad1_tma) && encode_swapped_map(f1, g, t.u2, maps.f1) &&
             encode_swapped_map(f2, g, t.u2, maps.f2)) {
-          if constexpr (CB == kNhwcBwdCB) {  // (two rows a block are instantiated for 128 channels only)
-            if (t.rows == 2) {
-              return launch_gradient_kernels<scalar_t>(
-                  correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, true, 2>,
-                  correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, true, 2>, grad, f1, f2,
-                  grad1, grad2, g, t, stream, maps);
-            }
-          }
-          TORCH_INTERNAL_ASSERT(t.rows == 1, "swapped backward of ", t.rows, " rows a block at ", CB, " channels");
           return launch_gradient_kernels<scalar_t>(grad1_tma, grad2_tma, grad, f1, f2, grad1, grad2, g, t, stream,
                                                    maps);
         }
-        // refused: the cp.async kernels, one row a block, in their own layout (which the plan checked fits)
+        // refused: the cp.async kernels, in their own layout (which the plan checked fits)
         NhwcSwappedTiling plain;
         TORCH_INTERNAL_ASSERT(plan_backward_swapped_nhwc(g, CB, NNT, f1.element_size(), t.smem_limit, false, plain),
                               "the swapped backward's cp.async tiling was planned, yet does not fit");

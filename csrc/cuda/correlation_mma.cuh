@@ -814,11 +814,12 @@ bool tensor_maps_available() {
 
 // The map of NHWC tensor x (dense, 16-byte aligned, C a whole number of 16-byte chunks: nhwc_applies and
 // nhwc_chunks_aligned) whose box is `box_bytes` of channels of `units` pixels s2 apart in one row of one image,
-// written with `swizzle`; false where the driver refuses it (the cp.async stages then take the call).
+// written in the copy engine's swizzle of that span: 64 bytes (the forward's stages, the kSwizzledPitch layout) or
+// 128 (the swapped backward's rows). False where the driver refuses it (the cp.async stages then take the call).
+bool encode_row_map(const at::Tensor& x, const Geometry& g, int box_bytes, int units, TensorMapBytes& map) {
 #if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
-bool encode_row_map(const at::Tensor& x, const Geometry& g, int box_bytes, int units, CUtensorMapSwizzle swizzle,
-                    TensorMapBytes& map) {
   static_assert(sizeof(CUtensorMap) == sizeof(TensorMapBytes), "CUtensorMap is 128 opaque bytes");
+  TORCH_INTERNAL_ASSERT(box_bytes == 64 || box_bytes == 128, "a copy-engine box of ", box_bytes, " bytes a pixel");
   const EncodeTiledFn encode = encode_tiled_fn();
   if (encode == nullptr) return false;
   const cuuint64_t es = x.element_size();
@@ -827,6 +828,7 @@ bool encode_row_map(const at::Tensor& x, const Geometry& g, int box_bytes, int u
   const cuuint64_t strides[3] = {g.C * es, g.W * g.C * es, g.H * g.W * g.C * es};
   const cuuint32_t box[4] = {cuuint32_t(box_bytes / es), cuuint32_t(units * g.s2), 1, 1};
   const cuuint32_t element_strides[4] = {1, cuuint32_t(g.s2), 1, 1};
+  const CUtensorMapSwizzle swizzle = box_bytes == 128 ? CU_TENSOR_MAP_SWIZZLE_128B : CU_TENSOR_MAP_SWIZZLE_64B;
   CUtensorMap encoded;
   // element types only for their size: the copy moves bits, out-of-bounds elements are zero bits
   const CUresult status = encode(&encoded, es == 4 ? CU_TENSOR_MAP_DATA_TYPE_UINT32 : CU_TENSOR_MAP_DATA_TYPE_UINT16,
@@ -836,16 +838,8 @@ bool encode_row_map(const at::Tensor& x, const Geometry& g, int box_bytes, int u
   if (status != CUDA_SUCCESS) return false;
   std::memcpy(&map, &encoded, sizeof(map));
   return true;
-}
-#endif
-
-// The forward's map: one stage's 64 bytes of channels, in the kSwizzledPitch layout (the copy engine's 64-byte
-// swizzle).
-bool encode_stage_map(const at::Tensor& x, const Geometry& g, int units, TensorMapBytes& map) {
-#if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
-  return encode_row_map(x, g, kNhwcStageBytes, units, CU_TENSOR_MAP_SWIZZLE_64B, map);
 #else
-  (void)x, (void)g, (void)units, (void)map;
+  (void)x, (void)g, (void)box_bytes, (void)units, (void)map;
   return false;
 #endif
 }
@@ -911,8 +905,8 @@ void launch_forward_mma_nhwc(const at::Tensor& f1, const at::Tensor& f2, at::Ten
     if constexpr (PITCH == kSwizzledPitch && !PART) {
       auto tma_kernel =
           correlation_forward_mma_nhwc<scalar_t, NT, kSplit, NY, NP, MAXNREG, STAGES, PITCH, SWAP, true, false>;
-      if (t.tma && tma_compiled(tma_kernel) && encode_stage_map(f1, g, t.u1, maps.f1) &&
-          encode_stage_map(f2, g, t.u2, maps.f2)) {
+      if (t.tma && tma_compiled(tma_kernel) && encode_row_map(f1, g, kNhwcStageBytes, t.u1, maps.f1) &&
+          encode_row_map(f2, g, kNhwcStageBytes, t.u2, maps.f2)) {
         return launch_forward_kernel<decltype(tma_kernel), scalar_t>(tma_kernel, f1, f2, out, g, t, maps, stream);
       }
     }
@@ -1747,17 +1741,6 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   return true;
 }
 
-// The swapped kernels' map of NHWC tensor x: boxes of 128 bytes of channels x `units` pixels s2 apart, in the copy
-// engine's 128-byte swizzle; false where the driver refuses it.
-bool encode_swapped_map(const at::Tensor& x, const Geometry& g, int units, TensorMapBytes& map) {
-#if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
-  return encode_row_map(x, g, kSwappedBoxBytes, units, CU_TENSOR_MAP_SWIZZLE_128B, map);
-#else
-  (void)x, (void)g, (void)units, (void)map;
-  return false;
-#endif
-}
-
 template <int KS, int CB, int NNT, typename scalar_t>
 void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, const at::Tensor& f2,
                                   at::Tensor& grad1, at::Tensor& grad2, const Geometry& g,
@@ -1771,8 +1754,8 @@ void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, 
       if (t.tma) {
         auto grad1_tma = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, true>;
         auto grad2_tma = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, true>;
-        if (tma_compiled(grad1_tma) && encode_swapped_map(f1, g, t.u2, maps.f1) &&
-            encode_swapped_map(f2, g, t.u2, maps.f2)) {
+        if (tma_compiled(grad1_tma) && encode_row_map(f1, g, kSwappedBoxBytes, t.u2, maps.f1) &&
+            encode_row_map(f2, g, kSwappedBoxBytes, t.u2, maps.f2)) {
           return launch_gradient_kernels<scalar_t>(grad1_tma, grad2_tma, grad, f1, f2, grad1, grad2, g, t, stream,
                                                    maps);
         }

@@ -576,6 +576,64 @@ def test_swapped_backward_copy_engine_gives_cp_async_gradients_bit_for_bit(monke
             assert len(names) == 2 and all(re.search(expected, name) for name in names), names
 
 
+def grad_out_layouts(shape, dtype):
+    """One grad_out in the layouts a backward is sent: NCHW-contiguous; channels-last; x-contiguous slices of a wider
+    tensor, one 16-byte aligned (rows whole 16 bytes where the width is) and one a column off; and expanded from one
+    value, as out.sum().backward() sends it."""
+    grad = torch.randn(shape, device="cuda").to(dtype)
+    b, c, h, w = shape
+    aligned = torch.zeros(b, c, h, w + 16, device="cuda", dtype=dtype)[..., 8:8 + w]
+    offset = torch.zeros(b, c, h, w + 16, device="cuda", dtype=dtype)[..., 1:1 + w]
+    aligned.copy_(grad)
+    offset.copy_(grad)
+    return {
+        "contiguous": grad,
+        "channels_last": grad.contiguous(memory_format=torch.channels_last),
+        "aligned_slice": aligned,
+        "offset_slice": offset,
+        "expanded": torch.full((1, 1, 1, 1), 0.5, device="cuda", dtype=dtype).expand(shape),
+    }
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
+@pytest.mark.parametrize("case", list(NHWC_CASES))
+def test_copy_engine_band_gives_cp_async_gradients_for_every_grad_out_layout(monkeypatch, dtype, case):
+    """The copy-engine swapped backward (sm_90, 16-bit) copies each walked row's band from grad_out's NCHW rows by
+    the copy engine: grad_out as it is where x is contiguous and its other strides and address whole 16 bytes, else
+    a copy into rows padded to 16 bytes (odd widths, channels-last, a misaligned slice, expanded). The cp.async
+    kernels read a channels-last copy of it instead. Both sum the same values in the same order, so the gradients
+    must be identical bit for bit, for every layout and every case's borders, classes and band widths."""
+    if torch.cuda.get_device_capability()[0] < 9:
+        pytest.skip("the tensor copy engine is sm_90's")
+    shape, config = NHWC_CASES[case]
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", raising=False)
+    input1, input2 = make_inputs(shape, dtype, "cuda", "channels_last")
+    out_shape = corr(input1, input2, config).shape
+    for name, grad in grad_out_layouts(out_shape, dtype).items():
+        results = {}
+        for copy in ("tma", "cp.async"):
+            monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_COPY", copy)
+            results[copy] = grads(input1, input2, config, grad)
+        for tma, plain in zip(results["tma"], results["cp.async"]):
+            assert torch.equal(tma, plain), (name, max_error(tma, plain))
+
+
+def test_copy_engine_backward_reads_an_nchw_grad_out_as_it_is(monkeypatch):
+    """A backward of NCHW inputs on sm_90 in bfloat16: the copy-engine kernels read grad_out (NCHW, rows of 96
+    columns) where it is, so the call launches the two inputs' channels-last copies and no third; the cp.async
+    kernels read grad_out channels-last, which takes a third copy."""
+    if torch.cuda.get_device_capability()[0] < 9:
+        pytest.skip("the tensor copy engine is sm_90's")
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", raising=False)
+    monkeypatch.delenv("DISTANCENET_OPS_CUDA_TRANSPOSE", raising=False)
+    input1, input2 = make_inputs((1, 64, 32, 96), torch.bfloat16, "cuda", "contiguous")
+    for copy, copies in (("tma", 2), ("cp.async", 3)):
+        monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_COPY", copy)
+        names = backward_kernel_names(input1, input2, FLOWNETC)
+        assert sum("correlation_channels_last_copy" in name for name in names) == copies, (copy, names)
+        assert sum(SWAPPED_BACKWARD in name for name in names) == 2, (copy, names)
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 def test_backward_copy_knob_picks_the_kernel(monkeypatch, dtype):
     """tma and the knob unset launch the copy-engine instantiations of the swapped backward (the last template

@@ -743,6 +743,20 @@ at::Tensor channels_last(const at::Tensor& x, cudaStream_t stream) {
   return out;
 }
 
+// grad_out as the swapped copy-engine backward's band boxes read it (encode_band_map): grad itself where x is
+// contiguous, every other stride a positive whole number of 16 bytes and the data 16-byte aligned (an NCHW-contiguous
+// grad_out whose rows are whole 16 bytes), else a copy into rows padded to 16 bytes (expanded, sliced or
+// channels-last grad_out, or odd widths).
+at::Tensor band_rows(const at::Tensor& grad) {
+  const int64_t es = grad.element_size();
+  bool fits = grad.stride(3) == 1 && reinterpret_cast<uintptr_t>(grad.const_data_ptr()) % 16 == 0;
+  for (int d = 0; d < 3; ++d) fits = fits && grad.stride(d) > 0 && grad.stride(d) * es % 16 == 0;
+  if (fits) return grad;
+  const int64_t chunk = 16 / es, width = grad.size(3);
+  auto rows = at::empty({grad.size(0), grad.size(1), grad.size(2), ceil_div(width, chunk) * chunk}, grad.options());
+  return rows.narrow(3, 0, width).copy_(grad);
+}
+
 // Whether the channels-last tensor-core kernels may take this call (each also needs its tiling to fit). C must be
 // whole 16-byte chunks, checked here so that no channels-last copy is made only to be thrown away.
 bool nhwc_applies(const at::Tensor& input1, const Geometry& g) {
@@ -867,8 +881,9 @@ bool backward_nhwc(const at::Tensor& grad_output, const at::Tensor& input1, cons
   const auto f1 = channels_last(input1, stream);
   const auto f2 = channels_last(input2, stream);
   if (!nhwc_chunks_aligned(f1, f2)) return false;
-  // the D*D displacements of one output pixel contiguous: the band gathers read runs of D values
-  const auto grad = channels_last(grad_output, stream);
+  // the D*D displacements of one output pixel contiguous: the band gathers read runs of D values; but the
+  // copy-engine swapped kernels, whose band boxes read NCHW rows (a channels-last copy where they are refused)
+  const auto grad = swap && swapped.tma ? band_rows(grad_output) : channels_last(grad_output, stream);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "correlation_backward_cuda_nhwc", [&] {
     if constexpr (!std::is_same_v<scalar_t, double>) {
       if (swap) return launch_backward_swapped_nhwc_planned<scalar_t>(grad, f1, f2, grad1, grad2, g, swapped, stream);

@@ -71,6 +71,14 @@ constexpr ForwardTile kForwardTileWideSwapped{2, 3, 168, 2, kSwizzledPitch, true
 // launches of forward_nhwc in correlation.cu): at the 128-register cap of the others NT = 7 spilled 104-132 bytes.
 constexpr ForwardTile kForwardTileWideBand = kForwardTileRoomy;
 
+__device__ __forceinline__ uint16_t ld_shared_u16(uint32_t address) {
+  uint16_t v = 0;
+#if defined(__CUDA_ARCH__)
+  asm volatile("ld.shared.u16 %0, [%1];\n" : "=h"(v) : "r"(address) : "memory");
+#endif
+  return v;
+}
+
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
 }
@@ -844,6 +852,32 @@ bool encode_row_map(const at::Tensor& x, const Geometry& g, int box_bytes, int u
 #endif
 }
 
+// The swapped backward's band boxes from grad_out (see swapped_band_columns): grad as a 4-D map (Wo, Ho, D*D, B)
+// of its own strides, which need x contiguous and the others whole 16 bytes (band_rows makes them so); a box of
+// `columns` columns of one row and the D displacements of one vertical displacement, unswizzled.
+bool encode_band_map(const at::Tensor& grad, const Geometry& g, int64_t columns, TensorMapBytes& map) {
+#if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
+  const EncodeTiledFn encode = encode_tiled_fn();
+  if (encode == nullptr || grad.stride(3) != 1) return false;
+  const cuuint64_t es = grad.element_size();
+  const cuuint64_t dims[4] = {cuuint64_t(g.Wo), cuuint64_t(g.Ho), cuuint64_t(g.D * g.D), cuuint64_t(g.B)};
+  const cuuint64_t strides[3] = {grad.stride(2) * es, grad.stride(1) * es, grad.stride(0) * es};
+  const cuuint32_t box[4] = {cuuint32_t(columns), 1, cuuint32_t(g.D), 1};
+  const cuuint32_t element_strides[4] = {1, 1, 1, 1};
+  CUtensorMap encoded;
+  const CUresult status = encode(&encoded, CU_TENSOR_MAP_DATA_TYPE_UINT16, 4, const_cast<void*>(grad.const_data_ptr()),
+                                 dims, strides, box, element_strides, CU_TENSOR_MAP_INTERLEAVE_NONE,
+                                 CU_TENSOR_MAP_SWIZZLE_NONE, CU_TENSOR_MAP_L2_PROMOTION_L2_128B,
+                                 CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE);
+  if (status != CUDA_SUCCESS) return false;
+  std::memcpy(&map, &encoded, sizeof(map));
+  return true;
+#else
+  (void)grad, (void)g, (void)columns, (void)map;
+  return false;
+#endif
+}
+
 // Whether this instantiation of a TMA kernel carries sm_90 code: built from sm_90 PTX (not JIT-compiled from an
 // older PTX, in which the copy-engine body is compiled out and the kernel traps).
 template <typename Kernel>
@@ -866,6 +900,7 @@ bool tf32_allowed() {
 }
 
 bool knob_selects(const char* name, const char* default_value, const char* other);  // correlation.cu
+at::Tensor channels_last(const at::Tensor& x, cudaStream_t stream);                  // correlation.cu
 
 // The float32 split the kernels run this call (read on every call, so one process can time both).
 Tf32Split float32_split() {
@@ -1346,15 +1381,45 @@ constexpr int kSwappedMTFloat = 2;       // float32
 constexpr int kSwappedCBFloat = 64;      // float32's channels a block
 constexpr int kSwappedMaxThreads = 512;  // at most 128 registers a thread: 4 x 3 x 4 accumulators fit
 constexpr int kSwappedBoxBytes = 128;    // TMA: the channels of one box row, a warp's 4 m-tiles of 16-bit
+// TMA, the band: each walked row's D displacements of grad_out (NCHW, x contiguous) come by one more box, D rows of
+// the columns the block's lanes read (grad1: its output columns; grad2: its window), in place of the channels-last
+// copy of grad_out that the global loads need (on the H100 at FlowNetC in bfloat16, an 81 us kernel of the call,
+// v91). A lane's B elements are then 2-byte shared loads at (oi, column). The box's rows are swapped_band_columns(n)
+// columns for n needed: 8 modulo 16 columns (16 modulo 32 bytes) put every lane of a load on its own bank at s2 1-2
+// in grad1 and s2 1 and 3 in grad2, and leave two lanes a bank in grad2 at s2 = 2, the fewest any pitch does there
+// (a count over the lanes' addresses for R 2-20).
+constexpr int64_t swapped_band_columns(int64_t needed) {
+  return std::min<int64_t>(256, (needed + 7) / 16 * 16 + 8);
+}
 
 struct NhwcSwappedTiling {
   int cb, ks, nnt;                     // CB, KS and NNT of the instantiation to launch
-  bool tma;                            // the window copied by the tensor copy engine, in its 128-byte swizzle
+  // the window copied by the tensor copy engine, in its 128-byte swizzle, and the band from NCHW grad_out by it too
+  bool tma;
   int n_groups, nt, u2, window, cols, threads, pitch;  // nt = n-tiles a class row; pitch: bytes a staged pixel
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
-  // two stage buffers, then the window table (cp.async) or the two buffers' barriers (tma)
+  // two stage buffers, then the window table (cp.async) or the two buffers' band boxes (SwappedBand) and barriers
+  // (tma)
   size_t b_bytes, table_offset, barrier_offset, smem;
   size_t smem_limit;  // the limit it was planned for (a tma plan the driver refuses is planned again without)
+};
+
+// tma: where the band boxes lie in shared memory, one a stage buffer of `bytes` from `offset`, and the bytes a row
+// of grad1's and of grad2's box (one displacement's columns; see swapped_band_columns). Worked out from the tiling
+// by swapped_band, and passed to the kernels with the maps rather than in the tiling: the cp.async and float32
+// kernels read none of it, and with the tiling 24 bytes larger ptxas spilled 32 bytes in FlowNetC's float32
+// kernels.
+struct SwappedBand {
+  size_t offset, bytes;
+  int pitch1, pitch2;
+};
+
+// The swapped copy-engine backward's maps: both inputs' rows (channels-last, as the forward's StageMaps) and
+// grad_out's band boxes (NCHW), one map each kernel since the box width is part of a map: grad1's spans the block's
+// output columns, grad2's its window; and the boxes' place in shared memory.
+struct SwappedMaps {
+  TensorMapBytes f1, f2, band1, band2;
+  SwappedBand band;
 };
 
 // Element i of a thread's B elements of one n-tile, as a window unit of the n-tile's window less the thread's first
@@ -1369,7 +1434,7 @@ template <typename scalar_t, int KS, bool kGrad2, Tf32Split kSplit, int CB, int 
 __global__ void __launch_bounds__(kSwappedMaxThreads, 1)
 correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ other,
                                   scalar_t* __restrict__ out, Geometry g, NhwcSwappedTiling t,
-                                  const __grid_constant__ StageMaps maps) {
+                                  const __grid_constant__ std::conditional_t<TMA, SwappedMaps, StageMaps> maps) {
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900 || (__CUDA_ARCH__ >= 800 && !TMA))
   constexpr bool kFloat = std::is_same_v<scalar_t, float>;
   using Mma = NhwcMma<scalar_t, kSplit>;
@@ -1442,13 +1507,20 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     //  grad1: pixel (Y - e, Xu - e), Xu = X0 + q + s2*u, u = 8*(nt0 + n) + gq; element oi = k - gq of row p = m - R
     //  grad2: pixel (Y - e - p*s2, Xw - e), Xw = X0 + q + s2*(w - R), w = 8*(nt0 + n) + k; oi = 2R + gq - k of
     //         row p = R - m
+    // TMA: byte offsets within the band box, whose column 0 is grad1's pixel Xu - e at u = 0, q = 0 (X0 - e) and
+    // grad2's Xw - e at w = 0, q = 0 (X0 - e - s2*R); the copy engine zero-fills what lies off grad_out, so only the
+    // band's own mask remains.
     int offset[NNT];
     uint32_t mask[NNT];
     const bool y_ok = Y < g.H;
 #pragma unroll
     for (int n = 0; n < NNT; ++n) {
       const int u0 = 8 * (nt0 + n);
-      if constexpr (kGrad2) {
+      if constexpr (TMA) {
+        const int row = kGrad2 ? 2 * R + gq - k0 : k0 - gq, column = q + s2 * (u0 + (kGrad2 ? k0 : gq));
+        mask[n] = band_mask;
+        offset[n] = row * (kGrad2 ? maps.band.pitch2 : maps.band.pitch1) + column * int(sizeof(scalar_t));
+      } else if constexpr (kGrad2) {
         const int64_t x_first = int64_t(X0) + q - e + int64_t(s2) * (u0 + k0 - R);  // column of element 0
         uint32_t m_n = 0;
 #pragma unroll
@@ -1512,19 +1584,28 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         // One thread arms the buffer's barrier with the row's bytes and issues its boxes (group, class). A box's
         // columns off the image and channels past C are zero-filled (their bytes still count); groups wholly past
         // C are not copied: their channels' sums are never stored, and a channel's products meet no other's.
+        // The band's box: the D displacements (rows) of grad_out's row this walked row meets, from the column at
+        // which the box's offsets start (see offset[] above).
         if (threadIdx.x != 0) return;
         const uint32_t bar = barriers + 8 * buffer;
         const uint32_t stage = smem_address(smem_bytes) + uint32_t(buffer * t.b_bytes);
         const TensorMapBytes& map = kGrad2 ? maps.f1 : maps.f2;
         const int y = Y + s2 * (m - R);  // inside the image: m_lo .. m_hi
         const int groups = int(std::min<int64_t>(kGroups, (g.C - c0 + 16 * NMT - 1) / (16 * NMT)));
-        mbarrier_expect_bytes(bar, uint32_t(groups * s2 * t.u2 * kSwappedBoxBytes));
+        const int band_pitch = kGrad2 ? maps.band.pitch2 : maps.band.pitch1;
+        mbarrier_expect_bytes(bar, uint32_t(groups * s2 * t.u2 * kSwappedBoxBytes + g.D * band_pitch));
 #pragma unroll 1
         for (int group = 0; group < groups; ++group)
 #pragma unroll 1
           for (int cls = 0; cls < s2; ++cls)
             tma_load_4d(stage + uint32_t((group * s2 + cls) * t.u2 * kSwappedBoxBytes), map,
                         c0 + group * 16 * NMT, X0 - s2 * R + cls, y, int(b), bar);
+        const uint32_t band = smem_address(smem_bytes + maps.band.offset) + uint32_t(buffer * maps.band.bytes);
+        if constexpr (kGrad2) {
+          tma_load_4d(band, maps.band2, X0 - e - s2 * R, Y - e - s2 * (R - m), (2 * R - m) * g.D, int(b), bar);
+        } else {
+          tma_load_4d(band, maps.band1, X0 - e, Y - e, m * g.D, int(b), bar);
+        }
         return;
       }
       const scalar_t* row_other = other + (b * g.H + Y + int64_t(s2) * (m - R)) * g.W * g.C + c0 + part * EPC;
@@ -1557,7 +1638,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
 
     if (m_lo <= m_hi) {
       issue(m_lo, 0);
-      load_band(m_lo);
+      if constexpr (!TMA) load_band(m_lo);
     }
     for (int m = m_lo; m <= m_hi; ++m) {
       const int it = m - m_lo;
@@ -1566,6 +1647,22 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         const int buffer = it % 2;
         mbarrier_wait(barriers + 8 * buffer, (phases >> buffer) & 1u);  // this row's window landed, visible here
         phases ^= 1u << buffer;
+        // The band from its box: grad1's elements step down the box's rows (oi), grad2's a window unit on (s2
+        // columns right, one row up). In 32-bit shared addresses, an n-tile's elements are one address plus
+        // multiples of a step every thread shares: ptxas keeps the multiples, where with generic pointers it
+        // reloaded the step and multiplied for each element (295 instructions a walked row in the sm_90a SASS of
+        // FlowNetC's bfloat16 grad1, against 259 this way and 245 for the global loads this replaces).
+        const uint32_t box = smem_address(smem_bytes) + uint32_t(maps.band.offset + buffer * maps.band.bytes);
+        const int element_step = kGrad2 ? s2 * int(sizeof(scalar_t)) - maps.band.pitch2 : maps.band.pitch1;
+#pragma unroll
+        for (int n = 0; n < NNT; ++n) {
+          const uint32_t first = box + uint32_t(offset[n]);
+#pragma unroll
+          for (int i = 0; i < NE; ++i) {
+            const uint32_t at = first + uint32_t(swapped_b_k<kFloat>(i) * element_step);
+            raw[n][i] = (mask[n] >> i) & 1u ? ld_shared_u16(at) : Bits(0);
+          }
+        }
       } else {
         if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
         __syncthreads();  // this row's window is in place
@@ -1613,7 +1710,9 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
 #pragma unroll
             for (int h = 0; h < 2; ++h)
               bfrag[n][ks][h] = uint32_t(raw[n][4 * ks + 2 * h]) | (uint32_t(raw[n][4 * ks + 2 * h + 1]) << 16);
-        if (m < m_hi) load_band(m + 1);  // in flight during this row's products
+        if constexpr (!TMA) {
+          if (m < m_hi) load_band(m + 1);  // in flight during this row's products
+        }
         // TMA: the warp's rows of its channel group; chunk 2i + a_channel / 8 of row r at its swizzled place,
         // r & 7 = lane & 7 (rows start at multiples of 8: u2 and the chunks' 8 units are)
         const unsigned char* as =
@@ -1677,6 +1776,17 @@ int swapped_backward_ks(const Geometry& g) {
   return need <= 3 ? static_cast<int>(need) : 0;
 }
 
+// The band boxes' layout (SwappedBand) after two stage buffers of b_bytes: D rows a box of the columns grad1's
+// lanes read (cols) and grad2's (window), each rounded up by swapped_band_columns, at 128 bytes.
+SwappedBand swapped_band(const Geometry& g, int cols, int window, size_t b_bytes, size_t element_size) {
+  SwappedBand band;
+  band.pitch1 = int(swapped_band_columns(cols) * int64_t(element_size));
+  band.pitch2 = int(swapped_band_columns(window) * int64_t(element_size));
+  band.offset = 2 * b_bytes;
+  band.bytes = size_t(ceil_div(int64_t(g.D) * std::max(band.pitch1, band.pitch2), 128) * 128);
+  return band;
+}
+
 // CB: 128 or 256 for 16-bit, kSwappedCBFloat for float32; nnt: n-tiles a warp (2 or 3), 0 for the one that pads a
 // class row less (3 on a tie); tma: stage by the copy engine where this tiling allows it (t.tma says whether it
 // does; only where the cp.async layout fits too, so that the cp.async kernels can always take the call).
@@ -1713,20 +1823,24 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   t.pitch = int(CB * element_size + (is_float ? 32 : 16));
   t.b_bytes = size_t(g.s2) * t.u2 * t.pitch;
   t.table_offset = 2 * t.b_bytes;  // (the epilogue's CB x cols tile fits one buffer)
-  t.barrier_offset = t.table_offset;
   t.smem = t.table_offset + sizeof(int) * size_t(t.window);
+  t.barrier_offset = t.table_offset;  // (unused: no barriers)
   t.smem_limit = smem_limit;
   if (t.smem > smem_limit) return false;
   // The copy engine: 16-bit, whole 64-channel groups a warp (kSwappedMT m-tiles), a box of at most 256 columns
-  // (units s2 apart), every coordinate an int (H, W and the displacements are at most kMaxParam). Its stages are
-  // unpadded rows of 128 bytes, [channel group][class][unit], each buffer a multiple of 1024 bytes (u2 is a
-  // multiple of 8), then the two barriers.
+  // (units s2 apart; the band's, grad2's window, too), every coordinate an int (H, W and the displacements are at
+  // most kMaxParam, the band's rows D*D). Its stages are unpadded rows of 128 bytes, [channel group][class][unit],
+  // each buffer a multiple of 1024 bytes (u2 is a multiple of 8), then the two buffers' band boxes (D rows each, at
+  // 128 bytes) and the two barriers. Where that does not fit, the cp.async layout above.
+  const size_t tma_b_bytes = size_t(g.s2) * t.u2 * CB * element_size;
+  const SwappedBand band = swapped_band(g, t.cols, t.window, tma_b_bytes, element_size);
+  const size_t tma_smem = band.offset + 2 * band.bytes + 2 * 8;
   t.tma = tma && !is_float && CB % (16 * kSwappedMT) == 0 && int64_t(g.s2) * t.u2 <= 256 &&
-          g.C + CB <= INT_MAX && g.B <= INT_MAX;
+          g.C + CB <= INT_MAX && g.B <= INT_MAX && g.D <= 256 && g.D * g.D <= INT_MAX && tma_smem <= smem_limit;
   if (t.tma) {
-    t.b_bytes = size_t(g.s2) * t.u2 * CB * element_size;
-    t.table_offset = t.barrier_offset = 2 * t.b_bytes;
-    t.smem = t.barrier_offset + 2 * 8;
+    t.b_bytes = tma_b_bytes;
+    t.barrier_offset = band.offset + 2 * band.bytes;
+    t.smem = tma_smem;
   }
   // A thread's band offsets are ints within one grad_out row: columns from -(s2*R + |e|) to past the last x tile's
   // units (fewer than 24 past W) and grad2's elements 16 * KS window units on
@@ -1747,27 +1861,34 @@ void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, 
                                   const NhwcSwappedTiling& t, cudaStream_t stream) {
   with_float32_split<scalar_t>([&](auto split) {
     constexpr Tf32Split kSplit = decltype(split)::value;
-    StageMaps maps{};
+    StageMaps no_maps{};  // (the cp.async kernels read none)
     auto grad1_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, false>;
     auto grad2_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, false>;
     if constexpr (!std::is_same_v<scalar_t, float>) {
       if (t.tma) {
+        // grad: NCHW as band_rows leaves it
         auto grad1_tma = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, true>;
         auto grad2_tma = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, true>;
+        const int es = int(grad.element_size());
+        SwappedMaps maps{};
+        maps.band = swapped_band(g, t.cols, t.window, t.b_bytes, es);
         if (tma_compiled(grad1_tma) && encode_row_map(f1, g, kSwappedBoxBytes, t.u2, maps.f1) &&
-            encode_row_map(f2, g, kSwappedBoxBytes, t.u2, maps.f2)) {
+            encode_row_map(f2, g, kSwappedBoxBytes, t.u2, maps.f2) &&
+            encode_band_map(grad, g, maps.band.pitch1 / es, maps.band1) &&
+            encode_band_map(grad, g, maps.band.pitch2 / es, maps.band2)) {
           return launch_gradient_kernels<scalar_t>(grad1_tma, grad2_tma, grad, f1, f2, grad1, grad2, g, t, stream,
                                                    maps);
         }
-        // refused: the cp.async kernels, in their own layout (which the plan checked fits)
+        // refused: the cp.async kernels, in their own layout (which the plan checked fits), on grad_out
+        // channels-last as their band loads read it
         NhwcSwappedTiling plain;
         TORCH_INTERNAL_ASSERT(plan_backward_swapped_nhwc(g, CB, NNT, f1.element_size(), t.smem_limit, false, plain),
                               "the swapped backward's cp.async tiling was planned, yet does not fit");
-        return launch_gradient_kernels<scalar_t>(grad1_kernel, grad2_kernel, grad, f1, f2, grad1, grad2, g, plain,
-                                                 stream, maps);
+        return launch_gradient_kernels<scalar_t>(grad1_kernel, grad2_kernel, channels_last(grad, stream), f1, f2,
+                                                 grad1, grad2, g, plain, stream, no_maps);
       }
     }
-    launch_gradient_kernels<scalar_t>(grad1_kernel, grad2_kernel, grad, f1, f2, grad1, grad2, g, t, stream, maps);
+    launch_gradient_kernels<scalar_t>(grad1_kernel, grad2_kernel, grad, f1, f2, grad1, grad2, g, t, stream, no_maps);
   });
 }
 

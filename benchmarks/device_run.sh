@@ -35,7 +35,11 @@ if has prebuild; then
   log "prebuild: the extension for $archs against $(torch_build "$py")"
   (cd "$tree" && DISTANCENET_OPS_FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=$archs "$py" setup.py -q build_ext --inplace) \
     || exit 1
-  cp "$tree"/distancenet_ops/_C*.so "$tree"/distancenet_ops/_build_config.json "$prebuilt.partial/distancenet_ops/"
+  # setup.py installs without the extension where its build fails (a user keeps the other backends); a prebuild
+  # without it would be taken on the device for the tree's build
+  so=$(ls "$tree"/distancenet_ops/_C*.so 2>/dev/null | head -1)
+  [ -n "$so" ] || { log "prebuild: the extension did not build (above); nothing written"; exit 1; }
+  cp "$so" "$tree"/distancenet_ops/_build_config.json "$prebuilt.partial/distancenet_ops/" || exit 1
   sources_hash > "$prebuilt.partial/sources"
   torch_build "$py" > "$prebuilt.partial/torch"
   peer=$(peer_sdist)

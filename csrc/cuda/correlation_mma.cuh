@@ -1385,9 +1385,10 @@ constexpr int kSwappedBoxBytes = 128;    // TMA: the channels of one box row, a 
 // the columns the block's lanes read (grad1: its output columns; grad2: its window), in place of the channels-last
 // copy of grad_out that the global loads need (on the H100 at FlowNetC in bfloat16, an 81 us kernel of the call,
 // v91). A lane's B elements are then 2-byte shared loads at (oi, column). The box's rows are swapped_band_columns(n)
-// columns for n needed: 8 modulo 16 columns (16 modulo 32 bytes) put every lane of a load on its own bank at s2 1-2
-// in grad1 and s2 1 and 3 in grad2, and leave two lanes a bank in grad2 at s2 = 2, the fewest any pitch does there
-// (a count over the lanes' addresses for R 2-20).
+// columns for n needed: 8 modulo 16 columns (16 modulo 32 bytes) put every lane of a load on its own bank in grad1
+// at s2 = 2 and in grad2 at s2 1 and 3, and two lanes a bank elsewhere (grad2 at s2 = 2: the fewest any pitch
+// gives there; four in grad2 at s2 = 4), over every first column of a box (SwappedBand) and R 2-20 (a count over
+// the lanes' addresses).
 constexpr int64_t swapped_band_columns(int64_t needed) {
   return std::min<int64_t>(256, (needed + 7) / 16 * 16 + 8);
 }
@@ -1404,14 +1405,16 @@ struct NhwcSwappedTiling {
   size_t smem_limit;  // the limit it was planned for (a tma plan the driver refuses is planned again without)
 };
 
-// tma: where the band boxes lie in shared memory, one a stage buffer of `bytes` from `offset`, and the bytes a row
-// of grad1's and of grad2's box (one displacement's columns; see swapped_band_columns). Worked out from the tiling
-// by swapped_band, and passed to the kernels with the maps rather than in the tiling: the cp.async and float32
-// kernels read none of it, and with the tiling 24 bytes larger ptxas spilled 32 bytes in FlowNetC's float32
-// kernels.
+// tma: where the band boxes lie in shared memory, one a stage buffer of `bytes` from `offset`; the bytes a row of
+// grad1's and of grad2's box (one displacement's columns; see swapped_band_columns); and the columns from each box's
+// first to the first its lanes read. A box starts on a 16-byte boundary of grad_out's rows: at any other column
+// the copy engine faults (an illegal instruction, seen on an H200 in grad2, whose first column is X0 - e - s2*R).
+// Worked out from the tiling by swapped_band, and passed to the kernels with the maps rather than in the tiling: the
+// cp.async and float32 kernels read none of it, and with the tiling 24 bytes larger ptxas spilled 32 bytes in
+// FlowNetC's float32 kernels.
 struct SwappedBand {
   size_t offset, bytes;
-  int pitch1, pitch2;
+  int pitch1, pitch2, shift1, shift2;
 };
 
 // The swapped copy-engine backward's maps: both inputs' rows (channels-last, as the forward's StageMaps) and
@@ -1519,7 +1522,8 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
       if constexpr (TMA) {
         const int row = kGrad2 ? 2 * R + gq - k0 : k0 - gq, column = q + s2 * (u0 + (kGrad2 ? k0 : gq));
         mask[n] = band_mask;
-        offset[n] = row * (kGrad2 ? maps.band.pitch2 : maps.band.pitch1) + column * int(sizeof(scalar_t));
+        const int shifted = column + (kGrad2 ? maps.band.shift2 : maps.band.shift1);
+        offset[n] = row * (kGrad2 ? maps.band.pitch2 : maps.band.pitch1) + shifted * int(sizeof(scalar_t));
       } else if constexpr (kGrad2) {
         const int64_t x_first = int64_t(X0) + q - e + int64_t(s2) * (u0 + k0 - R);  // column of element 0
         uint32_t m_n = 0;
@@ -1602,9 +1606,10 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
                         c0 + group * 16 * NMT, X0 - s2 * R + cls, y, int(b), bar);
         const uint32_t band = smem_address(smem_bytes + maps.band.offset) + uint32_t(buffer * maps.band.bytes);
         if constexpr (kGrad2) {
-          tma_load_4d(band, maps.band2, X0 - e - s2 * R, Y - e - s2 * (R - m), (2 * R - m) * g.D, int(b), bar);
+          tma_load_4d(band, maps.band2, X0 - e - s2 * R - maps.band.shift2, Y - e - s2 * (R - m), (2 * R - m) * g.D,
+                      int(b), bar);
         } else {
-          tma_load_4d(band, maps.band1, X0 - e, Y - e, m * g.D, int(b), bar);
+          tma_load_4d(band, maps.band1, X0 - e - maps.band.shift1, Y - e, m * g.D, int(b), bar);
         }
         return;
       }
@@ -1777,11 +1782,18 @@ int swapped_backward_ks(const Geometry& g) {
 }
 
 // The band boxes' layout (SwappedBand) after two stage buffers of b_bytes: D rows a box of the columns grad1's
-// lanes read (cols) and grad2's (window), each rounded up by swapped_band_columns, at 128 bytes.
+// lanes read (cols, from X0 - e) and grad2's (window, from X0 - e - s2*R), each from the 16-byte boundary at or
+// before its first (X0 is whole chunks: cols is a multiple of 8) and rounded up by swapped_band_columns, at 128
+// bytes.
 SwappedBand swapped_band(const Geometry& g, int cols, int window, size_t b_bytes, size_t element_size) {
+  const int64_t chunk = 16 / int64_t(element_size);
+  // columns from the boundary at or before column `first` to it
+  const auto before = [&](int64_t first) { return int((first % chunk + chunk) % chunk); };
   SwappedBand band;
-  band.pitch1 = int(swapped_band_columns(cols) * int64_t(element_size));
-  band.pitch2 = int(swapped_band_columns(window) * int64_t(element_size));
+  band.shift1 = before(-int64_t(g.d - g.P));
+  band.shift2 = before(-int64_t(g.d - g.P) - int64_t(g.s2) * g.R);
+  band.pitch1 = int(swapped_band_columns(cols + band.shift1) * int64_t(element_size));
+  band.pitch2 = int(swapped_band_columns(window + band.shift2) * int64_t(element_size));
   band.offset = 2 * b_bytes;
   band.bytes = size_t(ceil_div(int64_t(g.D) * std::max(band.pitch1, band.pitch2), 128) * 128);
   return band;
@@ -1835,7 +1847,8 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   const size_t tma_b_bytes = size_t(g.s2) * t.u2 * CB * element_size;
   const SwappedBand band = swapped_band(g, t.cols, t.window, tma_b_bytes, element_size);
   const size_t tma_smem = band.offset + 2 * band.bytes + 2 * 8;
-  t.tma = tma && !is_float && CB % (16 * kSwappedMT) == 0 && int64_t(g.s2) * t.u2 <= 256 &&
+  const bool band_fits = t.cols + band.shift1 <= 256 && t.window + band.shift2 <= 256;  // a box's columns
+  t.tma = tma && !is_float && CB % (16 * kSwappedMT) == 0 && int64_t(g.s2) * t.u2 <= 256 && band_fits &&
           g.C + CB <= INT_MAX && g.B <= INT_MAX && g.D <= 256 && g.D * g.D <= INT_MAX && tma_smem <= smem_limit;
   if (t.tma) {
     t.b_bytes = tma_b_bytes;

@@ -301,6 +301,25 @@ __device__ __forceinline__ void mbarrier_wait(uint32_t bar, uint32_t parity) {
 #endif
 }
 
+// The stage buffers' completion by the copy engine: an mbarrier a buffer from `base`, and in bit i of `phases` the
+// parity buffer i's next completion will have (every thread waits on every buffer, so all keep the same bits).
+struct StageBarriers {
+  uint32_t base, phases;
+  __device__ __forceinline__ explicit StageBarriers(uint32_t first) : base(first), phases(0) {}
+  __device__ __forceinline__ uint32_t operator[](int buffer) const { return base + 8 * buffer; }
+  // by the block's first thread; a __syncthreads then publishes them
+  __device__ __forceinline__ void init(int buffers) const {
+    if (threadIdx.x == 0) {
+      for (int i = 0; i < buffers; ++i) mbarrier_init(base + 8 * i, 1);
+    }
+  }
+  // until the buffer's copies have landed, visible to this thread
+  __device__ __forceinline__ void wait(int buffer) {
+    mbarrier_wait(base + 8 * buffer, (phases >> buffer) & 1u);
+    phases ^= 1u << buffer;
+  }
+};
+
 // box (c, x, y, b) of `map` (coordinates may lie outside the tensor: zero-filled) into shared memory at dst
 __device__ __forceinline__ void tma_load_4d(uint32_t dst, const TensorMapBytes& map, int c, int x, int y, int b,
                                             uint32_t bar) {
@@ -481,16 +500,11 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
   // bytes; B rows = units of n-tile n (lanes 0-15) or n+1 (16-31), lanes 8-15 / 24-31 the second 16 bytes.
   const int a_unit = (lane & 7) + 8 * ((lane >> 3) & 1), a_byte = 16 * (lane >> 4);
   const int b_unit = (lane & 7) + 8 * (lane >> 4), b_byte = 16 * ((lane >> 3) & 1);
-  // TMA: one barrier a stage buffer; bit i of `phases` is the parity buffer i's next completion will have (every
-  // thread waits on every stage, so all keep the same bits)
-  const uint32_t barriers = smem_address(smem_bytes + t.barrier_offset);
-  uint32_t phases = 0;
+  // TMA: one barrier a stage buffer (the __syncthreads opening the block loop publishes them)
+  StageBarriers barriers(smem_address(smem_bytes + t.barrier_offset));
   if constexpr (TMA) {
     if (smem_address(smem_bytes) % 512 != 0) __trap();  // the layout the copy engine writes would not be the mma's
-    if (threadIdx.x == 0) {
-      for (int i = 0; i < STAGES; ++i) mbarrier_init(barriers + 8 * i, 1);
-    }
-    // (the __syncthreads opening the block loop publishes them)
+    barriers.init(STAGES);
   }
 
   for (int64_t bid = blockIdx.x; bid < total; bid += gridDim.x) {
@@ -557,7 +571,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
         // cannot complete before its one arrival)
         if (lane != 0 || s >= n_stages) return;
         const int buffer = s % STAGES;
-        const uint32_t bar = barriers + 8 * buffer;
+        const uint32_t bar = barriers[buffer];
         const uint32_t stage = smem_address(smem_bytes) + uint32_t(buffer) * uint32_t(t.stage_bytes);
         if (warp == 0) mbarrier_expect_bytes(bar, uint32_t(t.stage_bytes));
 #pragma unroll 1
@@ -611,9 +625,7 @@ correlation_forward_mma_nhwc(const scalar_t* __restrict__ f1, const scalar_t* __
       // into the buffer stage s - 1 used (the __syncthreads closing iteration s - 1 saw it consumed)
       issue(s + STAGES - 1);
       if constexpr (TMA) {
-        const int buffer = s % STAGES;
-        mbarrier_wait(barriers + 8 * buffer, (phases >> buffer) & 1u);  // stage s landed, visible to this thread
-        phases ^= 1u << buffer;
+        barriers.wait(s % STAGES);  // stage s landed, visible to this thread
       } else {
         cp_async_wait<STAGES - 1>();  // groups 0..s have landed for this thread
         __syncthreads();  // stage s landed for every thread
@@ -1476,16 +1488,11 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   }
   // grad2 steps one window unit (s2 columns) and one displacement back per element: s2*DD - 1 elements
   const int unit_step = int(int64_t(s2) * DD - 1);
-  // TMA: one barrier a stage buffer; bit i of `phases` is the parity buffer i's next completion will have (as in
-  // the forward: every thread waits on every row)
-  const uint32_t barriers = smem_address(smem_bytes + t.barrier_offset);
-  uint32_t phases = 0;
+  // TMA: one barrier a stage buffer (the __syncthreads before a block's first row publishes them)
+  StageBarriers barriers(smem_address(smem_bytes + t.barrier_offset));
   if constexpr (TMA) {
     if (smem_address(smem_bytes) % 1024 != 0) __trap();  // the layout the copy engine writes would not be the mma's
-    if (threadIdx.x == 0) {
-      for (int i = 0; i < 2; ++i) mbarrier_init(barriers + 8 * i, 1);
-    }
-    // (the __syncthreads before a block's first row publishes them)
+    barriers.init(2);
   }
 
   for (int64_t bid = blockIdx.x; bid < t.blocks; bid += gridDim.x) {
@@ -1591,7 +1598,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
         // The band's box: the D displacements (rows) of grad_out's row this walked row meets, from the column at
         // which the box's offsets start (see offset[] above).
         if (threadIdx.x != 0) return;
-        const uint32_t bar = barriers + 8 * buffer;
+        const uint32_t bar = barriers[buffer];
         const uint32_t stage = smem_address(smem_bytes) + uint32_t(buffer * t.b_bytes);
         const TensorMapBytes& map = kGrad2 ? maps.f1 : maps.f2;
         const int y = Y + s2 * (m - R);  // inside the image: m_lo .. m_hi
@@ -1650,8 +1657,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
       if (m < m_hi) issue(m + 1, (it + 1) % 2);
       if constexpr (TMA) {
         const int buffer = it % 2;
-        mbarrier_wait(barriers + 8 * buffer, (phases >> buffer) & 1u);  // this row's window landed, visible here
-        phases ^= 1u << buffer;
+        barriers.wait(buffer);  // this row's window and band landed, visible here
         // The band from its box: grad1's elements step down the box's rows (oi), grad2's a window unit on (s2
         // columns right, one row up). In 32-bit shared addresses, an n-tile's elements are one address plus
         // multiples of a step every thread shares: ptxas keeps the multiples, where with generic pointers it

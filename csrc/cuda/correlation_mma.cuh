@@ -832,32 +832,42 @@ bool tensor_maps_available() {
 #endif
 }
 
+#if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
+// One 4-D map of `data`, elements of `element_size` bytes (their type only for its size: the copy moves bits, and
+// elements off the tensor come as zero bits), with dims innermost first and the byte strides of the outer three.
+// False where the driver has no encoder or refuses the map (the cp.async stages then take the call).
+bool encode_map(const void* data, cuuint64_t element_size, const cuuint64_t (&dims)[4], const cuuint64_t (&strides)[3],
+                const cuuint32_t (&box)[4], const cuuint32_t (&element_strides)[4], CUtensorMapSwizzle swizzle,
+                TensorMapBytes& map) {
+  static_assert(sizeof(CUtensorMap) == sizeof(TensorMapBytes), "CUtensorMap is 128 opaque bytes");
+  const EncodeTiledFn encode = encode_tiled_fn();
+  if (encode == nullptr) return false;
+  CUtensorMap encoded;
+  const CUresult status =
+      encode(&encoded, element_size == 4 ? CU_TENSOR_MAP_DATA_TYPE_UINT32 : CU_TENSOR_MAP_DATA_TYPE_UINT16, 4,
+             const_cast<void*>(data), dims, strides, box, element_strides, CU_TENSOR_MAP_INTERLEAVE_NONE, swizzle,
+             CU_TENSOR_MAP_L2_PROMOTION_L2_128B, CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE);
+  if (status != CUDA_SUCCESS) return false;
+  std::memcpy(&map, &encoded, sizeof(map));
+  return true;
+}
+#endif
+
 // The map of NHWC tensor x (dense, 16-byte aligned, C a whole number of 16-byte chunks: nhwc_applies and
 // nhwc_chunks_aligned) whose box is `box_bytes` of channels of `units` pixels s2 apart in one row of one image,
 // written in the copy engine's swizzle of that span: 64 bytes (the forward's stages, the kSwizzledPitch layout) or
-// 128 (the swapped backward's rows). False where the driver refuses it (the cp.async stages then take the call).
+// 128 (the swapped backward's rows).
 bool encode_row_map(const at::Tensor& x, const Geometry& g, int box_bytes, int units, TensorMapBytes& map) {
 #if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
-  static_assert(sizeof(CUtensorMap) == sizeof(TensorMapBytes), "CUtensorMap is 128 opaque bytes");
   TORCH_INTERNAL_ASSERT(box_bytes == 64 || box_bytes == 128, "a copy-engine box of ", box_bytes, " bytes a pixel");
-  const EncodeTiledFn encode = encode_tiled_fn();
-  if (encode == nullptr) return false;
   const cuuint64_t es = x.element_size();
   // (C, W, H, B), innermost first; byte strides of W, H and B
   const cuuint64_t dims[4] = {cuuint64_t(g.C), cuuint64_t(g.W), cuuint64_t(g.H), cuuint64_t(g.B)};
   const cuuint64_t strides[3] = {g.C * es, g.W * g.C * es, g.H * g.W * g.C * es};
   const cuuint32_t box[4] = {cuuint32_t(box_bytes / es), cuuint32_t(units * g.s2), 1, 1};
   const cuuint32_t element_strides[4] = {1, cuuint32_t(g.s2), 1, 1};
-  const CUtensorMapSwizzle swizzle = box_bytes == 128 ? CU_TENSOR_MAP_SWIZZLE_128B : CU_TENSOR_MAP_SWIZZLE_64B;
-  CUtensorMap encoded;
-  // element types only for their size: the copy moves bits, out-of-bounds elements are zero bits
-  const CUresult status = encode(&encoded, es == 4 ? CU_TENSOR_MAP_DATA_TYPE_UINT32 : CU_TENSOR_MAP_DATA_TYPE_UINT16,
-                                 4, const_cast<void*>(x.const_data_ptr()), dims, strides, box, element_strides,
-                                 CU_TENSOR_MAP_INTERLEAVE_NONE, swizzle, CU_TENSOR_MAP_L2_PROMOTION_L2_128B,
-                                 CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE);
-  if (status != CUDA_SUCCESS) return false;
-  std::memcpy(&map, &encoded, sizeof(map));
-  return true;
+  return encode_map(x.const_data_ptr(), es, dims, strides, box, element_strides,
+                    box_bytes == 128 ? CU_TENSOR_MAP_SWIZZLE_128B : CU_TENSOR_MAP_SWIZZLE_64B, map);
 #else
   (void)x, (void)g, (void)box_bytes, (void)units, (void)map;
   return false;
@@ -869,21 +879,13 @@ bool encode_row_map(const at::Tensor& x, const Geometry& g, int box_bytes, int u
 // `columns` columns of one row and the D displacements of one vertical displacement, unswizzled.
 bool encode_band_map(const at::Tensor& grad, const Geometry& g, int64_t columns, TensorMapBytes& map) {
 #if defined(CUDA_VERSION) && CUDA_VERSION >= 12000
-  const EncodeTiledFn encode = encode_tiled_fn();
-  if (encode == nullptr || grad.stride(3) != 1) return false;
+  if (grad.stride(3) != 1) return false;
   const cuuint64_t es = grad.element_size();
   const cuuint64_t dims[4] = {cuuint64_t(g.Wo), cuuint64_t(g.Ho), cuuint64_t(g.D * g.D), cuuint64_t(g.B)};
   const cuuint64_t strides[3] = {grad.stride(2) * es, grad.stride(1) * es, grad.stride(0) * es};
   const cuuint32_t box[4] = {cuuint32_t(columns), 1, cuuint32_t(g.D), 1};
   const cuuint32_t element_strides[4] = {1, 1, 1, 1};
-  CUtensorMap encoded;
-  const CUresult status = encode(&encoded, CU_TENSOR_MAP_DATA_TYPE_UINT16, 4, const_cast<void*>(grad.const_data_ptr()),
-                                 dims, strides, box, element_strides, CU_TENSOR_MAP_INTERLEAVE_NONE,
-                                 CU_TENSOR_MAP_SWIZZLE_NONE, CU_TENSOR_MAP_L2_PROMOTION_L2_128B,
-                                 CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE);
-  if (status != CUDA_SUCCESS) return false;
-  std::memcpy(&map, &encoded, sizeof(map));
-  return true;
+  return encode_map(grad.const_data_ptr(), es, dims, strides, box, element_strides, CU_TENSOR_MAP_SWIZZLE_NONE, map);
 #else
   (void)grad, (void)g, (void)columns, (void)map;
   return false;

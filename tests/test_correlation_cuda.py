@@ -519,13 +519,13 @@ def test_swapped_backward_tiling_follows_its_rules(monkeypatch, dtype):
     """16-bit: 128 channels a block unless DISTANCENET_OPS_CUDA_BACKWARD_CB=256 asks for 256; float32: 64 always.
     3 n-tiles a warp where a class row's units are a whole number of 24 (FlowNetC: 48), 2 where 16s pad it less
     (FlowNet's 48 x 64 at stride2 = 2: 32 units), unless DISTANCENET_OPS_CUDA_BACKWARD_NTILES forces it. The kernel
-    names end in (CB, NNT, TMA), TMA true in 16-bit on sm_90 (DISTANCENET_OPS_CUDA_BACKWARD_COPY unset: the copy
-    engine), false elsewhere."""
+    names end in (CB, NNT, TMA), TMA true on sm_90 (DISTANCENET_OPS_CUDA_BACKWARD_COPY unset: the copy engine),
+    false elsewhere."""
     for name in ("DISTANCENET_OPS_CUDA_BACKWARD_CB", "DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS",
                  "DISTANCENET_OPS_CUDA_BACKWARD_NTILES", "DISTANCENET_OPS_CUDA_BACKWARD_COPY"):
         monkeypatch.delenv(name, raising=False)
     block, wide_block = ("64", "64") if dtype == torch.float32 else ("128", "256")
-    tma = "true" if torch.cuda.get_device_capability()[0] == 9 and dtype != torch.float32 else "false"
+    tma = "true" if torch.cuda.get_device_capability()[0] == 9 else "false"
     cases = {(32, 96): f"3, {tma}>", (48, 64): f"2, {tma}>"}
     for (height, width), ntiles in cases.items():
         input1, input2 = make_inputs((2, 256, height, width), dtype, "cuda", "channels_last")
@@ -541,17 +541,19 @@ def test_swapped_backward_tiling_follows_its_rules(monkeypatch, dtype):
                 monkeypatch.delenv(name)
 
 
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_swapped_backward_copy_engine_gives_cp_async_gradients_bit_for_bit(monkeypatch, dtype, case):
     """On sm_90 the 16-bit swapped backward stages the other input's rows by the tensor copy engine
     (DISTANCENET_OPS_CUDA_BACKWARD_COPY=tma, the default there: boxes of 64 channels in its 128-byte swizzle,
     zero-filled off the image and past the channels, groups wholly past C not copied) or by cp.async chunks
-    (DISTANCENET_OPS_CUDA_BACKWARD_COPY=cp.async). Both feed the same mma the same operands, so both gradients must
-    be identical, for every case's borders, classes and channel tails, 128 or 256 channels a block, 2 or 3 n-tiles
-    a warp, NCHW (copied channels-last first) and channels-last inputs; and the copy-engine kernels (the last
-    template argument true) must be the ones that ran, but at stride2 = 8: there a class row's window is at least
-    40 units (two n-tiles and two k-steps), 320 columns, past the 256 of a box, and the planner keeps cp.async."""
+    (DISTANCENET_OPS_CUDA_BACKWARD_COPY=cp.async); float32 stages them by cp.async either way and takes only the
+    band by the copy engine. Both feed the same mma the same operands, so both gradients must be identical, for
+    every case's borders, classes and channel tails, 128 or 256 channels a block (16-bit; float32 always takes 64),
+    2 or 3 n-tiles a warp, NCHW (copied channels-last first) and channels-last inputs; and the copy-engine kernels
+    (the last template argument true) must be the ones that ran, but at stride2 = 8: there a class row's window is
+    at least 40 units (two n-tiles and two k-steps), 320 columns, past the 256 of a box, and the planner keeps
+    cp.async."""
     if torch.cuda.get_device_capability()[0] < 9:
         pytest.skip("the tensor copy engine is sm_90's")
     shape, config = NHWC_CASES[case]
@@ -559,7 +561,7 @@ def test_swapped_backward_copy_engine_gives_cp_async_gradients_bit_for_bit(monke
     for layout in ("contiguous", "channels_last"):
         input1, input2 = make_inputs(shape, dtype, "cuda", layout)
         grad = torch.randn(corr(input1, input2, config).shape, device="cuda").to(dtype)
-        for channels in ("128", "256"):
+        for channels in ("128",) if dtype == torch.float32 else ("128", "256"):
             for ntiles in ("2", "3"):
                 monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_CB", channels)
                 monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_NTILES", ntiles)
@@ -595,10 +597,10 @@ def grad_out_layouts(shape, dtype):
     }
 
 
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "f16"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 @pytest.mark.parametrize("case", list(NHWC_CASES))
 def test_copy_engine_band_gives_cp_async_gradients_for_every_grad_out_layout(monkeypatch, dtype, case):
-    """The copy-engine swapped backward (sm_90, 16-bit) copies each walked row's band from grad_out's NCHW rows by
+    """The copy-engine swapped backward (sm_90) copies each walked row's band from grad_out's NCHW rows by
     the copy engine: grad_out as it is where x is contiguous and its other strides and address whole 16 bytes, else
     a copy into rows padded to 16 bytes (odd widths, channels-last, a misaligned slice, expanded). The cp.async
     kernels read a channels-last copy of it instead. Both sum the same values in the same order, so the gradients
@@ -618,15 +620,16 @@ def test_copy_engine_band_gives_cp_async_gradients_for_every_grad_out_layout(mon
             assert torch.equal(tma, plain), (name, max_error(tma, plain))
 
 
-def test_copy_engine_backward_reads_an_nchw_grad_out_as_it_is(monkeypatch):
-    """A backward of NCHW inputs on sm_90 in bfloat16: the copy-engine kernels read grad_out (NCHW, rows of 96
-    columns) where it is, so the call launches the two inputs' channels-last copies and no third; the cp.async
-    kernels read grad_out channels-last, which takes a third copy."""
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["f32", "bf16"])
+def test_copy_engine_backward_reads_an_nchw_grad_out_as_it_is(monkeypatch, dtype):
+    """A backward of NCHW inputs on sm_90: the copy-engine kernels read grad_out (NCHW, rows of 96 columns) where it
+    is, so the call launches the two inputs' channels-last copies and no third; the cp.async kernels read grad_out
+    channels-last, which takes a third copy."""
     if torch.cuda.get_device_capability()[0] < 9:
         pytest.skip("the tensor copy engine is sm_90's")
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", raising=False)
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_TRANSPOSE", raising=False)
-    input1, input2 = make_inputs((1, 64, 32, 96), torch.bfloat16, "cuda", "contiguous")
+    input1, input2 = make_inputs((1, 64, 32, 96), dtype, "cuda", "contiguous")
     for copy, copies in (("tma", 2), ("cp.async", 3)):
         monkeypatch.setenv("DISTANCENET_OPS_CUDA_BACKWARD_COPY", copy)
         names = backward_kernel_names(input1, input2, FLOWNETC)
@@ -637,10 +640,10 @@ def test_copy_engine_backward_reads_an_nchw_grad_out_as_it_is(monkeypatch):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["f32", "bf16", "f16"])
 def test_backward_copy_knob_picks_the_kernel(monkeypatch, dtype):
     """tma and the knob unset launch the copy-engine instantiations of the swapped backward (the last template
-    argument true) on sm_90 in 16-bit; cp.async the cp.async ones, which float32 and sm_80-89 always run."""
+    argument true) on sm_90; cp.async the cp.async ones, which sm_80-89 always run."""
     monkeypatch.delenv("DISTANCENET_OPS_CUDA_BACKWARD_OPERANDS", raising=False)
     input1, input2, config = tensor_core_case("flownetc", dtype)
-    copy_engine = torch.cuda.get_device_capability()[0] == 9 and dtype != torch.float32
+    copy_engine = torch.cuda.get_device_capability()[0] == 9
     for copy, tma in (("tma", copy_engine), ("cp.async", False), (None, copy_engine)):
         set_knob(monkeypatch, "DISTANCENET_OPS_CUDA_BACKWARD_COPY", copy)
         names = [name for name in backward_kernel_names(input1, input2, config) if SWAPPED_BACKWARD in name]

@@ -837,12 +837,13 @@ int swapped_backward_ntiles() {
   return 3;
 }
 
-// DISTANCENET_OPS_CUDA_BACKWARD_COPY: how the swapped 16-bit backward stages the other input's rows on sm_90+:
-// "tma" (the default there), the tensor copy engine, s2 x CB / 64 boxes a walked row from one thread
-// (correlation_backward_swapped_nhwc), or "cp.async", 16-byte copies from every thread through the window table
-// (what float32, sm_80-89 and the band kernel always run). The H200 at FlowNetC, bfloat16, as CUDA graphs (v97):
-// 0.671 against 0.919 ms at batch 36, 0.204 against 0.278 at batch 9, gradients identical bit for bit. Read on
-// every call, so one process can time both.
+// DISTANCENET_OPS_CUDA_BACKWARD_COPY: what the swapped backward copies by the tensor copy engine on sm_90+. "tma"
+// (the default there): 16-bit, the other input's rows (s2 x CB / 64 boxes a walked row from one thread) and grad_out's
+// band from its NCHW rows; float32, the band only (its rows staged by cp.async). "cp.async": the rows by 16-byte
+// copies from every thread through the window table, the band by global loads from a channels-last copy of grad_out
+// (what sm_80-89 and the band kernel always run). The H200 at FlowNetC, bfloat16, batch 36, as CUDA graphs: the rows
+// by it 0.671 against 0.919 ms (v97), and the band by it too 0.483 against 0.671 (v104); gradients identical bit for
+// bit. Read on every call, so one process can time both.
 bool backward_copy_tma(const at::Tensor& input1) {
   const bool tma = !knob_selects("DISTANCENET_OPS_CUDA_BACKWARD_COPY", "tma", "cp.async");
   return tma && at::cuda::getDeviceProperties(input1.device().index())->major >= 9 && tensor_maps_available();
@@ -856,10 +857,10 @@ bool backward_copy_tma(const at::Tensor& input1) {
 bool plan_backward_swapped(const Geometry& g, const at::Tensor& input1, NhwcSwappedTiling& t) {
   (void)backward_groups_knob();  // the band kernel's knob, checked even where this kernel takes the call
   const int forced_channels = backward_channels_per_block(), ntiles = swapped_backward_ntiles();
-  const bool tma = backward_copy_tma(input1);  // (its knob checked for float32 too, which has no such kernel)
+  const bool tma = backward_copy_tma(input1);
   const size_t element_size = input1.element_size(), smem_limit = block_smem_limit(input1);
   if (element_size == 4) {
-    return plan_backward_swapped_nhwc(g, kSwappedCBFloat, ntiles, element_size, smem_limit, false, t);
+    return plan_backward_swapped_nhwc(g, kSwappedCBFloat, ntiles, element_size, smem_limit, tma, t);
   }
   if (forced_channels == kNhwcBwdCBNarrow) return false;
   if (forced_channels == kNhwcBwdCBWide &&

@@ -79,6 +79,21 @@ __device__ __forceinline__ uint16_t ld_shared_u16(uint32_t address) {
   return v;
 }
 
+__device__ __forceinline__ uint32_t ld_shared_u32(uint32_t address) {
+  uint32_t v = 0;
+#if defined(__CUDA_ARCH__)
+  asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(v) : "r"(address) : "memory");
+#endif
+  return v;
+}
+
+// One element's bits (uint16_t or uint32_t) from a 32-bit shared-memory address.
+template <typename Bits>
+__device__ __forceinline__ Bits ld_shared_bits(uint32_t address) {
+  if constexpr (sizeof(Bits) == 4) return ld_shared_u32(address);
+  else return ld_shared_u16(address);
+}
+
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
 }
@@ -1398,11 +1413,12 @@ constexpr int kSwappedBoxBytes = 128;    // TMA: the channels of one box row, a 
 // TMA, the band: each walked row's D displacements of grad_out (NCHW, x contiguous) come by one more box, D rows of
 // the columns the block's lanes read (grad1: its output columns; grad2: its window), in place of the channels-last
 // copy of grad_out that the global loads need (on the H100 at FlowNetC in bfloat16, an 81 us kernel of the call,
-// v91). A lane's B elements are then 2-byte shared loads at (oi, column). The box's rows are swapped_band_columns(n)
-// columns for n needed: 8 modulo 16 columns (16 modulo 32 bytes) put every lane of a load on its own bank in grad1
-// at s2 = 2 and in grad2 at s2 1 and 3, and two lanes a bank elsewhere (grad2 at s2 = 2: the fewest any pitch
-// gives there; four in grad2 at s2 = 4), over every first column of a box (SwappedBand) and R 2-20 (a count over
-// the lanes' addresses).
+// v91). A lane's B elements are then 2-byte (4-byte) shared loads at (oi, column). The box's rows are
+// swapped_band_columns(n) columns for n needed: in 16-bit, 8 modulo 16 columns (16 modulo 32 bytes) put every lane
+// of a load on its own bank in grad1 at s2 = 2 and in grad2 at s2 1 and 3, and two lanes a bank elsewhere (grad2 at
+// s2 = 2: the fewest any pitch gives there; four in grad2 at s2 = 4), over every first column of a box (SwappedBand)
+// and R 2-20 (a count over the lanes' addresses). In float32 (32 modulo 64 bytes) two lanes share a bank at s2 = 2
+// in both gradients, the fewest of any pitch of whole 16 bytes, and at most two at odd s2.
 constexpr int64_t swapped_band_columns(int64_t needed) {
   return std::min<int64_t>(256, (needed + 7) / 16 * 16 + 8);
 }
@@ -1463,7 +1479,10 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   // float32 (m16n8k8)
   constexpr int NCH = kFloat ? NNT + 2 * KS - 1 : NNT + 2 * (KS - 1);
   constexpr int kGroups = CB / (16 * NMT);        // channel groups of warps
-  static_assert(!TMA || (!kFloat && 16 * NMT * sizeof(scalar_t) == kSwappedBoxBytes),
+  // TMA: 16-bit stages the other input's rows and the band by the copy engine; float32 only the band, its rows
+  // staged by cp.async (a warp's 16 float32 channels are 64 bytes, not the 128-byte swizzle the ldmatrix reads)
+  constexpr bool kStageTma = TMA && !kFloat;
+  static_assert(!kStageTma || 16 * NMT * sizeof(scalar_t) == kSwappedBoxBytes,
                 "the copy engine's boxes are one warp's 64 channels of a 16-bit type");
   // (1024: the copy engine's 128-byte swizzle is a function of the shared-memory address; see forward_smem)
   extern __shared__ __align__(1024) unsigned char swapped_smem[];
@@ -1493,7 +1512,8 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
   // TMA: one barrier a stage buffer (the __syncthreads before a block's first row publishes them)
   StageBarriers barriers(smem_address(smem_bytes + t.barrier_offset));
   if constexpr (TMA) {
-    if (smem_address(smem_bytes) % 1024 != 0) __trap();  // the layout the copy engine writes would not be the mma's
+    // the layout the copy engine writes would not be the mma's (16-bit stages), or its boxes would be misaligned
+    if (smem_address(smem_bytes) % (kStageTma ? 1024 : 128) != 0) __trap();
     barriers.init(2);
   }
 
@@ -1507,7 +1527,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
 
     // The window's pixels in shared-memory order (class, unit): their element offsets within a row of the other
     // input (x * C; plan_backward_swapped_nhwc bounds W * C), -1 outside the image. (TMA: the boxes' own.)
-    if constexpr (!TMA) {
+    if constexpr (!kStageTma) {
       for (int w = threadIdx.x; w < t.window; w += blockDim.x) {
         const int64_t xw = int64_t(X0) - int64_t(s2) * R + w / t.u2 + int64_t(s2) * (w % t.u2);
         window_table[w] = (xw >= 0 && xw < g.W) ? int(xw * g.C) : -1;
@@ -1580,6 +1600,7 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
       }
     };
     // the previous block's epilogue wrote and read the stage buffers, where the copy engine writes next
+    // (float32: the band boxes lie past the epilogue's tile, but the previous block's lanes read them)
     if constexpr (TMA) fence_proxy_async_shared();
     __syncthreads();  // the window table is in place; the previous block's epilogue has left the stage buffers
 
@@ -1594,33 +1615,38 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     const uint32_t stage_base = smem_address(smem_bytes) + part * 16;
     auto issue = [&](int m, int buffer) {
       if constexpr (TMA) {
-        // One thread arms the buffer's barrier with the row's bytes and issues its boxes (group, class). A box's
-        // columns off the image and channels past C are zero-filled (their bytes still count); groups wholly past
-        // C are not copied: their channels' sums are never stored, and a channel's products meet no other's.
+        // One thread arms the buffer's barrier with the row's bytes and issues its boxes (16-bit: group, class). A
+        // box's columns off the image and channels past C are zero-filled (their bytes still count); groups wholly
+        // past C are not copied: their channels' sums are never stored, and a channel's products meet no other's.
         // The band's box: the D displacements (rows) of grad_out's row this walked row meets, from the column at
         // which the box's offsets start (see offset[] above).
-        if (threadIdx.x != 0) return;
-        const uint32_t bar = barriers[buffer];
-        const uint32_t stage = smem_address(smem_bytes) + uint32_t(buffer * t.b_bytes);
-        const TensorMapBytes& map = kGrad2 ? maps.f1 : maps.f2;
-        const int y = Y + s2 * (m - R);  // inside the image: m_lo .. m_hi
-        const int groups = int(std::min<int64_t>(kGroups, (g.C - c0 + 16 * NMT - 1) / (16 * NMT)));
-        const int band_pitch = kGrad2 ? maps.band.pitch2 : maps.band.pitch1;
-        mbarrier_expect_bytes(bar, uint32_t(groups * s2 * t.u2 * kSwappedBoxBytes + g.D * band_pitch));
+        if (threadIdx.x == 0) {
+          const uint32_t bar = barriers[buffer];
+          const int band_pitch = kGrad2 ? maps.band.pitch2 : maps.band.pitch1;
+          if constexpr (kStageTma) {
+            const uint32_t stage = smem_address(smem_bytes) + uint32_t(buffer * t.b_bytes);
+            const TensorMapBytes& map = kGrad2 ? maps.f1 : maps.f2;
+            const int y = Y + s2 * (m - R);  // inside the image: m_lo .. m_hi
+            const int groups = int(std::min<int64_t>(kGroups, (g.C - c0 + 16 * NMT - 1) / (16 * NMT)));
+            mbarrier_expect_bytes(bar, uint32_t(groups * s2 * t.u2 * kSwappedBoxBytes + g.D * band_pitch));
 #pragma unroll 1
-        for (int group = 0; group < groups; ++group)
+            for (int group = 0; group < groups; ++group)
 #pragma unroll 1
-          for (int cls = 0; cls < s2; ++cls)
-            tma_load_4d(stage + uint32_t((group * s2 + cls) * t.u2 * kSwappedBoxBytes), map,
-                        c0 + group * 16 * NMT, X0 - s2 * R + cls, y, int(b), bar);
-        const uint32_t band = smem_address(smem_bytes + maps.band.offset) + uint32_t(buffer * maps.band.bytes);
-        if constexpr (kGrad2) {
-          tma_load_4d(band, maps.band2, X0 - e - s2 * R - maps.band.shift2, Y - e - s2 * (R - m), (2 * R - m) * g.D,
-                      int(b), bar);
-        } else {
-          tma_load_4d(band, maps.band1, X0 - e - maps.band.shift1, Y - e, m * g.D, int(b), bar);
+              for (int cls = 0; cls < s2; ++cls)
+                tma_load_4d(stage + uint32_t((group * s2 + cls) * t.u2 * kSwappedBoxBytes), map,
+                            c0 + group * 16 * NMT, X0 - s2 * R + cls, y, int(b), bar);
+          } else {
+            mbarrier_expect_bytes(bar, uint32_t(g.D * band_pitch));
+          }
+          const uint32_t band = smem_address(smem_bytes + maps.band.offset) + uint32_t(buffer * maps.band.bytes);
+          if constexpr (kGrad2) {
+            tma_load_4d(band, maps.band2, X0 - e - s2 * R - maps.band.shift2, Y - e - s2 * (R - m),
+                        (2 * R - m) * g.D, int(b), bar);
+          } else {
+            tma_load_4d(band, maps.band1, X0 - e - maps.band.shift1, Y - e, m * g.D, int(b), bar);
+          }
         }
-        return;
+        if constexpr (kStageTma) return;
       }
       const scalar_t* row_other = other + (b * g.H + Y + int64_t(s2) * (m - R)) * g.W * g.C + c0 + part * EPC;
       const uint32_t dst = stage_base + uint32_t(buffer * t.b_bytes);
@@ -1657,9 +1683,13 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
     for (int m = m_lo; m <= m_hi; ++m) {
       const int it = m - m_lo;
       if (m < m_hi) issue(m + 1, (it + 1) % 2);
+      if constexpr (!kStageTma) {
+        if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
+        __syncthreads();  // this row's window is in place
+      }
       if constexpr (TMA) {
         const int buffer = it % 2;
-        barriers.wait(buffer);  // this row's window and band landed, visible here
+        barriers.wait(buffer);  // this row's band (16-bit: and window) landed, visible here
         // The band from its box: grad1's elements step down the box's rows (oi), grad2's a window unit on (s2
         // columns right, one row up). In 32-bit shared addresses, an n-tile's elements are one address plus
         // multiples of a step every thread shares: ptxas keeps the multiples, where with generic pointers it
@@ -1673,12 +1703,9 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
 #pragma unroll
           for (int i = 0; i < NE; ++i) {
             const uint32_t at = first + uint32_t(swapped_b_k<kFloat>(i) * element_step);
-            raw[n][i] = (mask[n] >> i) & 1u ? ld_shared_u16(at) : Bits(0);
+            raw[n][i] = (mask[n] >> i) & 1u ? ld_shared_bits<Bits>(at) : Bits(0);
           }
         }
-      } else {
-        if (m < m_hi) cp_async_wait<1>(); else cp_async_wait<0>();
-        __syncthreads();  // this row's window is in place
       }
       if constexpr (kFloat) {
         // B split into TF32 hi and lo once for the row: b0 = element 2j (k tq + 8j), b1 = 2j + 1 (k tq + 8j + 4)
@@ -1690,7 +1717,9 @@ correlation_backward_swapped_nhwc(const scalar_t* __restrict__ grad, const scala
             const uint32_t pair[2] = {raw[n][2 * j], raw[n][2 * j + 1]};
             bfrag[n][j] = Mma::template split<2>(pair);
           }
-        if (m < m_hi) load_band(m + 1);  // in flight during this row's products
+        if constexpr (!TMA) {
+          if (m < m_hi) load_band(m + 1);  // in flight during this row's products
+        }
         // a0 / a1 / a2 / a3 = (channel gq / gq + 8 / gq / gq + 8, unit tq / tq / tq + 4 / tq + 4) of a chunk
         const unsigned char* as = smem_bytes + size_t(it % 2) * t.b_bytes +
                                   (size_t(q) * t.u2 + 8 * nt0 + tq) * t.pitch +
@@ -1789,11 +1818,11 @@ int swapped_backward_ks(const Geometry& g) {
   return need <= 3 ? static_cast<int>(need) : 0;
 }
 
-// The band boxes' layout (SwappedBand) after two stage buffers of b_bytes: D rows a box of the columns grad1's
+// The band boxes' layout (SwappedBand) from byte `offset` (a multiple of 128): D rows a box of the columns grad1's
 // lanes read (cols, from X0 - e) and grad2's (window, from X0 - e - s2*R), each from the 16-byte boundary at or
 // before its first (X0 is whole chunks: cols is a multiple of 8) and rounded up by swapped_band_columns, at 128
 // bytes.
-SwappedBand swapped_band(const Geometry& g, int cols, int window, size_t b_bytes, size_t element_size) {
+SwappedBand swapped_band(const Geometry& g, int cols, int window, size_t offset, size_t element_size) {
   const int64_t chunk = 16 / int64_t(element_size);
   // columns from the boundary at or before column `first` to it
   const auto before = [&](int64_t first) { return int((first % chunk + chunk) % chunk); };
@@ -1802,9 +1831,15 @@ SwappedBand swapped_band(const Geometry& g, int cols, int window, size_t b_bytes
   band.shift2 = before(-int64_t(g.d - g.P) - int64_t(g.s2) * g.R);
   band.pitch1 = int(swapped_band_columns(cols + band.shift1) * int64_t(element_size));
   band.pitch2 = int(swapped_band_columns(window + band.shift2) * int64_t(element_size));
-  band.offset = 2 * b_bytes;
+  band.offset = offset;
   band.bytes = size_t(ceil_div(int64_t(g.D) * std::max(band.pitch1, band.pitch2), 128) * 128);
   return band;
+}
+
+// Where the band boxes start in a copy-engine tiling whose stage buffers are b_bytes each: after the two buffers
+// (16-bit, staged by the copy engine) or after the cp.async layout's window table (float32), at 128 bytes.
+size_t swapped_band_offset(size_t b_bytes, int window, bool is_float) {
+  return is_float ? size_t(ceil_div(int64_t(2 * b_bytes + sizeof(int) * size_t(window)), 128) * 128) : 2 * b_bytes;
 }
 
 // CB: 128 or 256 for 16-bit, kSwappedCBFloat for float32; nnt: n-tiles a warp (2 or 3), 0 for the one that pads a
@@ -1847,17 +1882,21 @@ bool plan_backward_swapped_nhwc(const Geometry& g, int CB, int nnt, size_t eleme
   t.barrier_offset = t.table_offset;  // (unused: no barriers)
   t.smem_limit = smem_limit;
   if (t.smem > smem_limit) return false;
-  // The copy engine: 16-bit, whole 64-channel groups a warp (kSwappedMT m-tiles), a box of at most 256 columns
-  // (units s2 apart; the band's, grad2's window, too), every coordinate an int (H, W and the displacements are at
-  // most kMaxParam, the band's rows D*D). Its stages are unpadded rows of 128 bytes, [channel group][class][unit],
-  // each buffer a multiple of 1024 bytes (u2 is a multiple of 8), then the two buffers' band boxes (D rows each, at
-  // 128 bytes) and the two barriers. Where that does not fit, the cp.async layout above.
-  const size_t tma_b_bytes = size_t(g.s2) * t.u2 * CB * element_size;
-  const SwappedBand band = swapped_band(g, t.cols, t.window, tma_b_bytes, element_size);
+  // The copy engine. The band: boxes of at most 256 columns, every coordinate an int (H, W and the displacements are
+  // at most kMaxParam, the band's rows D*D). 16-bit stages the rows by it too: whole 64-channel groups a warp
+  // (kSwappedMT m-tiles), boxes of at most 256 units s2 apart, unpadded rows of 128 bytes, [channel group][class]
+  // [unit], each buffer a multiple of 1024 bytes (u2 is a multiple of 8), then the two buffers' band boxes (D rows
+  // each, at 128 bytes) and the two barriers. float32 keeps the cp.async layout above, the band boxes and barriers
+  // after its window table. Where that does not fit, the cp.async layout without them.
+  const size_t tma_b_bytes = is_float ? t.b_bytes : size_t(g.s2) * t.u2 * CB * element_size;
+  const SwappedBand band =
+      swapped_band(g, t.cols, t.window, swapped_band_offset(tma_b_bytes, t.window, is_float), element_size);
   const size_t tma_smem = band.offset + 2 * band.bytes + 2 * 8;
   const bool band_fits = t.cols + band.shift1 <= 256 && t.window + band.shift2 <= 256;  // a box's columns
-  t.tma = tma && !is_float && CB % (16 * kSwappedMT) == 0 && int64_t(g.s2) * t.u2 <= 256 && band_fits &&
-          g.C + CB <= INT_MAX && g.B <= INT_MAX && g.D <= 256 && g.D * g.D <= INT_MAX && tma_smem <= smem_limit;
+  const bool stages_fit = is_float || (CB % (16 * kSwappedMT) == 0 && int64_t(g.s2) * t.u2 <= 256 &&
+                                       g.C + CB <= INT_MAX);
+  t.tma = tma && stages_fit && band_fits && g.B <= INT_MAX && g.D <= 256 && g.D * g.D <= INT_MAX &&
+          tma_smem <= smem_limit;
   if (t.tma) {
     t.b_bytes = tma_b_bytes;
     t.barrier_offset = band.offset + 2 * band.bytes;
@@ -1885,29 +1924,29 @@ void launch_backward_swapped_nhwc(const at::Tensor& grad, const at::Tensor& f1, 
     StageMaps no_maps{};  // (the cp.async kernels read none)
     auto grad1_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, false>;
     auto grad2_kernel = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, false>;
-    if constexpr (!std::is_same_v<scalar_t, float>) {
-      if (t.tma) {
-        // grad: NCHW as band_rows leaves it
-        auto grad1_tma = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, true>;
-        auto grad2_tma = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, true>;
-        const int es = int(grad.element_size());
-        SwappedMaps maps{};
-        maps.band = swapped_band(g, t.cols, t.window, t.b_bytes, es);
-        if (tma_compiled(grad1_tma) && encode_row_map(f1, g, kSwappedBoxBytes, t.u2, maps.f1) &&
-            encode_row_map(f2, g, kSwappedBoxBytes, t.u2, maps.f2) &&
-            encode_band_map(grad, g, maps.band.pitch1 / es, maps.band1) &&
-            encode_band_map(grad, g, maps.band.pitch2 / es, maps.band2)) {
-          return launch_gradient_kernels<scalar_t>(grad1_tma, grad2_tma, grad, f1, f2, grad1, grad2, g, t, stream,
-                                                   maps);
-        }
-        // refused: the cp.async kernels, in their own layout (which the plan checked fits), on grad_out
-        // channels-last as their band loads read it
-        NhwcSwappedTiling plain;
-        TORCH_INTERNAL_ASSERT(plan_backward_swapped_nhwc(g, CB, NNT, f1.element_size(), t.smem_limit, false, plain),
-                              "the swapped backward's cp.async tiling was planned, yet does not fit");
-        return launch_gradient_kernels<scalar_t>(grad1_kernel, grad2_kernel, channels_last(grad, stream), f1, f2,
-                                                 grad1, grad2, g, plain, stream, no_maps);
+    if (t.tma) {
+      // grad: NCHW as band_rows leaves it. float32 stages its rows by cp.async: maps of the band only.
+      constexpr bool kStageTma = !std::is_same_v<scalar_t, float>;
+      auto grad1_tma = correlation_backward_swapped_nhwc<scalar_t, KS, false, kSplit, CB, NNT, true>;
+      auto grad2_tma = correlation_backward_swapped_nhwc<scalar_t, KS, true, kSplit, CB, NNT, true>;
+      const int es = int(grad.element_size());
+      SwappedMaps maps{};
+      maps.band = swapped_band(g, t.cols, t.window, swapped_band_offset(t.b_bytes, t.window, !kStageTma), es);
+      if (tma_compiled(grad1_tma) &&
+          (!kStageTma || (encode_row_map(f1, g, kSwappedBoxBytes, t.u2, maps.f1) &&
+                          encode_row_map(f2, g, kSwappedBoxBytes, t.u2, maps.f2))) &&
+          encode_band_map(grad, g, maps.band.pitch1 / es, maps.band1) &&
+          encode_band_map(grad, g, maps.band.pitch2 / es, maps.band2)) {
+        return launch_gradient_kernels<scalar_t>(grad1_tma, grad2_tma, grad, f1, f2, grad1, grad2, g, t, stream,
+                                                 maps);
       }
+      // refused: the cp.async kernels, in their own layout (which the plan checked fits), on grad_out
+      // channels-last as their band loads read it
+      NhwcSwappedTiling plain;
+      TORCH_INTERNAL_ASSERT(plan_backward_swapped_nhwc(g, CB, NNT, f1.element_size(), t.smem_limit, false, plain),
+                            "the swapped backward's cp.async tiling was planned, yet does not fit");
+      return launch_gradient_kernels<scalar_t>(grad1_kernel, grad2_kernel, channels_last(grad, stream), f1, f2,
+                                               grad1, grad2, g, plain, stream, no_maps);
     }
     launch_gradient_kernels<scalar_t>(grad1_kernel, grad2_kernel, grad, f1, f2, grad1, grad2, g, t, stream, no_maps);
   });

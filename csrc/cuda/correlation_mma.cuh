@@ -71,27 +71,16 @@ constexpr ForwardTile kForwardTileWideSwapped{2, 3, 168, 2, kSwizzledPitch, true
 // launches of forward_nhwc in correlation.cu): at the 128-register cap of the others NT = 7 spilled 104-132 bytes.
 constexpr ForwardTile kForwardTileWideBand = kForwardTileRoomy;
 
-__device__ __forceinline__ uint16_t ld_shared_u16(uint32_t address) {
-  uint16_t v = 0;
-#if defined(__CUDA_ARCH__)
-  asm volatile("ld.shared.u16 %0, [%1];\n" : "=h"(v) : "r"(address) : "memory");
-#endif
-  return v;
-}
-
-__device__ __forceinline__ uint32_t ld_shared_u32(uint32_t address) {
-  uint32_t v = 0;
-#if defined(__CUDA_ARCH__)
-  asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(v) : "r"(address) : "memory");
-#endif
-  return v;
-}
-
 // One element's bits (uint16_t or uint32_t) from a 32-bit shared-memory address.
 template <typename Bits>
 __device__ __forceinline__ Bits ld_shared_bits(uint32_t address) {
-  if constexpr (sizeof(Bits) == 4) return ld_shared_u32(address);
-  else return ld_shared_u16(address);
+  static_assert(sizeof(Bits) == 2 || sizeof(Bits) == 4, "a 16- or 32-bit element");
+  Bits v = 0;
+#if defined(__CUDA_ARCH__)
+  if constexpr (sizeof(Bits) == 4) asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(v) : "r"(address) : "memory");
+  else asm volatile("ld.shared.u16 %0, [%1];\n" : "=h"(v) : "r"(address) : "memory");
+#endif
+  return v;
 }
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
@@ -1429,8 +1418,8 @@ struct NhwcSwappedTiling {
   bool tma;
   int n_groups, nt, u2, window, cols, threads, pitch;  // nt = n-tiles a class row; pitch: bytes a staged pixel
   int64_t n_xtiles, n_ctiles, n_ytiles, blocks;
-  // two stage buffers, then the window table (cp.async) or the two buffers' band boxes (SwappedBand) and barriers
-  // (tma)
+  // two stage buffers, then the window table (cp.async, float32) and the two buffers' band boxes (SwappedBand) and
+  // barriers (tma)
   size_t b_bytes, table_offset, barrier_offset, smem;
   size_t smem_limit;  // the limit it was planned for (a tma plan the driver refuses is planned again without)
 };
